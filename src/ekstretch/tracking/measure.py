@@ -1,0 +1,458 @@
+"""Measurements of a clustered object, and one-call per-frame tracking (:func:`track_frame`).
+
+Coordinates: x = image columns (elongational axis), y = image rows; a frame pixel ``(row, col)``
+has its centre at ``(x_px, y_px) = (col, row)``. Positions are reported in µm relative to the
+stagnation point ``(xs_px, ys_px)``::
+
+    x_um = (col_centroid - xs_px) * pixel_um,   y_um = (row_centroid - ys_px) * pixel_um
+
+Centroid weights are the background-subtracted pixel values clipped at 0 (``max(v - b, 0)``);
+if they sum to 0 the centroid falls back to the unweighted mean of the cluster pixels. The
+total intensity is the unclipped sum of ``v - b`` over the cluster (ADU). The background ``b``
+(ADU) is passed in, or estimated as the median of the non-bright pixels of a sparse strided
+sample of the frame (≤ 1024 pixels, see :mod:`ekstretch.tracking.threshold`), so its cost does
+not grow with the frame size.
+
+Projected extensions are ``(max - min + 1 px) * pixel_um`` of the cluster pixel coordinates
+along x and y. The principal axis comes from the intensity-weighted second moments;
+``angle_rad`` is measured from +x towards +y (image rows, i.e. clockwise on screen), in
+(-π/2, π/2]. ``length_major_um``/``length_minor_um`` are the projected extents
+(max - min + 1 px) of the pixel centres along the principal axes, and
+``sigma_major_um``/``sigma_minor_um`` the weighted rms sizes along them.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ekstretch.tracking.cluster import (
+    DEFAULT_MAX_START_TRIES,
+    DEFAULT_MIN_DENSITY,
+    DEFAULT_NEIGHBORHOOD,
+    ClusterWorkspace,
+    _grow,
+    check_cluster_params,
+    check_frame,
+    check_start,
+    workspace_for,
+)
+from ekstretch.tracking.threshold import DEFAULT_MAX_SAMPLES, _background_below
+
+__all__ = ["Measurement", "measure_cluster", "track_frame"]
+
+# layout of the kernel result vector
+_N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG = range(14)
+_NRES = 14
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One frame's measurement of the tracked object.
+
+    Attributes:
+        found: False when the cluster is empty (no object); float fields are then NaN.
+        x_um, y_um: intensity centroid relative to the stagnation point, µm.
+        x_px, y_px: intensity centroid in the frame's pixel coordinates (col, row), px.
+        extension_x_um, extension_y_um: projected extension along x and y, µm.
+        intensity: background-subtracted total intensity of the cluster, ADU.
+        n_pixels: number of cluster pixels.
+        bbox: bounding box ``(x0, y0, w, h)`` in frame pixels; (0, 0, 0, 0) when not found.
+        angle_rad: principal-axis angle from +x towards +y, rad, in (-π/2, π/2].
+        length_major_um, length_minor_um: projected extents along the principal axes, µm.
+        sigma_major_um, sigma_minor_um: weighted rms sizes along the principal axes, µm.
+        background: background level subtracted, ADU.
+        threshold: brightness threshold used, ADU.
+        touches_edge: True if the cluster touches the frame border.
+    """
+
+    found: bool
+    x_um: float
+    y_um: float
+    x_px: float
+    y_px: float
+    extension_x_um: float
+    extension_y_um: float
+    intensity: float
+    n_pixels: int
+    bbox: tuple[int, int, int, int]
+    angle_rad: float
+    length_major_um: float
+    length_minor_um: float
+    sigma_major_um: float
+    sigma_minor_um: float
+    background: float
+    threshold: float
+    touches_edge: bool
+
+    @classmethod
+    def empty(cls, background: float = math.nan, threshold: float = math.nan) -> Measurement:
+        """The "no object" measurement."""
+        nan = math.nan
+        return cls(
+            False,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            0.0,
+            0,
+            (0, 0, 0, 0),
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            float(background),
+            float(threshold),
+            False,
+        )
+
+
+@njit(cache=True, nogil=True)
+def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
+    """Moments of the cluster pixels ``idx[:n]`` (flat indices) into ``res``."""
+    nx = frame.shape[1]
+    res[:] = np.nan
+    res[_N] = n
+    res[_BG] = bg
+    res[_INT] = 0.0
+    if n == 0:
+        return
+    # shift coordinates to the first pixel to keep the moment sums well conditioned
+    p0 = idx[0]
+    ry = p0 // nx
+    rx = p0 - ry * nx
+    sw = 0.0
+    swx = 0.0
+    swy = 0.0
+    swxx = 0.0
+    swyy = 0.0
+    swxy = 0.0
+    sx = 0.0
+    sy = 0.0
+    total = 0.0
+    rmin = ry
+    rmax = ry
+    cmin = rx
+    cmax = rx
+    for i in range(n):
+        p = idx[i]
+        r = p // nx
+        c = p - r * nx
+        v = float(frame[r, c]) - bg
+        total += v
+        w = v if v > 0.0 else 0.0
+        x = float(c - rx)
+        y = float(r - ry)
+        sw += w
+        swx += w * x
+        swy += w * y
+        swxx += w * x * x
+        swyy += w * y * y
+        swxy += w * x * y
+        sx += x
+        sy += y
+        rmin = min(rmin, r)
+        rmax = max(rmax, r)
+        cmin = min(cmin, c)
+        cmax = max(cmax, c)
+    if sw > 0.0:
+        mx = swx / sw
+        my = swy / sw
+        mu20 = swxx / sw - mx * mx
+        mu02 = swyy / sw - my * my
+        mu11 = swxy / sw - mx * my
+    else:  # no positive weight: unweighted moments
+        mx = sx / n
+        my = sy / n
+        mu20 = 0.0
+        mu02 = 0.0
+        mu11 = 0.0
+        for i in range(n):
+            p = idx[i]
+            r = p // nx
+            c = p - r * nx
+            dx = (c - rx) - mx
+            dy = (r - ry) - my
+            mu20 += dx * dx
+            mu02 += dy * dy
+            mu11 += dx * dy
+        mu20 /= n
+        mu02 /= n
+        mu11 /= n
+    angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+    if angle <= -0.5 * math.pi:
+        angle += math.pi
+    ca = math.cos(angle)
+    sa = math.sin(angle)
+    pmin = np.inf
+    pmax = -np.inf
+    qmin = np.inf
+    qmax = -np.inf
+    for i in range(n):
+        p = idx[i]
+        r = p // nx
+        c = p - r * nx
+        dx = (c - rx) - mx
+        dy = (r - ry) - my
+        a = dx * ca + dy * sa
+        b = -dx * sa + dy * ca
+        pmin = min(pmin, a)
+        pmax = max(pmax, a)
+        qmin = min(qmin, b)
+        qmax = max(qmax, b)
+    tr = 0.5 * (mu20 + mu02)
+    disc = math.sqrt(max(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11, 0.0))
+    res[_CX] = mx + rx
+    res[_CY] = my + ry
+    res[_INT] = total
+    res[_R0] = rmin
+    res[_R1] = rmax
+    res[_C0] = cmin
+    res[_C1] = cmax
+    res[_ANG] = angle
+    res[_LMAJ] = pmax - pmin + 1.0
+    res[_LMIN] = qmax - qmin + 1.0
+    res[_SMAJ] = math.sqrt(max(tr + disc, 0.0))
+    res[_SMIN] = math.sqrt(max(tr - disc, 0.0))
+
+
+@njit(cache=True, nogil=True)
+def _track(
+    frame,
+    thr,
+    bg,
+    estimate_bg,
+    max_samples,
+    sample_buf,
+    start_y,
+    start_x,
+    half,
+    min_density,
+    max_tries,
+    max_r2,
+    stamp,
+    gen,
+    queue,
+    out,
+    pend,
+    pend_d2,
+    nb,
+    res,
+):  # pragma: no cover - numba
+    """Background + cluster + moments in one call (one dispatch on the hot path)."""
+    if estimate_bg:
+        bg = _background_below(frame, thr, max_samples, sample_buf)
+    n, _, _ = _grow(
+        frame,
+        thr,
+        start_y,
+        start_x,
+        half,
+        min_density,
+        max_tries,
+        max_r2,
+        stamp,
+        gen,
+        queue,
+        out,
+        pend,
+        pend_d2,
+        nb,
+    )
+    _measure(frame, out, n, bg, res)
+
+
+def _to_measurement(
+    res: np.ndarray,
+    shape: tuple[int, int],
+    stagnation_xy: tuple[float, float],
+    pixel_um: float,
+    threshold: float,
+) -> Measurement:
+    n = int(res[_N])
+    if n == 0:
+        return Measurement.empty(float(res[_BG]), threshold)
+    xs, ys = stagnation_xy
+    cx = float(res[_CX])
+    cy = float(res[_CY])
+    r0, r1, c0, c1 = int(res[_R0]), int(res[_R1]), int(res[_C0]), int(res[_C1])
+    ny, nx = shape
+    return Measurement(
+        found=True,
+        x_um=(cx - xs) * pixel_um,
+        y_um=(cy - ys) * pixel_um,
+        x_px=cx,
+        y_px=cy,
+        extension_x_um=(c1 - c0 + 1) * pixel_um,
+        extension_y_um=(r1 - r0 + 1) * pixel_um,
+        intensity=float(res[_INT]),
+        n_pixels=n,
+        bbox=(c0, r0, c1 - c0 + 1, r1 - r0 + 1),
+        angle_rad=float(res[_ANG]),
+        length_major_um=float(res[_LMAJ]) * pixel_um,
+        length_minor_um=float(res[_LMIN]) * pixel_um,
+        sigma_major_um=float(res[_SMAJ]) * pixel_um,
+        sigma_minor_um=float(res[_SMIN]) * pixel_um,
+        background=float(res[_BG]),
+        threshold=threshold,
+        touches_edge=r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
+    )
+
+
+def _check_pixel_um(pixel_um: float) -> float:
+    pixel_um = float(pixel_um)
+    if not (math.isfinite(pixel_um) and pixel_um > 0):
+        raise ValueError(f"pixel_um must be a finite number > 0 (µm), got {pixel_um!r}")
+    return pixel_um
+
+
+def measure_cluster(
+    frame: np.ndarray,
+    pixels: np.ndarray,
+    stagnation_px: tuple[float, float],
+    pixel_um: float,
+    background: float,
+    threshold: float = math.nan,
+) -> Measurement:
+    """Measure given cluster pixels of ``frame``.
+
+    Args:
+        frame: 2-D image, ADU.
+        pixels: ``(n, 2)`` ``(row, col)`` cluster pixels (e.g. from ``cluster_frame``).
+        stagnation_px: stagnation point ``(x_px, y_px)`` in frame pixels.
+        pixel_um: pixel size in the sample plane, µm.
+        background: background level to subtract, ADU.
+        threshold: threshold that produced the cluster (only recorded), ADU.
+
+    Raises:
+        ValueError: if ``pixels`` is not ``(n, 2)`` or lies outside the frame.
+    """
+    frame = check_frame(frame)
+    xs, ys = check_start(stagnation_px, "stagnation_px")
+    pixel_um = _check_pixel_um(pixel_um)
+    pixels = np.asarray(pixels)
+    if pixels.ndim != 2 or pixels.shape[1] != 2 or pixels.dtype.kind not in "iu":
+        raise ValueError(
+            f"pixels must be an (n, 2) integer array of (row, col), got "
+            f"{pixels.shape} {pixels.dtype}"
+        )
+    ny, nx = frame.shape
+    if len(pixels) and (pixels.min() < 0 or pixels[:, 0].max() >= ny or pixels[:, 1].max() >= nx):
+        raise ValueError(f"pixels lie outside the frame of shape {frame.shape}")
+    background = float(background)
+    if not math.isfinite(background):
+        raise ValueError(f"background must be finite (ADU), got {background!r}")
+    flat = (pixels[:, 0].astype(np.int64) * nx + pixels[:, 1]).astype(np.int64)
+    res = np.empty(_NRES, dtype=np.float64)
+    _measure(frame, flat, len(flat), background, res)
+    return _to_measurement(res, frame.shape, (xs, ys), pixel_um, float(threshold))
+
+
+class _TrackBuffers:
+    """Small per-thread buffers for :func:`track_frame` (sample buffer and result vector)."""
+
+    def __init__(self) -> None:
+        self.samples = np.empty(DEFAULT_MAX_SAMPLES, dtype=np.float64)
+        self.res = np.empty(_NRES, dtype=np.float64)
+
+
+_tls = threading.local()
+
+
+def _buffers_for_thread() -> _TrackBuffers:
+    buf: _TrackBuffers | None = getattr(_tls, "buffers", None)
+    if buf is None:
+        buf = _tls.buffers = _TrackBuffers()
+    return buf
+
+
+def track_frame(
+    frame: np.ndarray,
+    stagnation_px: tuple[float, float],
+    pixel_um: float,
+    threshold: float,
+    neighborhood: int = DEFAULT_NEIGHBORHOOD,
+    min_density: int = DEFAULT_MIN_DENSITY,
+    *,
+    start_px: tuple[float, float] | None = None,
+    background: float | None = None,
+    max_start_tries: int = DEFAULT_MAX_START_TRIES,
+    max_start_radius_px: float | None = None,
+    workspace: ClusterWorkspace | None = None,
+) -> Measurement:
+    """Threshold, cluster, centroid and extension of one frame (the hot path, numba).
+
+    Args:
+        frame: 2-D image (rows, cols), integer or float dtype, ADU. NaN/±inf pixels are
+            never bright (treated as missing), and are ignored by the background estimate.
+        stagnation_px: stagnation point ``(x_px, y_px)`` = (col, row) in frame pixels; origin
+            of the reported ``x_um, y_um``. May lie outside the frame (e.g. for an ROI).
+        pixel_um: pixel size in the sample plane, µm.
+        threshold: brightness threshold, ADU (bright = ``value > threshold``); see
+            :mod:`ekstretch.tracking.threshold` for the automatic one.
+        neighborhood: side of the square density neighbourhood, px (odd).
+        min_density: minimum number of other bright pixels in the neighbourhood.
+        start_px: where the cluster search starts, ``(x_px, y_px)`` (default: the stagnation
+            point; a tracker passes the previous centroid).
+        background: background level, ADU (default: estimated from a sparse sample).
+        max_start_tries: bright start pixels tried, nearest first, before "no object".
+        max_start_radius_px: start pixels must lie within this distance of the start, px.
+        workspace: work arrays to reuse (default: a thread-local cache by frame shape).
+
+    Returns:
+        The :class:`Measurement` (``found=False`` for no object).
+
+    Raises:
+        TypeError, ValueError: on bad input (dtype, shape, non-finite parameters).
+    """
+    frame = check_frame(frame)
+    xs, ys = check_start(stagnation_px, "stagnation_px")
+    sx, sy = (xs, ys) if start_px is None else check_start(start_px, "start_px")
+    pixel_um = _check_pixel_um(pixel_um)
+    threshold = float(threshold)
+    if math.isnan(threshold):
+        raise ValueError("threshold must be a number (ADU), got NaN")
+    half, max_r2 = check_cluster_params(
+        neighborhood, min_density, max_start_tries, max_start_radius_px
+    )
+    if background is None:
+        estimate, bg = True, 0.0
+    else:
+        estimate, bg = False, float(background)
+        if not math.isfinite(bg):
+            raise ValueError(f"background must be finite (ADU), got {background!r}")
+    ws = workspace_for(frame.shape) if workspace is None else workspace
+    if ws.shape != frame.shape:
+        raise ValueError(f"workspace is for shape {ws.shape}, frame has shape {frame.shape}")
+    buf = _buffers_for_thread()
+    _track(
+        frame,
+        threshold,
+        bg,
+        estimate,
+        DEFAULT_MAX_SAMPLES,
+        buf.samples,
+        sy,
+        sx,
+        half,
+        int(min_density),
+        int(max_start_tries),
+        max_r2,
+        ws.stamp,
+        ws.next_gen(),
+        ws.queue,
+        ws.out,
+        ws.pend,
+        ws.pend_d2,
+        ws.neighbour_buffer(2 * half + 1),
+        buf.res,
+    )
+    return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, threshold)
