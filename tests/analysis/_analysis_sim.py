@@ -1,0 +1,61 @@
+"""Seeded simulators shared by the analysis tests (independent of the code under test)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import lfilter
+
+
+def simulate_ar2(
+    a: float, alpha: float, q: float, n: int, seed: int, burn_in: int = 10_000
+) -> np.ndarray:
+    """``x_{n+1} = a x_n − α x_{n−1} + ξ_n`` with ``⟨ξ²⟩ = q``, burn-in discarded."""
+    rng = np.random.default_rng(seed)
+    xi = rng.normal(0.0, np.sqrt(q), n + burn_in)
+    return lfilter([1.0], [1.0, -a, alpha], xi)[burn_in:]
+
+
+def simulate_ou_fine(
+    relaxation_time_s: float,
+    variance: float,
+    dt_s: float,
+    n: int,
+    seed: int,
+    n_chains: int = 1,
+) -> np.ndarray:
+    """Exactly discretised OU samples on a fine grid, shape ``(n_chains, n)``."""
+    rng = np.random.default_rng(seed)
+    rho = np.exp(-dt_s / relaxation_time_s)
+    noise = rng.normal(0.0, np.sqrt(variance * (1.0 - rho**2)), (n_chains, n))
+    noise[:, 0] = rng.normal(0.0, np.sqrt(variance), n_chains)  # start in the stationary state
+    return lfilter([1.0], [1.0, -rho], noise, axis=1)
+
+
+def simulate_feedback_euler(
+    kappa_per_s: float,
+    strain_rate_per_s: float,
+    diffusion_um2_per_s: float,
+    frame_s: float,
+    delay_frames: int,
+    n_frames: int,
+    n_sub: int,
+    n_traj: int,
+    seed: int,
+) -> np.ndarray:
+    """Euler–Maruyama of ``dx = [ε̇x + v]dt + √(2D)dW`` with a piecewise-constant delayed
+    correction ``v = −κ x_{n−d}`` held over each frame. Returns the frame-time samples,
+    shape ``(n_traj, n_frames)``."""
+    rng = np.random.default_rng(seed)
+    dt = frame_s / n_sub
+    x = np.zeros(n_traj)
+    prev = np.zeros(n_traj)  # x_{n-1}
+    out = np.empty((n_traj, n_frames))
+    amp = np.sqrt(2.0 * diffusion_um2_per_s * dt)
+    for n in range(n_frames):
+        out[:, n] = x
+        measured = x if delay_frames == 0 else prev
+        v = -kappa_per_s * measured
+        prev = x.copy()
+        for _ in range(n_sub):
+            x = x + (strain_rate_per_s * x + v) * dt + amp * rng.standard_normal(n_traj)
+    return out
