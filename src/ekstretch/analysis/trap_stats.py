@@ -1,0 +1,343 @@
+"""Statistics of a trapped object's trajectory: RMS, Gaussian width, stiffness, escapes.
+
+Positions in µm, times in s, stiffness in nN/m (``DESIGN.md``). Trajectories may contain NaN
+for frames where the object was not localised; those frames are skipped (the lag structure of
+the time series is kept for autocorrelations). All functions are pure.
+
+Stiffness follows the paper: ``k = k_B T/σ²`` (equipartition) from the width ``σ`` of the
+displacement distribution; σ = 1 µm at 293.15 K gives 4.047 nN/m — the paper's "k ≈ 4 nN/m".
+
+Exposure averaging (motion blur) shrinks the measured variance (Wong & Halvorsen 2006, see
+:func:`ekstretch.analysis.theory.motion_blur_factor`), so ``k`` from blurred data is an
+overestimate. The blur correction divides the measured variance by ``S(t_e/τ_r)``, where the
+relaxation time ``τ_r`` is either given or estimated from the autocorrelation at lags ≥ 1
+frame (:func:`relaxation_time_from_autocorrelation_s`). The correction is exact for an OU
+process (the passive compressional axis; a weakly delayed trap); for a trap with one frame of
+delay near its optimum gain the autocorrelation is not a single exponential and the corrected
+value is an approximation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import curve_fit
+
+from ekstretch.analysis.theory import DEFAULT_TEMPERATURE_K, motion_blur_factor, thermal_energy_J
+
+__all__ = [
+    "GaussianFit",
+    "TrapStatistics",
+    "autocovariance",
+    "first_escape_index",
+    "first_escape_time_s",
+    "fit_displacement_histogram",
+    "positional_rms_um",
+    "relaxation_time_from_autocorrelation_s",
+    "relaxation_time_from_corner_frequency_s",
+    "stiffness_nN_per_m",
+    "trap_statistics",
+]
+
+About = Literal["mean", "zero"]
+
+
+def _as_1d(x: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
+    arr = np.asarray(x, dtype=float)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
+    return arr
+
+
+def positional_rms_um(x_um: npt.ArrayLike, about: About = "mean") -> float:
+    """RMS displacement (µm) about the sample mean (``"mean"``, ddof 0) or the origin
+    (``"zero"``, the calibrated trap centre). NaN samples are ignored; NaN if none remain."""
+    x = _as_1d(x_um, "x_um")
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return math.nan
+    if about == "mean":
+        centre = float(np.mean(x))
+    elif about == "zero":
+        centre = 0.0
+    else:
+        raise ValueError(f"about must be 'mean' or 'zero', got {about!r}")
+    return float(np.sqrt(np.mean((x - centre) ** 2)))
+
+
+def stiffness_nN_per_m(
+    sigma_um: npt.ArrayLike, temperature_K: float = DEFAULT_TEMPERATURE_K
+) -> float | npt.NDArray[np.float64]:
+    """Equipartition stiffness ``k = k_B T/σ²`` in nN/m for σ in µm (broadcasting)."""
+    sigma_m = np.asarray(sigma_um, dtype=float) * 1e-6
+    with np.errstate(divide="ignore"):
+        k = thermal_energy_J(temperature_K) / sigma_m**2 * 1e9
+    return float(k) if k.ndim == 0 else k
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianFit:
+    """Gaussian ``amplitude·exp(−(x − centre)²/(2σ²))`` fitted to a displacement histogram.
+
+    Attributes:
+        centre_um, sigma_um: fitted centre and width (µm, σ > 0).
+        amplitude: peak height (counts per bin).
+        centre_err_um, sigma_err_um, amplitude_err: 1-σ fit uncertainties (Poisson weights).
+        bin_centres_um, counts: the histogram that was fitted.
+    """
+
+    centre_um: float
+    sigma_um: float
+    amplitude: float
+    centre_err_um: float
+    sigma_err_um: float
+    amplitude_err: float
+    bin_centres_um: npt.NDArray[np.float64]
+    counts: npt.NDArray[np.float64]
+
+
+def _gaussian(x: npt.NDArray[np.float64], amp: float, c: float, s: float) -> npt.NDArray:
+    return amp * np.exp(-0.5 * ((x - c) / s) ** 2)
+
+
+def fit_displacement_histogram(
+    x_um: npt.ArrayLike,
+    bins: int | str = "auto",
+    range_um: tuple[float, float] | None = None,
+) -> GaussianFit:
+    """Histogram the displacements and fit a Gaussian with ``scipy.optimize.curve_fit``.
+
+    Counts are weighted by their Poisson error ``√max(n, 1)`` (``absolute_sigma=True``), so
+    the uncertainties are statistical. Starting values: sample mean, sample std, max count.
+    NaN samples are ignored. Raises ``ValueError`` with fewer than 3 finite samples or fewer
+    than 4 bins, ``RuntimeError`` if the fit does not converge.
+    """
+    x = _as_1d(x_um, "x_um")
+    x = x[np.isfinite(x)]
+    if x.size < 3:
+        raise ValueError("need at least 3 finite samples")
+    counts, edges = np.histogram(x, bins=bins, range=range_um)
+    if counts.size < 4:
+        raise ValueError("need at least 4 histogram bins for a 3-parameter fit")
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    counts_f = counts.astype(float)
+    p0 = (counts_f.max(), float(np.mean(x)), max(float(np.std(x)), float(np.diff(edges)[0])))
+    popt, pcov = curve_fit(
+        _gaussian,
+        centres,
+        counts_f,
+        p0=p0,
+        sigma=np.sqrt(np.maximum(counts_f, 1.0)),
+        absolute_sigma=True,
+        maxfev=10_000,
+    )
+    err = np.sqrt(np.diag(pcov))
+    return GaussianFit(
+        centre_um=float(popt[1]),
+        sigma_um=float(abs(popt[2])),
+        amplitude=float(popt[0]),
+        centre_err_um=float(err[1]),
+        sigma_err_um=float(err[2]),
+        amplitude_err=float(err[0]),
+        bin_centres_um=centres,
+        counts=counts_f,
+    )
+
+
+def autocovariance(x: npt.ArrayLike, max_lag: int) -> npt.NDArray[np.float64]:
+    """NaN-aware autocovariance ``C(k)``, ``k = 0..max_lag``, about the mean of finite samples.
+
+    ``C(k)`` averages ``δx_i δx_{i+k}`` over the pairs where both samples are finite (units of
+    ``x²``); lags with no valid pair are NaN.
+    """
+    arr = _as_1d(x, "x")
+    if max_lag < 0:
+        raise ValueError("max_lag must be >= 0")
+    ok = np.isfinite(arr)
+    if not ok.any():
+        return np.full(max_lag + 1, np.nan)
+    dx = np.where(ok, arr - np.mean(arr[ok]), 0.0)
+    m = ok.astype(float)
+    out = np.full(max_lag + 1, np.nan)
+    n = arr.size
+    for k in range(min(max_lag, n - 1) + 1):
+        pairs = np.dot(m[: n - k], m[k:])
+        if pairs > 0:
+            out[k] = np.dot(dx[: n - k], dx[k:]) / pairs
+    return out
+
+
+def relaxation_time_from_autocorrelation_s(
+    x_um: npt.ArrayLike, frame_s: float, max_lag: int = 20, min_ratio: float = 0.25
+) -> float:
+    """Relaxation time ``τ_r`` (s) from the exponential decay of the autocovariance.
+
+    Fits ``ln C(k)`` linearly in ``k`` over lags ``1..K`` (slope ``−t_s/τ_r``), where ``K`` is
+    the last consecutive lag with ``C(k) ≥ min_ratio·C(1)`` (at most ``max_lag``, at least 2).
+    Lag 0 is excluded on purpose: for an OU process averaged over an exposure ``t_e ≤ t_s``,
+    ``C(k t_s) ∝ e^{−k t_s/τ_r}`` for every ``k ≥ 1`` with a blur-dependent prefactor, and white
+    localisation noise only adds to ``C(0)``; so the estimate is insensitive to both.
+    Returns NaN when ``C(1)`` or ``C(2)`` is not positive (decorrelated within about a frame,
+    ``τ_r`` unresolvable).
+    """
+    if not frame_s > 0:
+        raise ValueError("frame_s must be > 0")
+    c = autocovariance(x_um, max(max_lag, 2))
+    if not (np.isfinite(c[1]) and np.isfinite(c[2]) and c[1] > 0 and c[2] > 0):
+        return math.nan
+    last = 2
+    for k in range(3, max_lag + 1):
+        if not (np.isfinite(c[k]) and c[k] >= min_ratio * c[1]):
+            break
+        last = k
+    lags = np.arange(1, last + 1, dtype=float)
+    slope = np.polyfit(lags, np.log(c[1 : last + 1]), 1)[0]
+    return float(-frame_s / slope) if slope < 0 else math.inf
+
+
+def relaxation_time_from_corner_frequency_s(corner_frequency_hz: float) -> float:
+    """``τ_r = 1/(2π f_c)`` (s) for a Lorentzian corner frequency ``f_c`` (Hz)."""
+    if not corner_frequency_hz > 0:
+        raise ValueError("corner_frequency_hz must be > 0")
+    return 1.0 / (2.0 * math.pi * corner_frequency_hz)
+
+
+def first_escape_index(
+    x_um: npt.ArrayLike, radius_um: float, y_um: npt.ArrayLike | None = None
+) -> int | None:
+    """Index of the first sample with ``|x| > radius`` (or ``√(x² + y²) > radius`` when
+    ``y_um`` is given), measured from the trap centre at the origin; None if it never leaves.
+    NaN samples never count as an escape."""
+    x = _as_1d(x_um, "x_um")
+    r = np.abs(x) if y_um is None else np.hypot(x, _as_1d(y_um, "y_um"))
+    out = np.flatnonzero(r > radius_um)
+    return int(out[0]) if out.size else None
+
+
+def first_escape_time_s(
+    t_s: npt.ArrayLike, x_um: npt.ArrayLike, radius_um: float, y_um: npt.ArrayLike | None = None
+) -> float:
+    """Time (s) of :func:`first_escape_index`; NaN if the object stays within the radius."""
+    t = _as_1d(t_s, "t_s")
+    if t.shape != _as_1d(x_um, "x_um").shape:
+        raise ValueError("t_s and x_um must have the same shape")
+    i = first_escape_index(x_um, radius_um, y_um)
+    return math.nan if i is None else float(t[i])
+
+
+@dataclass(frozen=True)
+class TrapStatistics:
+    """Summary of a trapped trajectory (x elongational, y compressional).
+
+    Attributes:
+        n_samples: frames where both x and y are finite.
+        mean_x_um, mean_y_um: mean position (µm).
+        sigma_x_um, sigma_y_um: RMS displacement about the mean or the origin (``about``).
+        stiffness_x_nN_per_m, stiffness_y_nN_per_m: ``k_B T/σ²`` from the measured σ.
+        relaxation_time_x_s, relaxation_time_y_s: τ_r used for the blur correction (given or
+            estimated; NaN if unresolvable).
+        blur_factor_x, blur_factor_y: ``S(t_e/τ_r)`` = measured/true variance (1 if t_e = 0).
+        sigma_x_blur_corrected_um, sigma_y_blur_corrected_um: ``σ/√S`` (µm).
+        stiffness_x_blur_corrected_nN_per_m, stiffness_y_blur_corrected_nN_per_m: ``k·S``.
+        frame_s, exposure_s, temperature_K, about: the inputs used.
+    """
+
+    n_samples: int
+    mean_x_um: float
+    mean_y_um: float
+    sigma_x_um: float
+    sigma_y_um: float
+    stiffness_x_nN_per_m: float
+    stiffness_y_nN_per_m: float
+    relaxation_time_x_s: float
+    relaxation_time_y_s: float
+    blur_factor_x: float
+    blur_factor_y: float
+    sigma_x_blur_corrected_um: float
+    sigma_y_blur_corrected_um: float
+    stiffness_x_blur_corrected_nN_per_m: float
+    stiffness_y_blur_corrected_nN_per_m: float
+    frame_s: float
+    exposure_s: float
+    temperature_K: float
+    about: str
+
+
+def _blur_factor(exposure_s: float, relaxation_time_s: float) -> float:
+    if exposure_s == 0:
+        return 1.0
+    if not (np.isfinite(relaxation_time_s) and relaxation_time_s > 0):
+        return math.nan if np.isnan(relaxation_time_s) else 1.0
+    return float(motion_blur_factor(exposure_s, relaxation_time_s))
+
+
+def trap_statistics(
+    x_um: npt.ArrayLike,
+    y_um: npt.ArrayLike,
+    frame_s: float,
+    *,
+    exposure_s: float,
+    temperature_K: float = DEFAULT_TEMPERATURE_K,
+    about: About = "mean",
+    relaxation_time_x_s: float | None = None,
+    relaxation_time_y_s: float | None = None,
+) -> TrapStatistics:
+    """Positional RMS, stiffness and blur-corrected stiffness of a trapped trajectory.
+
+    Args:
+        x_um, y_um: positions per frame (µm), same length; NaN = not localised.
+        frame_s: frame interval (s).
+        exposure_s: camera exposure per frame (s), ``0 ≤ t_e ≤ t_s``; 0 disables the blur
+            correction (instantaneous positions). Required so the choice is explicit.
+        temperature_K: for ``k_B T``.
+        about: RMS about the sample mean or about the origin (the trap centre).
+        relaxation_time_x_s, relaxation_time_y_s: τ_r per axis (e.g. from
+            :func:`relaxation_time_from_corner_frequency_s`); None = estimate with
+            :func:`relaxation_time_from_autocorrelation_s`. An infinite τ_r means no blur.
+    """
+    x = _as_1d(x_um, "x_um")
+    y = _as_1d(y_um, "y_um")
+    if x.shape != y.shape:
+        raise ValueError("x_um and y_um must have the same length")
+    if not frame_s > 0:
+        raise ValueError("frame_s must be > 0")
+    if not 0 <= exposure_s <= frame_s:
+        raise ValueError("need 0 <= exposure_s <= frame_s")
+    ok = np.isfinite(x) & np.isfinite(y)
+    xm = np.where(ok, x, np.nan)
+    ym = np.where(ok, y, np.nan)
+    sx = positional_rms_um(xm, about)
+    sy = positional_rms_um(ym, about)
+    if relaxation_time_x_s is None:
+        relaxation_time_x_s = relaxation_time_from_autocorrelation_s(xm, frame_s)
+    if relaxation_time_y_s is None:
+        relaxation_time_y_s = relaxation_time_from_autocorrelation_s(ym, frame_s)
+    bx = _blur_factor(exposure_s, relaxation_time_x_s)
+    by = _blur_factor(exposure_s, relaxation_time_y_s)
+    kx = stiffness_nN_per_m(sx, temperature_K)
+    ky = stiffness_nN_per_m(sy, temperature_K)
+    return TrapStatistics(
+        n_samples=int(ok.sum()),
+        mean_x_um=float(np.nanmean(xm)) if ok.any() else math.nan,
+        mean_y_um=float(np.nanmean(ym)) if ok.any() else math.nan,
+        sigma_x_um=sx,
+        sigma_y_um=sy,
+        stiffness_x_nN_per_m=float(kx),
+        stiffness_y_nN_per_m=float(ky),
+        relaxation_time_x_s=float(relaxation_time_x_s),
+        relaxation_time_y_s=float(relaxation_time_y_s),
+        blur_factor_x=bx,
+        blur_factor_y=by,
+        sigma_x_blur_corrected_um=sx / math.sqrt(bx),
+        sigma_y_blur_corrected_um=sy / math.sqrt(by),
+        stiffness_x_blur_corrected_nN_per_m=float(kx) * bx,
+        stiffness_y_blur_corrected_nN_per_m=float(ky) * by,
+        frame_s=float(frame_s),
+        exposure_s=float(exposure_s),
+        temperature_K=float(temperature_K),
+        about=about,
+    )
