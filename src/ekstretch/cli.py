@@ -1,0 +1,23 @@
+"""The ``ekstretch`` command line."""
+
+from __future__ import annotations
+
+import click
+
+from ekstretch import __version__
+from ekstretch.commands.config_show import config
+from ekstretch.commands.simulate import simulate
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="ekstretch")
+def main() -> None:
+    """ekstretch: automated electrokinetic trapping, stretching and sorting of single
+    molecules, on a physics digital twin (default) or a real microscope."""
+
+
+main.add_command(config)
+main.add_command(simulate)
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,93 @@
+"""Control laws: pure functions of the measured state, behind one small interface.
+
+The paper's proportional law (V in volts, x in µm, G in V/µm)::
+
+    V1 = Vs + G·(x − x_set),   V2 = Vs − G·(x − x_set)
+
+each clamped to the amplifier's unipolar range [0, v_max]. With a positive G an object at
+x > 0 gets V1 > V2, which drifts it towards −x (the device's restoring sign).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+def proportional_voltages(
+    x_um: float, setpoint_um: float, vs_V: float, gain_V_per_um: float, v_max_V: float
+) -> tuple[float, float]:
+    """The paper's law, clamped to [0, v_max_V]; returns (V1, V2) in V."""
+    u = gain_V_per_um * (x_um - setpoint_um)
+    v1 = min(max(vs_V + u, 0.0), v_max_V)
+    v2 = min(max(vs_V - u, 0.0), v_max_V)
+    return v1, v2
+
+
+@dataclass(frozen=True)
+class ControlInput:
+    """What a controller sees each frame.
+
+    Attributes:
+        t_s: end of the frame's exposure, s.
+        found: whether the tracker found the object.
+        x_um, y_um: measured position relative to the stagnation point, µm (NaN if not found).
+        frame_s: frame period, s.
+    """
+
+    t_s: float
+    found: bool
+    x_um: float
+    y_um: float
+    frame_s: float
+
+
+class Controller(Protocol):
+    """A feedback law: one update per frame, returns (V1, V2) in V."""
+
+    vs_V: float
+    setpoint_um: float
+
+    def reset(self) -> None:
+        """Forget internal state (new object)."""
+        ...
+
+    def update(self, inp: ControlInput) -> tuple[float, float]:
+        """Voltages for this frame's measurement."""
+        ...
+
+
+@dataclass
+class ProportionalController:
+    """The paper's proportional feedback on x.
+
+    When the object is not found the correction is dropped (V1 = V2 = Vs): the compressional
+    well keeps y, and the loop's loss handling decides what happens next.
+    """
+
+    gain_V_per_um: float
+    vs_V: float
+    v_max_V: float
+    setpoint_um: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.gain_V_per_um) and self.gain_V_per_um >= 0):
+            raise ValueError(f"gain_V_per_um must be ≥ 0, got {self.gain_V_per_um}")
+        if not 0 <= self.vs_V <= self.v_max_V:
+            raise ValueError(f"vs_V={self.vs_V} must lie in [0, {self.v_max_V}] V")
+
+    def reset(self) -> None:
+        """Stateless: nothing to forget."""
+
+    def update(self, inp: ControlInput) -> tuple[float, float]:
+        """V1, V2 for the measured x."""
+        if not inp.found or not np.isfinite(inp.x_um):
+            return self.vs_V, self.vs_V
+        return proportional_voltages(
+            inp.x_um, self.setpoint_um, self.vs_V, self.gain_V_per_um, self.v_max_V
+        )
+
+
+CONTROLLERS = {"proportional": ProportionalController}

@@ -1,0 +1,555 @@
+"""The digital twin: a simulated microscope that owns the world and its clock.
+
+``SimulatedMicroscope`` advances beads and DNA chains in the cross-slot field under the
+voltages written to it, renders what the camera sees, and returns frames with their timing
+and the ground truth. Time is virtual (:class:`~ekstretch.clock.VirtualClock`); a voltage acts
+from the moment it is written on that clock, so the feedback latency comes out of the frame
+timing (exposure, readout, transfer, processing), not from a hard-coded delay.
+
+Camera timing, frame n (0-based, after ``start_sequence`` at t0):
+exposure ``[t0 + n·frame_s, t0 + n·frame_s + exposure_s]``; the frame reaches the host at
+``t_end + readout(rows) + transfer(pixels)``. Frames the host did not pick up before a newer
+one was available are dropped (counted), as with a camera's newest-frame polling.
+
+Coordinates: device µm (origin at the geometric centre of the cross); sensor pixels with
+``(col + 0.5, row + 0.5)`` at a pixel centre; the ground truth is given relative to the true
+stagnation point, which an asymmetric device moves off the geometric centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ekstretch.clock import VirtualClock
+from ekstretch.config import ObjectConfig, Settings, settings_for_preset
+from ekstretch.physics import brownian, camera, dna, optics
+from ekstretch.physics.electronics import AmplifierModel, VoltageSchedule
+from ekstretch.physics.field import CrossSlotGeometry, linear_coefficients, solve_field
+from ekstretch.physics.fieldgrid import FieldGrid
+from ekstretch.physics.sample import Inlets, molecules_per_um3
+
+_REMOVE_BEYOND_UM = 220.0  # objects farther than this from the centre leave the simulation
+
+
+@dataclass
+class SimObject:
+    """One bead or DNA molecule in the twin."""
+
+    object_id: int
+    kind: str  # "bead" | "dna"
+    preset: str
+    pos: np.ndarray  # (n_beads, 2) device µm
+    diffusion: float  # µm²/s (bead) or CoM target (dna)
+    mobility: float  # µm²/(V·s)
+    photons_per_s: float
+    broken: bool = False
+    contour_um: float = 0.0
+    chain: dna.ChainParameters | None = None
+    illuminated_s: float = 0.0
+    t_created_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """Ground truth of one frame (exposure-averaged), positions relative to the true
+    stagnation point, µm."""
+
+    object_id: np.ndarray
+    kind: np.ndarray
+    preset: np.ndarray
+    broken: np.ndarray
+    x_um: np.ndarray
+    y_um: np.ndarray
+    extension_um: np.ndarray
+    v1_V: float
+    v2_V: float
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    """A camera frame and its timing (s, on the microscope's clock)."""
+
+    image: np.ndarray
+    frame_number: int
+    t_start_s: float
+    t_end_s: float
+    t_available_s: float
+    roi: tuple[int, int, int, int]
+    truth: FrameTruth
+
+
+@dataclass
+class _Packed:
+    bead_idx: list[int] = field(default_factory=list)
+    chain_idx: list[int] = field(default_factory=list)
+    bead_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    bead_d: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bead_mu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    chain_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    chain_start: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+
+
+class SimulatedMicroscope:
+    """The whole device in simulation: field, electronics, sample, optics and camera.
+
+    Args:
+        settings: validated settings (device, object preset, sample, timing).
+        seed: random seed (defaults to ``settings.seed``); same seed → identical run.
+        inflow: whether molecules keep arriving from the inlets.
+        clock: a virtual clock to share with the control loop (a new one by default).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        seed: int | None = None,
+        inflow: bool = True,
+        clock: VirtualClock | None = None,
+    ) -> None:
+        self.settings = settings
+        dev = settings.device
+        self.clock = clock or VirtualClock()
+        self.rng = np.random.default_rng(settings.seed if seed is None else seed)
+        g = dev.geometry
+        self.geometry = CrossSlotGeometry(
+            arm_width_um=g.arm_width_um,
+            arm_length_um=g.arm_length_um,
+            solve_half_extent_um=g.solve_half_extent_um,
+            grid_um=g.grid_um,
+            arm_resistance_factors=tuple(g.arm_resistance_factors),
+        )
+        self.field: FieldGrid = solve_field(self.geometry)
+        coeffs = linear_coefficients(self.field)
+        self.field_coefficients = coeffs
+        #: true stagnation point (V1 = V2), device µm
+        self.stagnation_um = (coeffs.stagnation_x_um, coeffs.stagnation_y_um)
+        el = dev.electronics
+        self.amplifier = AmplifierModel(el.v_max_V, el.amplifier_gain_V_per_V,
+                                        el.slew_rate_V_per_us)
+        self.voltages = VoltageSchedule(self.amplifier)
+        self.pixel_um = dev.optics.pixel_um
+        cam = dev.camera
+        self.sensor = camera.SensorModel(
+            qe=cam.qe,
+            read_noise_e=cam.read_noise_e,
+            gain_e_per_adu=cam.gain_e_per_adu,
+            offset_adu=cam.offset_adu,
+            bit_depth=cam.bit_depth,
+            full_well_e=cam.full_well_e,
+            dark_current_e_per_px_per_s=cam.dark_current_e_per_px_per_s,
+            hot_pixel_fraction=cam.hot_pixel_fraction,
+            seed_pattern=int(settings.seed) + 7919,
+            sensor_shape=(cam.sensor_height_px, cam.sensor_width_px),
+        )
+        self.inflow = inflow
+        self.inlets = Inlets.from_field(
+            self.field, g.arm_width_um, g.depth_um, y_spawn_um=min(140.0, _REMOVE_BEYOND_UM)
+        )
+        self.density_per_um3 = molecules_per_um3(settings.sample.concentration_pM)
+        mix = settings.sample.mixture or {settings.object.name: 1.0}
+        self._mix_names = list(mix)
+        w = np.array([mix[k] for k in self._mix_names], dtype=float)
+        self._mix_p = w / w.sum()
+        self._mix_cfg = {
+            k: (settings.object if k == settings.object.name else settings_for_preset(k, settings))
+            for k in self._mix_names
+        }
+        self.objects: dict[int, SimObject] = {}
+        self._next_id = 0
+        self._packed = _Packed()
+        self._dirty = True
+        self.world_t_s = self.clock.now()
+        # camera state
+        self.exposure_s = settings.timing.exposure_s
+        self.frame_s = settings.timing.frame_s
+        sz = min(settings.tracking.search_px, cam.sensor_width_px, cam.sensor_height_px)
+        self.roi = self._centered_roi(sz)
+        self._seq_t0: float | None = None
+        self._next_frame_n = 0
+        self.frames_delivered = 0
+        self.dropped_frames = 0
+
+    # ------------------------------------------------------------------ coordinates
+    @property
+    def sensor_shape(self) -> tuple[int, int]:
+        """(height, width) of the sensor, px."""
+        cam = self.settings.device.camera
+        return cam.sensor_height_px, cam.sensor_width_px
+
+    def device_to_sensor_px(self, x_um, y_um):
+        """Device µm → sensor pixel coordinates (col, row), continuous."""
+        cam = self.settings.device.camera
+        ox, oy = cam.view_offset_um
+        col = (np.asarray(x_um) - ox) / self.pixel_um + cam.sensor_width_px / 2
+        row = (np.asarray(y_um) - oy) / self.pixel_um + cam.sensor_height_px / 2
+        return col, row
+
+    def sensor_px_to_device(self, col, row):
+        """Sensor pixel coordinates (col, row) → device µm."""
+        cam = self.settings.device.camera
+        ox, oy = cam.view_offset_um
+        x = (np.asarray(col) - cam.sensor_width_px / 2) * self.pixel_um + ox
+        y = (np.asarray(row) - cam.sensor_height_px / 2) * self.pixel_um + oy
+        return x, y
+
+    @property
+    def stagnation_px(self) -> tuple[float, float]:
+        """True stagnation point in sensor pixels (col, row) — for tests; real runs calibrate."""
+        c, r = self.device_to_sensor_px(*self.stagnation_um)
+        return float(c), float(r)
+
+    def _centered_roi(self, size: int) -> tuple[int, int, int, int]:
+        h, w = self.sensor_shape
+        return ((w - size) // 2, (h - size) // 2, size, size)
+
+    # ------------------------------------------------------------------ camera control
+    def set_roi(self, x0: int, y0: int, width: int, height: int) -> None:
+        """Set the camera ROI in sensor pixels (stops a running sequence)."""
+        h, w = self.sensor_shape
+        if width <= 0 or height <= 0 or x0 < 0 or y0 < 0 or x0 + width > w or y0 + height > h:
+            raise ValueError(
+                f"ROI (x0={x0}, y0={y0}, w={width}, h={height}) must lie inside the "
+                f"{w}×{h} sensor"
+            )
+        self.roi = (int(x0), int(y0), int(width), int(height))
+        self._seq_t0 = None
+
+    def set_exposure(self, exposure_s: float, frame_s: float | None = None) -> None:
+        """Set exposure (and optionally frame period), s; exposure ≤ frame."""
+        frame_s = self.frame_s if frame_s is None else frame_s
+        if not (0 < exposure_s <= frame_s):
+            raise ValueError(f"need 0 < exposure_s ({exposure_s}) <= frame_s ({frame_s})")
+        min_frame = self.readout_s + exposure_s * 0
+        if frame_s < min_frame:
+            raise ValueError(f"frame_s={frame_s} is shorter than the readout {min_frame:.4g} s")
+        self.exposure_s, self.frame_s = float(exposure_s), float(frame_s)
+        self._seq_t0 = None
+
+    @property
+    def readout_s(self) -> float:
+        """Rolling readout time of the current ROI, s."""
+        return self.settings.device.camera.readout_s(self.roi[3])
+
+    @property
+    def transfer_s(self) -> float:
+        """Host transfer time of one frame of the current ROI, s."""
+        return self.settings.device.camera.transfer_s(self.roi[2] * self.roi[3])
+
+    def start_sequence(self) -> None:
+        """Start continuous acquisition now (frame 0 begins exposing at clock.now())."""
+        self._seq_t0 = self.clock.now()
+        self._next_frame_n = 0
+
+    def stop_sequence(self) -> None:
+        """Stop acquisition."""
+        self._seq_t0 = None
+
+    # ------------------------------------------------------------------ voltages
+    def write_voltages(self, v1: float, v2: float) -> tuple[float, float]:
+        """Electrode voltages, acting from clock.now(); returns what the amplifier produces."""
+        return self.voltages.write(max(self.clock.now(), self.world_t_s), v1, v2)
+
+    # ------------------------------------------------------------------ objects
+    def add_object(
+        self,
+        x_um: float,
+        y_um: float,
+        preset: str | None = None,
+        relative_to_stagnation: bool = True,
+        broken: bool = False,
+        fraction: float = 1.0,
+    ) -> int:
+        """Place a bead or an equilibrium DNA coil; returns its id.
+
+        Position in µm, relative to the true stagnation point by default. ``fraction`` < 1
+        makes a broken fragment of that fraction of the contour.
+        """
+        name = preset or self.settings.object.name
+        cfg = self._mix_cfg.get(name) or settings_for_preset(name, self.settings)
+        if relative_to_stagnation:
+            x_um += self.stagnation_um[0]
+            y_um += self.stagnation_um[1]
+        obj = self._make_object(cfg, np.array([x_um, y_um]), broken, fraction)
+        self.objects[obj.object_id] = obj
+        self._dirty = True
+        return obj.object_id
+
+    def remove_object(self, object_id: int) -> None:
+        """Take an object out of the simulation."""
+        self._sync_back()
+        self.objects.pop(object_id, None)
+        self._dirty = True
+
+    def clear_objects(self) -> None:
+        """Remove all objects."""
+        self.objects.clear()
+        self._dirty = True
+
+    def _make_object(
+        self, cfg: ObjectConfig, xy: np.ndarray, broken: bool, fraction: float
+    ) -> SimObject:
+        oid = self._next_id
+        self._next_id += 1
+        if cfg.kind == "bead":
+            return SimObject(oid, "bead", cfg.name, xy.reshape(1, 2).copy(),
+                             cfg.diffusion_um2_per_s, cfg.mobility_um2_per_V_s,
+                             cfg.brightness_photons_per_s, t_created_s=self.world_t_s)
+        frac = fraction if broken else 1.0
+        contour = cfg.contour_length_um * frac
+        n_springs = max(2, int(round(cfg.n_springs * frac)))
+        params = dna.chain_parameters(
+            contour_um=contour,
+            n_springs=n_springs,
+            persistence_um=cfg.persistence_length_um,
+            relaxation_time_s=cfg.relaxation_time_s * frac**1.65,
+            diffusion_um2_per_s=cfg.diffusion_um2_per_s * frac**-0.6,
+            temperature_K=self.settings.device.temperature_K,
+        )
+        pos = dna.equilibrium_chain(params, self.rng, centre_um=(float(xy[0]), float(xy[1])))
+        return SimObject(oid, "dna", cfg.name, pos, cfg.diffusion_um2_per_s,
+                         cfg.mobility_um2_per_V_s, cfg.brightness_photons_per_s * frac,
+                         broken=broken, contour_um=contour, chain=params,
+                         t_created_s=self.world_t_s)
+
+    def _arrivals(self, duration_s: float, v1: float, v2: float) -> None:
+        if not self.inflow or self.density_per_um3 <= 0 or duration_s <= 0:
+            return
+        if len(self.objects) >= self.settings.sample.max_objects:
+            return
+        mu = abs(self.settings.object.mobility_um2_per_V_s)
+        pts = self.inlets.draw_arrivals(self.rng, duration_s, v1, v2, mu, self.density_per_um3)
+        for xy in pts:
+            if len(self.objects) >= self.settings.sample.max_objects:
+                break
+            name = self._mix_names[self.rng.choice(len(self._mix_names), p=self._mix_p)]
+            cfg = self._mix_cfg[name]
+            broken = cfg.kind == "dna" and self.rng.random() < cfg.broken_fraction
+            frac = float(self.rng.uniform(0.2, 0.8)) if broken else 1.0
+            self._sync_back()
+            obj = self._make_object(cfg, xy, broken, frac)
+            self.objects[obj.object_id] = obj
+            self._dirty = True
+
+    # ------------------------------------------------------------------ packing
+    def _sync_back(self) -> None:
+        p = self._packed
+        if self._dirty:
+            return
+        for k, oid in enumerate(p.bead_idx):
+            self.objects[oid].pos[0] = p.bead_pos[k]
+        for k, oid in enumerate(p.chain_idx):
+            s, e = p.chain_start[k], p.chain_start[k + 1]
+            self.objects[oid].pos[:] = p.chain_pos[s:e]
+
+    def _pack(self) -> None:
+        if not self._dirty:
+            return
+        p = _Packed()
+        chains = []
+        for oid, o in self.objects.items():
+            if o.kind == "bead":
+                p.bead_idx.append(oid)
+            else:
+                p.chain_idx.append(oid)
+                chains.append(o)
+        beads = [self.objects[i] for i in p.bead_idx]
+        p.bead_pos = np.array([b.pos[0] for b in beads], dtype=np.float64).reshape(-1, 2)
+        p.bead_d = np.array([b.diffusion for b in beads], dtype=np.float64)
+        p.bead_mu = np.array([b.mobility for b in beads], dtype=np.float64)
+        if chains:
+            p.chain_pos = np.ascontiguousarray(np.concatenate([c.pos for c in chains]))
+            p.chain_start = np.cumsum([0] + [len(c.pos) for c in chains]).astype(np.int64)
+        else:
+            p.chain_pos = np.zeros((0, 2))
+            p.chain_start = np.zeros(1, dtype=np.int64)
+        if chains:
+            self._chain_arrays = dna.chain_arrays([c.chain for c in chains])
+            self._chain_mu = np.array([c.mobility for c in chains], dtype=np.float64)
+        self._packed = p
+        self._dirty = False
+
+    # ------------------------------------------------------------------ dynamics
+    def _integrate(self, t1: float) -> None:
+        """Advance the world from world_t_s to t1 under the scheduled voltages."""
+        dt_max = self.settings.timing.dt_s
+        for s, e, v1, v2 in self.voltages.segments(self.world_t_s, t1):
+            self._arrivals(e - s, v1, v2)
+            self._pack()
+            n = max(1, math.ceil((e - s) / dt_max - 1e-9))
+            dt = (e - s) / n
+            p = self._packed
+            f = self.field
+            if len(p.bead_idx):
+                brownian.step_beads(p.bead_pos, p.bead_d, p.bead_mu, f, v1, v2, dt, n, self.rng)
+            if len(p.chain_idx):
+                ca = self._chain_arrays
+                dna.step_chains(p.chain_pos, p.chain_start, ca.q0, ca.persistence, ca.zeta,
+                                ca.d_extra, self._chain_mu, self.settings.device.kT_pN_um, f,
+                                v1, v2, dt, n, self.rng)
+            self.world_t_s = e
+        self.world_t_s = t1
+        self._remove_far()
+
+    def _remove_far(self) -> None:
+        self._pack()
+        p = self._packed
+        gone = []
+        for k, oid in enumerate(p.bead_idx):
+            if np.hypot(*p.bead_pos[k]) > _REMOVE_BEYOND_UM:
+                gone.append(oid)
+        for k, oid in enumerate(p.chain_idx):
+            c = p.chain_pos[p.chain_start[k]:p.chain_start[k + 1]].mean(axis=0)
+            if np.hypot(*c) > _REMOVE_BEYOND_UM:
+                gone.append(oid)
+        if gone:
+            self._sync_back()
+            for oid in gone:
+                del self.objects[oid]
+            self._dirty = True
+
+    def advance_to(self, t_s: float) -> None:
+        """Advance the world (without imaging) to time t_s ≥ world time."""
+        if t_s > self.world_t_s:
+            self._integrate(t_s)
+        self.clock.sleep_until(t_s)
+
+    # ------------------------------------------------------------------ imaging
+    def _snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of all beads and chain beads now: (bead_pos, chain_pos) copies."""
+        p = self._packed
+        return p.bead_pos.copy(), p.chain_pos.copy()
+
+    def next_frame(self) -> SimFrame:
+        """Advance to the end of the next frame's exposure and return it.
+
+        Starts a sequence if none is running. The clock moves to the frame's availability
+        time if it is behind it. Frames that became available before ``clock.now()`` and were
+        superseded are dropped.
+        """
+        if self._seq_t0 is None:
+            self.start_sequence()
+        t0 = self._seq_t0
+        lat = self.readout_s + self.transfer_s
+        now = self.clock.now()
+        # newest frame already available at `now`, or the next one to come
+        n = self._next_frame_n
+        n_avail = math.floor((now - lat - self.exposure_s - t0) / self.frame_s + 1e-9)
+        if n_avail > n:
+            self.dropped_frames += n_avail - n
+            n = n_avail
+        t_start = t0 + n * self.frame_s
+        t_end = t_start + self.exposure_s
+        if t_start < self.world_t_s - 1e-12:
+            # exposure of this frame partly in the past (e.g. after a late host): skip it
+            n = math.ceil((self.world_t_s - t0) / self.frame_s - 1e-9)
+            t_start = t0 + n * self.frame_s
+            t_end = t_start + self.exposure_s
+        self.advance_to(t_start) if t_start > self.world_t_s else None
+        image, truth = self._expose(t_start, t_end)
+        self._next_frame_n = n + 1
+        t_avail = t_end + lat
+        self.clock.sleep_until(t_avail)
+        self.frames_delivered += 1
+        return SimFrame(image, n, t_start, t_end, t_avail, self.roi, truth)
+
+    def _expose(self, t_start: float, t_end: float) -> tuple[np.ndarray, FrameTruth]:
+        k = self.settings.timing.blur_samples
+        edges = np.linspace(t_start, t_end, k + 1)
+        mids = 0.5 * (edges[:-1] + edges[1:])
+        bead_samples, chain_samples = [], []
+        for tm in mids:
+            self._integrate(tm)
+            self._pack()
+            b, c = self._snapshot()
+            bead_samples.append(b)
+            chain_samples.append(c)
+        self._integrate(t_end)
+        v1m, v2m = self.voltages.mean(t_start, t_end)
+        self._pack()
+        p = self._packed
+        x0, y0, w, h = self.roi
+        exp_s = t_end - t_start
+        bleach_rate = self.settings.device.optics.photobleach_rate_per_s
+        # emitters, in ROI pixel coordinates
+        xs, ys, ph = [], [], []
+        ids = p.bead_idx + p.chain_idx
+        for kk in range(k):
+            if len(p.bead_idx):
+                bright = np.array(
+                    [self.objects[i].photons_per_s for i in p.bead_idx]
+                ) * np.exp(-bleach_rate * np.array([self.objects[i].illuminated_s
+                                                    for i in p.bead_idx]))
+                col, row = self.device_to_sensor_px(bead_samples[kk][:, 0], bead_samples[kk][:, 1])
+                xs.append(col - x0)
+                ys.append(row - y0)
+                ph.append(bright * exp_s / k)
+            if len(p.chain_idx):
+                bright = np.array(
+                    [self.objects[i].photons_per_s for i in p.chain_idx]
+                ) * np.exp(-bleach_rate * np.array([self.objects[i].illuminated_s
+                                                    for i in p.chain_idx]))
+                exy, eph = optics.emitters_from_chains(
+                    chain_samples[kk], p.chain_start, bright * exp_s / k,
+                    spacing_um=0.4 * self.pixel_um,
+                )
+                col, row = self.device_to_sensor_px(exy[:, 0], exy[:, 1])
+                xs.append(col - x0)
+                ys.append(row - y0)
+                ph.append(eph)
+        if xs:
+            xy = np.column_stack([np.concatenate(xs), np.concatenate(ys)])[None, :, :]
+            photons = np.concatenate(ph)
+        else:
+            xy = np.zeros((1, 0, 2))
+            photons = np.zeros(0)
+        sigma_px = self.settings.device.optics.psf_sigma_um / self.pixel_um
+        expected = optics.render_expected(xy, photons, (h, w), sigma_px)
+        bg = self.settings.device.optics.background_photons_per_px_per_s * exp_s
+        image = camera.expose(expected, self.sensor, exp_s, self.rng,
+                              background_photons_per_px=bg, roi_origin=(x0, y0))
+        for o in self.objects.values():
+            o.illuminated_s += exp_s
+        # truth, exposure-averaged
+        sx, sy = self.stagnation_um
+        n_obj = len(ids)
+        tx = np.zeros(n_obj)
+        ty = np.zeros(n_obj)
+        text = np.zeros(n_obj)
+        nb = len(p.bead_idx)
+        for kk in range(k):
+            if nb:
+                tx[:nb] += bead_samples[kk][:, 0] / k
+                ty[:nb] += bead_samples[kk][:, 1] / k
+            for j in range(len(p.chain_idx)):
+                seg = chain_samples[kk][p.chain_start[j]:p.chain_start[j + 1]]
+                tx[nb + j] += seg[:, 0].mean() / k
+                ty[nb + j] += seg[:, 1].mean() / k
+                text[nb + j] += (seg[:, 0].max() - seg[:, 0].min()) / k
+        objs = [self.objects[i] for i in ids]
+        truth = FrameTruth(
+            object_id=np.array(ids, dtype=np.int64),
+            kind=np.array([o.kind for o in objs], dtype=object),
+            preset=np.array([o.preset for o in objs], dtype=object),
+            broken=np.array([o.broken for o in objs], dtype=bool),
+            x_um=tx - sx,
+            y_um=ty - sy,
+            extension_um=text,
+            v1_V=v1m,
+            v2_V=v2m,
+        )
+        return image, truth
+
+    def long_exposure(self, duration_s: float, v1: float, v2: float) -> np.ndarray:
+        """A long exposure (the paper's streak image): the sum of consecutive frames over
+        duration_s at constant voltages, as float ADU above offset."""
+        self.write_voltages(v1, v2)
+        n = max(1, int(round(duration_s / self.frame_s)))
+        acc = None
+        for _ in range(n):
+            fr = self.next_frame()
+            img = fr.image.astype(np.float64) - self.sensor.offset_adu
+            acc = img if acc is None else acc + img
+        return acc
