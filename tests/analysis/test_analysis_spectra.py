@@ -1,0 +1,143 @@
+"""Spectra: Welch PSD against analytic spectra; the paper's oscillator fits recover parameters."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _analysis_sim import simulate_ar2
+
+from ekstretch.analysis import spectra as sp
+from ekstretch.analysis import theory as th
+
+FRAME_S = 0.037
+FREQ = np.fft.rfftfreq(256, FRAME_S)  # the Welch grid for nperseg = 256
+
+# synthetic gain sweep of the paper's shape: ω0² ∝ g, γ_eff = γ0 (1 − g/g*)
+GAINS = np.array([1.0, 2.1, 3.2, 4.4, 5.5, 6.6, 7.7, 8.8, 10.0, 11.1])
+OMEGA0_MAX = 2 * np.pi * 4.5
+GAMMA0, G_STAR, AMP = 40.0, 13.0, 3.0e3
+
+
+def model_spectrum(gain: float, noise_segments: int | None = None, seed: int = 0):
+    omega0 = OMEGA0_MAX * math.sqrt(gain / GAINS.max())
+    gamma = GAMMA0 * (1 - gain / G_STAR)
+    p = sp.damped_oscillator_psd(FREQ, AMP, omega0, gamma)
+    k = 1
+    if noise_segments is not None:
+        rng = np.random.default_rng(seed)
+        p = p * rng.gamma(noise_segments, 1.0 / noise_segments, p.size)
+        k = noise_segments
+    return sp.PowerSpectrum(FREQ, p, FRAME_S, k), omega0, gamma
+
+
+def test_full_fit_recovers_parameters_noise_free() -> None:
+    spec, omega0, gamma = model_spectrum(11.1)
+    fit = sp.fit_damped_oscillator(spec)
+    assert fit.amplitude == pytest.approx(AMP, rel=1e-6)
+    assert fit.omega0_rad_per_s == pytest.approx(omega0, rel=1e-6)
+    assert fit.gamma_eff_per_s == pytest.approx(gamma, rel=1e-6)
+    assert fit.natural_frequency_hz == pytest.approx(4.5, rel=1e-6)
+    assert fit.log_residual_rms < 1e-8
+
+
+@pytest.mark.parametrize("gain", [1.0, 3.2, 6.6])
+def test_full_fit_recovers_overdamped_and_underdamped(gain: float) -> None:
+    spec, omega0, gamma = model_spectrum(gain)
+    fit = sp.fit_damped_oscillator(spec)
+    assert fit.omega0_rad_per_s == pytest.approx(omega0, rel=1e-4)
+    assert fit.gamma_eff_per_s == pytest.approx(gamma, rel=1e-4)
+    assert fit.amplitude == pytest.approx(AMP, rel=1e-4)
+
+
+def test_gain_sweep_recovers_instability_gain_noise_free() -> None:
+    spectra = [model_spectrum(g)[0] for g in GAINS]
+    res = sp.fit_gain_sweep(spectra, GAINS)
+    assert res.reference_index == GAINS.size - 1
+    np.testing.assert_allclose(res.gamma_eff_per_s, GAMMA0 * (1 - GAINS / G_STAR), rtol=1e-6)
+    np.testing.assert_allclose(res.omega0_rad_per_s, OMEGA0_MAX * np.sqrt(GAINS / 11.1), 1e-6)
+    assert res.slope_per_s_per_V_per_um == pytest.approx(-GAMMA0 / G_STAR, rel=1e-6)
+    assert res.intercept_per_s == pytest.approx(GAMMA0, rel=1e-6)
+    assert res.instability_gain_V_per_um == pytest.approx(G_STAR, rel=1e-6)
+    assert res.instability_gain_err_V_per_um < 1e-5
+
+
+def test_gain_sweep_noisy_spectra_sensible() -> None:
+    k = 20
+    spectra = [model_spectrum(g, k, seed=i)[0] for i, g in enumerate(GAINS)]
+    res = sp.fit_gain_sweep(spectra, GAINS)
+    assert res.reference.omega0_rad_per_s == pytest.approx(OMEGA0_MAX, rel=0.03)
+    assert res.reference.amplitude == pytest.approx(AMP * math.exp(-1 / (4 * k)), rel=0.05)
+    assert res.reference.log_residual_rms == pytest.approx(1 / math.sqrt(k), rel=0.25)
+    np.testing.assert_allclose(res.gamma_eff_per_s, GAMMA0 * (1 - GAINS / G_STAR), rtol=0.15)
+    assert res.instability_gain_V_per_um == pytest.approx(G_STAR, rel=0.08)
+    err = res.instability_gain_err_V_per_um
+    assert 0 < err < 1.0
+    assert abs(res.instability_gain_V_per_um - G_STAR) < 4 * err
+
+
+def test_gain_sweep_input_validation() -> None:
+    spec = model_spectrum(5.5)[0]
+    with pytest.raises(ValueError):
+        sp.fit_gain_sweep([spec], [5.5])
+    with pytest.raises(ValueError):
+        sp.fit_gain_sweep([spec, spec], [5.5])
+
+
+def test_aliased_lorentzian_equals_alias_sum() -> None:
+    d, fc = 2.0, 1.5
+    f = np.linspace(0.01, 0.5 / FRAME_S, 50)
+    n = np.arange(-20_000, 20_001)[:, None]
+    # two-sided Lorentzian D/(2π²(fc² + f²)) summed over aliases, times 2 for one-sided
+    alias_sum = 2 * np.sum(d / (2 * np.pi**2 * (fc**2 + (f + n / FRAME_S) ** 2)), axis=0)
+    closed = sp.aliased_lorentzian_psd_um2_per_hz(f, d, fc, FRAME_S)
+    np.testing.assert_allclose(closed, alias_sum, rtol=1e-4)
+    # aliasing matters near Nyquist: the plain Lorentzian is clearly lower there
+    plain = d / (np.pi**2 * (fc**2 + f[-1] ** 2))
+    assert closed[-1] > 1.5 * plain
+
+
+def test_welch_psd_of_ou_matches_aliased_lorentzian() -> None:
+    d, fc = 2.04, 1.0
+    tau = 1 / (2 * np.pi * fc)
+    rho = math.exp(-FRAME_S / tau)
+    var = d * tau
+    x = simulate_ar2(rho, 0.0, var * (1 - rho**2), n=2**19, seed=11)  # exact OU sampling
+    spec = sp.psd_welch(x, FRAME_S, nperseg=512)
+    assert spec.n_segments == 2 * 2**19 // 512 - 1
+    assert np.trapezoid(spec.psd_um2_per_hz, spec.frequency_hz) == pytest.approx(var, rel=0.03)
+    theory = sp.aliased_lorentzian_psd_um2_per_hz(spec.frequency_hz, d, fc, FRAME_S)
+    ratio = spec.psd_um2_per_hz[3:-1] / theory[3:-1]
+    assert np.mean(ratio) == pytest.approx(1.0, abs=0.01)
+    assert np.max(np.abs(ratio - 1)) < 0.15
+    # and it is the AR(1) spectrum of the theory module
+    np.testing.assert_allclose(
+        theory, th.ar2_psd_um2_per_hz(spec.frequency_hz, rho, 0.0, var * (1 - rho**2), FRAME_S)
+    )
+    # no ringing in an OU process
+    assert math.isnan(sp.ringing_frequency_hz(x, FRAME_S))
+
+
+def test_ringing_frequency_of_ar2_near_instability() -> None:
+    x = simulate_ar2(1.0, 0.95, 0.15, n=200_000, seed=12)
+    f_ring = sp.ringing_frequency_hz(x, FRAME_S)
+    fine = np.linspace(0.1, 0.5 / FRAME_S, 100_001)
+    f_peak = fine[np.argmax(th.ar2_psd_um2_per_hz(fine, 1.0, 0.95, 0.15, FRAME_S))]
+    assert f_ring == pytest.approx(f_peak, abs=0.05)
+    assert f_ring == pytest.approx(1 / (6 * FRAME_S), rel=0.05)
+    assert f_ring == pytest.approx(th.ar2_ringing_frequency_hz(1.0, 0.95, FRAME_S), rel=0.03)
+
+
+@pytest.mark.parametrize(("alpha", "rings"), [(0.2, False), (0.4, False), (0.7, True)])
+def test_ringing_detection_criterion(alpha: float, rings: bool) -> None:
+    x = simulate_ar2(1.0, alpha, 0.15, n=100_000, seed=13)
+    f_ring = sp.ringing_frequency_hz(x, FRAME_S)
+    assert math.isnan(f_ring) is not rings
+
+
+def test_psd_welch_rejects_nan() -> None:
+    x = np.zeros(100)
+    x[5] = np.nan
+    with pytest.raises(ValueError):
+        sp.psd_welch(x, FRAME_S)
