@@ -62,9 +62,7 @@ def test_relaxation_time_from_blurred_ou() -> None:
     frame, tau = 0.04, 0.08
     true, blurred = blurred_ou(tau, 1.0, frame, frame, 100_000, seed=3)
     assert ts.relaxation_time_from_autocorrelation_s(true, frame) == pytest.approx(tau, rel=0.05)
-    assert ts.relaxation_time_from_autocorrelation_s(blurred, frame) == pytest.approx(
-        tau, rel=0.05
-    )
+    assert ts.relaxation_time_from_autocorrelation_s(blurred, frame) == pytest.approx(tau, rel=0.05)
     assert ts.relaxation_time_from_corner_frequency_s(1 / (2 * np.pi * tau)) == pytest.approx(tau)
     # white noise: decorrelated within a frame → NaN
     white = np.random.default_rng(1).normal(size=10_000)
