@@ -90,6 +90,7 @@ class ChainParameters:
         kT_pN_um: k_B·T, pN·µm.
         q0_um: maximum spring length Q₀ = L/N_s, µm.
         spring_constant_pN_per_um: small-extension stiffness H = 3kT/(2·A·Q₀), pN/µm.
+        effective_spring_constant_pN_per_um: H_eff = 2kT/⟨R²⟩ in 2-D equilibrium, pN/µm.
         zeta_pN_s_per_um: bead drag coefficient ζ, pN·s/µm.
         d_extra_um2_per_s: common-mode diffusivity added to every bead, µm²/s.
     """
@@ -103,6 +104,7 @@ class ChainParameters:
     kT_pN_um: float
     q0_um: float
     spring_constant_pN_per_um: float
+    effective_spring_constant_pN_per_um: float
     zeta_pN_s_per_um: float
     d_extra_um2_per_s: float
 
@@ -113,9 +115,11 @@ class ChainParameters:
 
     @property
     def rouse_time_s(self) -> float:
-        """Discrete Rouse time τ₁ = ζ/(4H·sin²(π/(2N_b))) of the first mode amplitude, s."""
+        """Discrete Rouse time τ₁ = ζ/(4H_eff·sin²(π/(2N_b))) of the first mode amplitude, s."""
         return self.zeta_pN_s_per_um / (
-            4.0 * self.spring_constant_pN_per_um * math.sin(math.pi / (2 * self.n_beads)) ** 2
+            4.0
+            * self.effective_spring_constant_pN_per_um
+            * math.sin(math.pi / (2 * self.n_beads)) ** 2
         )
 
     @property
@@ -139,8 +143,15 @@ def chain_parameters(
 ) -> ChainParameters:
     """Derive spring and drag parameters of a chain from its measurable properties.
 
-    Q₀ = L/N_s; H = 3kT/(2·A·Q₀); τ is the relaxation time of ⟨x²⟩, i.e. half the Rouse time
-    of the first mode, so ζ = 2τ·4H·sin²(π/(2N_b)); D_extra = max(0, D − kT/(N_b·ζ)).
+    Q₀ = L/N_s; H = 3kT/(2·A·Q₀) (small-extension stiffness). τ is the relaxation time of
+    ⟨x²⟩, i.e. half the discrete Rouse time of the first mode: τ₁ = ζ/(4·H_eff·sin²(π/(2N_b)))
+    = 2τ. H_eff = 2kT/⟨R²⟩ is the effective stiffness of a spring in 2-D equilibrium, ⟨R²⟩
+    the exact Boltzmann average (:func:`spring_mean_square_length`); with Q₀ ≈ 20 Kuhn
+    lengths H_eff ≈ 1.16·H because thermal fluctuations already sample the Marko–Siggia
+    nonlinearity, and using H instead would make the simulated τ ≈ 15 % shorter than asked.
+    The chain's free-draining centre-of-mass diffusion kT/(N_b·ζ) is far below experiment
+    (no hydrodynamic interaction), so D_extra = max(0, D − kT/(N_b·ζ)) is added as a
+    common-mode random displacement of all beads (internal modes untouched).
     """
     if not contour_um > 0:
         raise ValueError(f"contour must be > 0 µm, got {contour_um}")
@@ -156,8 +167,9 @@ def chain_parameters(
     kT = thermal_energy_pN_um(temperature_K)
     q0 = contour_um / n_springs
     h = 3.0 * kT / (2.0 * persistence_um * q0)
+    h_eff = 2.0 * kT / spring_mean_square_length(q0, persistence_um, kT)
     n_beads = n_springs + 1
-    zeta = 2.0 * relaxation_time_s * 4.0 * h * math.sin(math.pi / (2 * n_beads)) ** 2
+    zeta = 2.0 * relaxation_time_s * 4.0 * h_eff * math.sin(math.pi / (2 * n_beads)) ** 2
     d_extra = max(0.0, diffusion_um2_per_s - kT / (n_beads * zeta))
     return ChainParameters(
         contour_um=float(contour_um),
@@ -169,6 +181,7 @@ def chain_parameters(
         kT_pN_um=kT,
         q0_um=q0,
         spring_constant_pN_per_um=h,
+        effective_spring_constant_pN_per_um=h_eff,
         zeta_pN_s_per_um=zeta,
         d_extra_um2_per_s=d_extra,
     )
@@ -269,6 +282,9 @@ def _implicit_spring_solve(r, p, n, zeta, dt, q0, c, k_spring, g, cinv, rhs, d, 
     a_diag = zeta / dt
     half_a = 0.5 * a_diag
     tol = 1e-10 * q0
+    inv_q0 = 1.0 / q0
+    cq = c * inv_q0
+    tiny2 = (1e-12 * q0) ** 2
     phi = _objective(r, p, n, half_a, q0, c)
     for it in range(1, 80):
         # gradient g and spring Hessian blocks K_s = U'' q̂q̂ᵀ + (F/R)(I − q̂q̂ᵀ)
@@ -278,23 +294,26 @@ def _implicit_spring_solve(r, p, n, zeta, dt, q0, c, k_spring, g, cinv, rhs, d, 
         for s in range(n - 1):
             dx = r[s + 1, 0] - r[s, 0]
             dy = r[s + 1, 1] - r[s, 1]
-            length = math.sqrt(dx * dx + dy * dy)
-            x = length / q0
-            fr = _ms_f_over_r(x, q0, c)
-            kl = _ms_dfdr(x, q0, c)
-            if length > 1e-12 * q0:
-                ux = dx / length
-                uy = dy / length
-            else:
-                ux = 1.0
-                uy = 0.0
+            len2 = dx * dx + dy * dy
+            length = math.sqrt(len2)
+            x = length * inv_q0
+            inv_om = 1.0 / (1.0 - x)
+            inv_om2 = inv_om * inv_om
+            fr = cq * (0.25 * (2.0 - x) * inv_om2 + 1.0)  # F/R
+            kl = cq * (0.5 * inv_om2 * inv_om + 1.0)  # dF/dR
             g[s, 0] -= fr * dx
             g[s, 1] -= fr * dy
             g[s + 1, 0] += fr * dx
             g[s + 1, 1] += fr * dy
-            k_spring[s, 0] = fr + (kl - fr) * ux * ux
-            k_spring[s, 1] = (kl - fr) * ux * uy
-            k_spring[s, 2] = fr + (kl - fr) * uy * uy
+            if len2 > tiny2:
+                w = (kl - fr) / len2
+                k_spring[s, 0] = fr + w * dx * dx
+                k_spring[s, 1] = w * dx * dy
+                k_spring[s, 2] = fr + w * dy * dy
+            else:  # kl = fr at R = 0: isotropic
+                k_spring[s, 0] = kl
+                k_spring[s, 1] = 0.0
+                k_spring[s, 2] = kl
         # block Thomas on M d = −g, M = a·I + Σ spring blocks (SPD, block tridiagonal)
         for i in range(n):
             m00 = a_diag
@@ -328,10 +347,10 @@ def _implicit_spring_solve(r, p, n, zeta, dt, q0, c, k_spring, g, cinv, rhs, d, 
                 m00 += k_spring[i, 0]
                 m01 += k_spring[i, 1]
                 m11 += k_spring[i, 2]
-            det = m00 * m11 - m01 * m01
-            cinv[i, 0] = m11 / det
-            cinv[i, 1] = -m01 / det
-            cinv[i, 2] = m00 / det
+            inv_det = 1.0 / (m00 * m11 - m01 * m01)
+            cinv[i, 0] = m11 * inv_det
+            cinv[i, 1] = -m01 * inv_det
+            cinv[i, 2] = m00 * inv_det
             rhs[i, 0] = b0
             rhs[i, 1] = b1
         dmax = 0.0
@@ -367,9 +386,30 @@ def _implicit_spring_solve(r, p, n, zeta, dt, q0, c, k_spring, g, cinv, rhs, d, 
             r[i, 0] = trial[i, 0]
             r[i, 1] = trial[i, 1]
         phi = phi_trial
-        if alpha * dmax < tol:
+        # quadratic convergence: after a full step of size d the error is O(d²/Q₀)
+        if alpha * dmax < tol or (alpha == 1.0 and dmax < 1e-6 * q0):
             return it
     return -1
+
+
+@njit(cache=True)
+def _explicit_guess(r_old, p, n, q0, c, dt_over_zeta, r):
+    """r = p + δt/ζ·F(r_old) if every spring's δt·k_local/ζ < 0.25 and r is feasible."""
+    for i in range(n):
+        r[i, 0] = p[i, 0]
+        r[i, 1] = p[i, 1]
+    for s in range(n - 1):
+        dx = r_old[s + 1, 0] - r_old[s, 0]
+        dy = r_old[s + 1, 1] - r_old[s, 1]
+        x = math.sqrt(dx * dx + dy * dy) / q0
+        if _ms_dfdr(x, q0, c) * dt_over_zeta > 0.25:
+            return False
+        fr = _ms_f_over_r(x, q0, c) * dt_over_zeta
+        r[s, 0] += fr * dx
+        r[s, 1] += fr * dy
+        r[s + 1, 0] -= fr * dx
+        r[s + 1, 1] -= fr * dy
+    return _max_fraction(r, n, q0) < MAX_FRACTIONAL_SPRING_EXTENSION
 
 
 @njit(cache=True)
@@ -470,8 +510,11 @@ def step_chains_kernel(
                 p[0, 1] -= dts * fy_end
                 p[n - 1, 0] += dts * fx_end
                 p[n - 1, 1] += dts * fy_end
-                # initial guess: the predictor if feasible, else the old chain translated
-                if _max_fraction(p, n, q) < MAX_FRACTIONAL_SPRING_EXTENSION:
+                # initial guess: explicit Euler if the springs are soft enough, else the
+                # predictor if feasible, else the old chain translated (always feasible)
+                if _explicit_guess(r_old, p, n, q, c, dts / z, r):
+                    pass
+                elif _max_fraction(p, n, q) < MAX_FRACTIONAL_SPRING_EXTENSION:
                     for i in range(n):
                         r[i, 0] = p[i, 0]
                         r[i, 1] = p[i, 1]
@@ -536,7 +579,7 @@ def step_chains(
     n_steps: int,
     rng: np.random.Generator,
     end_force: np.ndarray | None = None,
-    spring_fraction: float = 0.1,
+    spring_fraction: float = 0.25,
     max_strain: float = 0.05,
 ) -> ChainStepStats:
     """Advance bead-spring chains by ``n_steps`` outer steps of ``dt`` seconds, in place.
@@ -640,17 +683,33 @@ def step_chains(
 # conformations
 
 
+def _radial_density(
+    q0_um: float, persistence_um: float, kT: float, grid_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid over [0, Q₀] and the unnormalised 2-D spring-length density R·exp(−U/kT)."""
+    r = np.linspace(0.0, q0_um, grid_points)
+    w = np.zeros_like(r)
+    u = marko_siggia_energy_pN_um(r[:-1], q0_um, persistence_um, kT)
+    w[:-1] = r[:-1] * np.exp(-u / kT)
+    return r, w
+
+
+def spring_mean_square_length(
+    q0_um: float, persistence_um: float, kT: float, grid_points: int = 20001
+) -> float:
+    """Equilibrium ⟨R²⟩ (µm²) of one 2-D Marko–Siggia spring, density ∝ R·exp(−U(R)/kT)."""
+    r, w = _radial_density(q0_um, persistence_um, kT, grid_points)
+    return float(np.trapezoid(r * r * w, r) / np.trapezoid(w, r))
+
+
 def spring_length_samples(
     params: ChainParameters, n: int, rng: np.random.Generator, grid_points: int = 4001
 ) -> np.ndarray:
     """n spring lengths (µm) from the exact 2-D equilibrium density ∝ R·exp(−U(R)/kT).
 
-    Inverse-CDF sampling on a grid of ``grid_points`` nodes over [0, Q₀).
+    Inverse-CDF sampling on a grid of ``grid_points`` nodes over [0, Q₀].
     """
-    q0 = params.q0_um
-    r = np.linspace(0.0, q0, grid_points)[:-1]
-    u = marko_siggia_energy_pN_um(r, q0, params.persistence_um, params.kT_pN_um)
-    w = r * np.exp(-(u - np.min(u)) / params.kT_pN_um)
+    r, w = _radial_density(params.q0_um, params.persistence_um, params.kT_pN_um, grid_points)
     cdf = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(r))])
     cdf /= cdf[-1]
     return np.interp(rng.random(n), cdf, r)
