@@ -59,3 +59,34 @@ def simulate_feedback_euler(
         for _ in range(n_sub):
             x = x + (strain_rate_per_s * x + v) * dt + amp * rng.standard_normal(n_traj)
     return out
+
+
+def simulate_feedback_blurred(
+    kappa_per_s: float,
+    strain_rate_per_s: float,
+    diffusion_um2_per_s: float,
+    frame_s: float,
+    n_frames: int,
+    n_sub: int,
+    n_traj: int,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera trap with full-frame exposure: frame n is exposed over [t_n, t_{n+1}), its
+    average position m_n sets v = −κ m_n during the next frame (one frame of latency).
+    Returns (true x at t_n, m_n), each of shape ``(n_traj, n_frames)``."""
+    rng = np.random.default_rng(seed)
+    dt = frame_s / n_sub
+    amp = np.sqrt(2.0 * diffusion_um2_per_s * dt)
+    x = np.zeros(n_traj)
+    v = np.zeros(n_traj)
+    true = np.empty((n_traj, n_frames))
+    meas = np.empty((n_traj, n_frames))
+    for n in range(n_frames):
+        true[:, n] = x
+        acc = np.zeros(n_traj)
+        for _ in range(n_sub):
+            x = x + (strain_rate_per_s * x + v) * dt + amp * rng.standard_normal(n_traj)
+            acc += x
+        meas[:, n] = acc / n_sub
+        v = -kappa_per_s * meas[:, n]
+    return true, meas

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from _analysis_sim import simulate_ar2, simulate_ou_fine
+from _analysis_sim import simulate_ar2, simulate_feedback_blurred, simulate_ou_fine
 
 from ekstretch.analysis import theory as th
 from ekstretch.analysis import trap_stats as ts
@@ -122,3 +122,23 @@ def test_escape_detection() -> None:
     assert math.isnan(ts.first_escape_time_s(t, x, 5.0))
     y = np.array([0.0, 0.0, 0.9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert ts.first_escape_index(x, 1.0, y) == 2  # radial distance √(0.81 + 0.81) > 1
+
+
+@pytest.mark.parametrize(("alpha", "lo", "hi"), [(0.2, 0.97, 1.05), (0.47, 1.03, 1.17)])
+def test_blur_correction_on_delayed_feedback_trap_characterised(
+    alpha: float, lo: float, hi: float
+) -> None:
+    """Characterisation (documented in docs/analysis.md): for the trap with one frame of
+    latency and full-frame exposure the OU-based correction is good at low gain and
+    over-corrects by ~10 % near the optimum gain (the autocorrelation is not exponential),
+    while the raw blurred variance is ~13 % low there."""
+    d, frame = 2.04, 0.037
+    true, meas = simulate_feedback_blurred(alpha / frame, 1.0, d, frame, 700, 40, 200, seed=8)
+    true, meas = true[:, 150:], meas[:, 150:]
+    corrected = []
+    for row in meas[:40]:
+        s = ts.trap_statistics(row, row, frame, exposure_s=frame)
+        corrected.append(s.sigma_x_blur_corrected_um**2 / s.sigma_x_um**2)
+    ratio = np.var(meas) * np.median(corrected) / np.var(true)
+    assert lo < ratio < hi
+    assert np.var(meas) < np.var(true)  # blur always lowers the measured variance
