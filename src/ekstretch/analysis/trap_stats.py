@@ -13,8 +13,10 @@ overestimate. The blur correction divides the measured variance by ``S(t_e/τ_r)
 relaxation time ``τ_r`` is either given or estimated from the autocorrelation at lags ≥ 1
 frame (:func:`relaxation_time_from_autocorrelation_s`). The correction is exact for an OU
 process (the passive compressional axis; a weakly delayed trap); for a trap with one frame of
-delay near its optimum gain the autocorrelation is not a single exponential and the corrected
-value is an approximation.
+delay the autocorrelation is not a single exponential and the correction is approximate. With
+full-frame exposure (ε̇ = 1/s, t_s = 37 ms) the measured variance is 0.95, 0.90, 0.87 of the
+true one at α = 0.2, 0.35, 0.47 and the corrected one 1.02, 1.07, 1.11 (see
+``tests/analysis/test_analysis_trap_stats.py``): near the optimum gain, report both.
 """
 
 from __future__ import annotations
