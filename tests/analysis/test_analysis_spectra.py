@@ -141,3 +141,20 @@ def test_psd_welch_rejects_nan() -> None:
     x[5] = np.nan
     with pytest.raises(ValueError):
         sp.psd_welch(x, FRAME_S)
+
+
+def test_paper_procedure_on_exact_trap_predicts_instability() -> None:
+    """End to end: spectra of the exact AR(2) trap (t_s = 37 ms, drift 2.3 µm/s/V, ε̇ = 1/s)
+    swept over the paper's gains; the paper's fit puts the instability within 10 % of the exact
+    gain (observed: 12.4 vs 11.5 V/µm — the Taylor-expanded delay model is approximate)."""
+    drift, rate, d = 2.3, 1.0, 2.04
+    gains = np.array([1.0, 2.2, 3.3, 4.4, 5.5, 6.6, 7.7, 8.8, 10.0, 11.1])
+    spectra = []
+    for i, g in enumerate(gains):
+        m = th.discrete_trap_model(g, drift, rate, d, FRAME_S)
+        spectra.append(sp.psd_welch(simulate_ar2(m.a, m.alpha, m.q_um2, 8000, seed=i), FRAME_S))
+    res = sp.fit_gain_sweep(spectra, gains)
+    _, exact = th.feedback_gain_limits_V_per_um(drift, rate, FRAME_S)
+    assert res.slope_per_s_per_V_per_um < 0
+    assert res.instability_gain_V_per_um == pytest.approx(exact, rel=0.10)
+    assert res.reference.natural_frequency_hz == pytest.approx(4.5, abs=0.3)

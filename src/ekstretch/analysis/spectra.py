@@ -335,8 +335,11 @@ def fit_gain_sweep(
         cov = np.linalg.inv(design.T @ design) * float(r @ r) / dof
     else:
         cov = np.full((2, 2), np.nan)
-    x_int = -intercept / slope if slope != 0 else math.nan
-    var_x = (cov[1, 1] + x_int**2 * cov[0, 0] + 2 * x_int * cov[0, 1]) / slope**2
+    if slope != 0:
+        x_int = -intercept / slope
+        var_x = (cov[1, 1] + x_int**2 * cov[0, 0] + 2 * x_int * cov[0, 1]) / slope**2
+    else:  # γ_eff independent of gain: no predicted instability
+        x_int, var_x = math.nan, math.nan
     return GainSweepFit(
         gains_V_per_um=g,
         reference_index=ref_i,
