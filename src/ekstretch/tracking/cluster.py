@@ -98,7 +98,8 @@ def check_start(start_xy_px: tuple[float, float], name: str = "start_xy_px") -> 
         ValueError: if it is not a pair of finite numbers.
     """
     try:
-        x, y = (float(v) for v in start_xy_px)
+        x_in, y_in = start_xy_px
+        x, y = float(x_in), float(y_in)
     except (TypeError, ValueError):
         raise ValueError(
             f"{name} must be a pair of numbers (x_px, y_px), got {start_xy_px!r}"
@@ -154,18 +155,19 @@ class ClusterWorkspace:
 
     _GEN_LIMIT = 2**31 - 2
 
-    def __init__(self, shape: tuple[int, int]) -> None:
+    def __init__(self, shape: tuple[int, int], neighborhood: int = DEFAULT_NEIGHBORHOOD) -> None:
         ny, nx = (int(v) for v in shape)
         if ny < 1 or nx < 1:
             raise ValueError(f"shape must be positive (rows, cols), got {shape!r}")
         n = ny * nx
         self.shape = (ny, nx)
+        self.n = n
         self.stamp = np.zeros(n, dtype=np.int32)
-        self.queue = np.empty(n, dtype=np.int64)
-        self.out = np.empty(n, dtype=np.int64)
-        self.pend = np.empty(n, dtype=np.int64)
-        self.pend_d2 = np.empty(n, dtype=np.float64)
-        self.nb = np.empty(0, dtype=np.int64)
+        # one int64 buffer (fewer kernel arguments = cheaper dispatch):
+        # [0, n) prospective queue | [n, 2n) eligible output | [2n, 3n) start candidates |
+        # [3n, ...) bright neighbours of the pixel under test
+        self.ibuf = np.empty(3 * n + neighborhood * neighborhood, dtype=np.int64)
+        self.fbuf = np.empty(n, dtype=np.float64)  # squared distances of the start candidates
         self.gen = 0
 
     def next_gen(self) -> int:
@@ -176,12 +178,16 @@ class ClusterWorkspace:
             self.gen = 1
         return self.gen
 
-    def neighbour_buffer(self, neighborhood: int) -> np.ndarray:
-        """Buffer for the bright neighbours of one pixel (grown on demand)."""
-        size = neighborhood * neighborhood
-        if self.nb.shape[0] < size:
-            self.nb = np.empty(size, dtype=np.int64)
-        return self.nb
+    def reserve(self, neighborhood: int) -> None:
+        """Make room for the neighbour list of a ``neighborhood × neighborhood`` window."""
+        size = 3 * self.n + neighborhood * neighborhood
+        if self.ibuf.shape[0] < size:
+            self.ibuf = np.empty(size, dtype=np.int64)
+
+    @property
+    def out(self) -> np.ndarray:
+        """Eligible flat pixel indices written by the last run (first n are valid)."""
+        return self.ibuf[self.n : 2 * self.n]
 
 
 _local = threading.local()
@@ -213,7 +219,8 @@ def workspace_for(shape: tuple[int, int]) -> ClusterWorkspace:
 
 @njit(cache=True, nogil=True, inline="always")
 def _bright(v, thr):  # pragma: no cover - numba
-    return v > thr and v < np.inf
+    # (v - v) == 0 rejects NaN and ±inf; it is constant-folded away for integer frames
+    return (v > thr) & ((v - v) == 0)
 
 
 @njit(cache=True, nogil=True)
@@ -230,18 +237,31 @@ def _flood(frame, thr, p0, half, min_density, stamp, gen, queue, out, nb):  # pr
         qh += 1
         r = p // nx
         c = p - r * nx
-        rlo = max(r - half, 0)
-        rhi = min(r + half, ny - 1)
-        clo = max(c - half, 0)
-        chi = min(c + half, nx - 1)
+        # branch-free count of the bright pixels of the window, listing them in nb[:m] (each
+        # index is written, the count advances only if bright). The pixel under test is bright
+        # itself, so it is counted (and listed: it is already stamped, so it is not queued
+        # again) and subtracted from the density.
         m = 0
-        for rr in range(rlo, rhi + 1):
-            base = rr * nx
-            for cc in range(clo, chi + 1):
-                if _bright(frame[rr, cc], thr) and (rr != r or cc != c):
+        if half == 2 and r >= 2 and r < ny - 2 and c >= 2 and c < nx - 2:
+            # default 5x5 window away from the border: constant bounds (unrolled, ~2x faster)
+            for dr in range(-2, 3):
+                rr = r + dr
+                base = rr * nx
+                for dc in range(-2, 3):
+                    cc = c + dc
                     nb[m] = base + cc
-                    m += 1
-        if m >= min_density:
+                    m += _bright(frame[rr, cc], thr)
+        else:
+            rlo = max(r - half, 0)
+            rhi = min(r + half, ny - 1)
+            clo = max(c - half, 0)
+            chi = min(c + half, nx - 1)
+            for rr in range(rlo, rhi + 1):
+                base = rr * nx
+                for cc in range(clo, chi + 1):
+                    nb[m] = base + cc
+                    m += _bright(frame[rr, cc], thr)
+        if m - 1 >= min_density:
             out[nout] = p
             nout += 1
             for i in range(m):
@@ -255,27 +275,20 @@ def _flood(frame, thr, p0, half, min_density, stamp, gen, queue, out, nb):  # pr
 
 @njit(cache=True, nogil=True)
 def _grow(
-    frame,
-    thr,
-    start_y,
-    start_x,
-    half,
-    min_density,
-    max_tries,
-    max_r2,
-    stamp,
-    gen,
-    queue,
-    out,
-    pend,
-    pend_d2,
-    nb,
+    frame, thr, start_y, start_x, half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf
 ):  # pragma: no cover - numba
     """Ring search for start pixels in order of distance, then flood fill.
 
-    Returns (n_eligible, n_tested, n_start_tries); the eligible flat indices are in ``out``.
+    Returns (n_eligible, n_tested, n_start_tries); the eligible flat indices are in
+    ``ibuf[n:2n]`` (see :class:`ClusterWorkspace`).
     """
     ny, nx = frame.shape
+    n = ny * nx
+    queue = ibuf[:n]
+    out = ibuf[n : 2 * n]
+    pend = ibuf[2 * n : 3 * n]
+    nb = ibuf[3 * n :]
+    pend_d2 = fbuf
     r0 = min(max(int(round(start_y)), 0), ny - 1)
     c0 = min(max(int(round(start_x)), 0), nx - 1)
     rmax = max(max(r0, ny - 1 - r0), max(c0, nx - 1 - c0))
@@ -371,6 +384,7 @@ def run_cluster(
     ws: ClusterWorkspace,
 ) -> int:
     """Run the kernel on validated input; eligible flat indices are ``ws.out[:n]``. Returns n."""
+    ws.reserve(2 * half + 1)
     nout, _, _ = _grow(
         frame,
         threshold,
@@ -382,11 +396,8 @@ def run_cluster(
         max_r2,
         ws.stamp,
         ws.next_gen(),
-        ws.queue,
-        ws.out,
-        ws.pend,
-        ws.pend_d2,
-        ws.neighbour_buffer(2 * half + 1),
+        ws.ibuf,
+        ws.fbuf,
     )
     return int(nout)
 

@@ -10,7 +10,7 @@ Centroid weights are the background-subtracted pixel values clipped at 0 (``max(
 if they sum to 0 the centroid falls back to the unweighted mean of the cluster pixels. The
 total intensity is the unclipped sum of ``v - b`` over the cluster (ADU). The background ``b``
 (ADU) is passed in, or estimated as the median of the non-bright pixels of a sparse strided
-sample of the frame (≤ 1024 pixels, see :mod:`ekstretch.tracking.threshold`), so its cost does
+sample of the frame (≤ 256 pixels, see :mod:`ekstretch.tracking.threshold`), so its cost does
 not grow with the frame size.
 
 Projected extensions are ``(max - min + 1 px) * pixel_um`` of the cluster pixel coordinates
@@ -41,7 +41,7 @@ from ekstretch.tracking.cluster import (
     check_start,
     workspace_for,
 )
-from ekstretch.tracking.threshold import DEFAULT_MAX_SAMPLES, _background_below
+from ekstretch.tracking.threshold import _background_below
 
 __all__ = ["Measurement", "measure_cluster", "track_frame"]
 
@@ -231,7 +231,6 @@ def _track(
     bg,
     estimate_bg,
     max_samples,
-    sample_buf,
     start_y,
     start_x,
     half,
@@ -240,34 +239,22 @@ def _track(
     max_r2,
     stamp,
     gen,
-    queue,
-    out,
-    pend,
-    pend_d2,
-    nb,
-    res,
+    ibuf,
+    fbuf,
+    tbuf,
 ):  # pragma: no cover - numba
-    """Background + cluster + moments in one call (one dispatch on the hot path)."""
+    """Background + cluster + moments in one call (one dispatch on the hot path).
+
+    ``tbuf`` = [result vector (_NRES) | background samples (max_samples)].
+    """
+    res = tbuf[:_NRES]
     if estimate_bg:
-        bg = _background_below(frame, thr, max_samples, sample_buf)
+        bg = _background_below(frame, thr, max_samples, tbuf[_NRES:])
     n, _, _ = _grow(
-        frame,
-        thr,
-        start_y,
-        start_x,
-        half,
-        min_density,
-        max_tries,
-        max_r2,
-        stamp,
-        gen,
-        queue,
-        out,
-        pend,
-        pend_d2,
-        nb,
+        frame, thr, start_y, start_x, half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf
     )
-    _measure(frame, out, n, bg, res)
+    npx = frame.shape[0] * frame.shape[1]
+    _measure(frame, ibuf[npx : 2 * npx], n, bg, res)
 
 
 def _to_measurement(
@@ -277,33 +264,31 @@ def _to_measurement(
     pixel_um: float,
     threshold: float,
 ) -> Measurement:
-    n = int(res[_N])
+    n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg = res.tolist()
     if n == 0:
-        return Measurement.empty(float(res[_BG]), threshold)
+        return Measurement.empty(bg, threshold)
     xs, ys = stagnation_xy
-    cx = float(res[_CX])
-    cy = float(res[_CY])
-    r0, r1, c0, c1 = int(res[_R0]), int(res[_R1]), int(res[_C0]), int(res[_C1])
+    r0, r1, c0, c1 = int(r0), int(r1), int(c0), int(c1)
     ny, nx = shape
     return Measurement(
-        found=True,
-        x_um=(cx - xs) * pixel_um,
-        y_um=(cy - ys) * pixel_um,
-        x_px=cx,
-        y_px=cy,
-        extension_x_um=(c1 - c0 + 1) * pixel_um,
-        extension_y_um=(r1 - r0 + 1) * pixel_um,
-        intensity=float(res[_INT]),
-        n_pixels=n,
-        bbox=(c0, r0, c1 - c0 + 1, r1 - r0 + 1),
-        angle_rad=float(res[_ANG]),
-        length_major_um=float(res[_LMAJ]) * pixel_um,
-        length_minor_um=float(res[_LMIN]) * pixel_um,
-        sigma_major_um=float(res[_SMAJ]) * pixel_um,
-        sigma_minor_um=float(res[_SMIN]) * pixel_um,
-        background=float(res[_BG]),
-        threshold=threshold,
-        touches_edge=r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
+        True,
+        (cx - xs) * pixel_um,
+        (cy - ys) * pixel_um,
+        cx,
+        cy,
+        (c1 - c0 + 1) * pixel_um,
+        (r1 - r0 + 1) * pixel_um,
+        intensity,
+        int(n),
+        (c0, r0, c1 - c0 + 1, r1 - r0 + 1),
+        ang,
+        lmaj * pixel_um,
+        lmin * pixel_um,
+        smaj * pixel_um,
+        smin * pixel_um,
+        bg,
+        threshold,
+        r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
     )
 
 
@@ -356,12 +341,16 @@ def measure_cluster(
     return _to_measurement(res, frame.shape, (xs, ys), pixel_um, float(threshold))
 
 
+BACKGROUND_SAMPLES = 256
+"""Pixels sampled (strided grid) for the per-frame background estimate of :func:`track_frame`."""
+
+
 class _TrackBuffers:
-    """Small per-thread buffers for :func:`track_frame` (sample buffer and result vector)."""
+    """Small per-thread buffer for :func:`track_frame`: result vector + background samples."""
 
     def __init__(self) -> None:
-        self.samples = np.empty(DEFAULT_MAX_SAMPLES, dtype=np.float64)
-        self.res = np.empty(_NRES, dtype=np.float64)
+        self.tbuf = np.empty(_NRES + BACKGROUND_SAMPLES, dtype=np.float64)
+        self.res = self.tbuf[:_NRES]
 
 
 _tls = threading.local()
@@ -433,13 +422,13 @@ def track_frame(
     if ws.shape != frame.shape:
         raise ValueError(f"workspace is for shape {ws.shape}, frame has shape {frame.shape}")
     buf = _buffers_for_thread()
+    ws.reserve(2 * half + 1)
     _track(
         frame,
         threshold,
         bg,
         estimate,
-        DEFAULT_MAX_SAMPLES,
-        buf.samples,
+        BACKGROUND_SAMPLES,
         sy,
         sx,
         half,
@@ -448,11 +437,8 @@ def track_frame(
         max_r2,
         ws.stamp,
         ws.next_gen(),
-        ws.queue,
-        ws.out,
-        ws.pend,
-        ws.pend_d2,
-        ws.neighbour_buffer(2 * half + 1),
-        buf.res,
+        ws.ibuf,
+        ws.fbuf,
+        buf.tbuf,
     )
     return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, threshold)
