@@ -33,7 +33,7 @@ class _Model(BaseModel):
 class GeometryConfig(_Model):
     """Cross-slot channel geometry, µm."""
 
-    arm_width_um: float = Field(130.0, gt=0, description="width of each arm [est]")
+    arm_width_um: float = Field(172.0, gt=0, description="width of each arm [est]")
     arm_length_um: float = Field(5000.0, gt=0, description="centre to reservoir [est]")
     depth_um: float = Field(2.0, gt=0, description="slit height [paper]")
     solve_half_extent_um: float = Field(400.0, gt=0, description="resolved part of the cross")
@@ -109,12 +109,15 @@ class CameraConfig(_Model):
     sensor_height_px: int = Field(1200, gt=0, description="[lit]")
     qe: float = Field(0.95, gt=0, le=1, description="quantum efficiency [lit]")
     read_noise_e: float = Field(1.6, ge=0, description="[lit]")
-    gain_e_per_adu: float = Field(1.0, gt=0, description="[est]")
+    gain_e_per_adu: float = Field(
+        1.25, gt=0, description="[est] 16-bit ADC spans the 80 000 e⁻ full well"
+    )
     offset_adu: float = Field(100.0, ge=0, description="[est]")
     bit_depth: int = Field(16, ge=8, le=16, description="[lit]")
     full_well_e: float = Field(80000.0, gt=0, description="[lit]")
     dark_current_e_per_px_per_s: float = Field(0.5, ge=0, description="[est]")
     hot_pixel_fraction: float = Field(2e-4, ge=0, le=0.01, description="[est]")
+    hot_pixel_e_per_s: float = Field(200.0, ge=0, description="hot-pixel excess dark [est]")
     line_time_us: float = Field(20.0, gt=0, description="rolling readout per row [lit]")
     transfer_MB_per_s: float = Field(400.0, gt=0, description="host transfer rate [est]")
     view_offset_um: tuple[float, float] = Field(
@@ -154,7 +157,7 @@ class ObjectConfig(_Model):
     diameter_um: float = Field(0.19, gt=0, description="bead diameter [paper]")
     diffusion_um2_per_s: float = Field(2.0, gt=0, description="in-plane (CoM) D [est]")
     mobility_um2_per_V_s: float = Field(
-        -16500.0,
+        -17900.0,
         description="net electrokinetic mobility; negative moves towards higher potential [est]",
     )
     photons_per_s: float = Field(
@@ -200,8 +203,8 @@ class SampleConfig(_Model):
 class TimingConfig(_Model):
     """Camera timing and the simulator's time step, s."""
 
-    frame_s: float = Field(0.037, gt=0, description="frame period [est from paper Fig. 4]")
-    exposure_s: float = Field(0.037, gt=0, description="exposure ≤ frame (LED strobe)")
+    frame_s: float = Field(0.035, gt=0, description="frame period [est from paper Fig. 4]")
+    exposure_s: float = Field(0.035, gt=0, description="exposure ≤ frame (LED strobe)")
     dt_s: float = Field(5e-4, gt=0, description="Brownian dynamics step")
     blur_samples: int = Field(8, ge=1, le=64, description="position samples per exposure")
 
@@ -296,7 +299,7 @@ def _dna(name: str, bp: int, contour: float, springs: int, tau: float, d: float)
             "relaxation_time_s": tau,
             "diffusion_um2_per_s": d,
             "persistence_length_um": 0.053,
-            "mobility_um2_per_V_s": -16500.0,
+            "mobility_um2_per_V_s": -17900.0,
             "photons_per_s": 1.2e3,
             "broken_fraction": 0.15,
         },
@@ -314,7 +317,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "bead190": {
         "object": {"name": "bead190", "kind": "bead", "diameter_um": 0.19,
                    "diffusion_um2_per_s": 2.0, "photons_per_s": 4.0e5},
-        "timing": {"frame_s": 0.037, "exposure_s": 0.037},
+        "timing": {"frame_s": 0.035, "exposure_s": 0.035},
         "control": {"gain_V_per_um": 1.1},
     },
     "bead800": {

@@ -31,8 +31,10 @@ from ekstretch.hardware.base import Camera, CameraTimeout, Frame, VoltageLimitEr
 
 RECORD_COLUMNS = (
     "t_s", "frame", "x_um", "y_um", "extension_um", "intensity", "V1", "V2", "phase",
-    "processing_us",
+    "processing_us", "true_id", "true_x_um", "true_y_um", "true_extension_um",
 )
+"""Per-frame record columns. The ``true_*`` columns hold the simulator's ground truth of the
+object nearest to the measurement (NaN / −1 on real hardware)."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,7 @@ class Recorder:
         """The records as arrays (copies), frame as int64."""
         out = {k: v[: self._n].copy() for k, v in self._num.items()}
         out["frame"] = out["frame"].astype(np.int64)
+        out["true_id"] = out["true_id"].astype(np.int64)
         out["phase"] = np.array(self._phase, dtype=object)
         return {k: out[k] for k in RECORD_COLUMNS}
 
@@ -222,10 +225,12 @@ class FrameLoop:
                 if st.timing == "frame":
                     self.clock.sleep_until(frame.t_exposure_end_s + st.frame_s)
                 self.output.write(cmd.v1, cmd.v2)
+                tid, tx, ty, te = _nearest_truth(frame.truth, obs)
                 rec.append(
                     t_s=frame.t_exposure_end_s, frame=frame.frame_number, x_um=obs.x_um,
                     y_um=obs.y_um, extension_um=obs.extension_um, intensity=obs.intensity,
                     V1=cmd.v1, V2=cmd.v2, phase=cmd.phase, processing_us=proc_s * 1e6,
+                    true_id=tid, true_x_um=tx, true_y_um=ty, true_extension_um=te,
                 )
                 if self.on_frame is not None:
                     self.on_frame(frame, obs, cmd)
@@ -260,6 +265,16 @@ class FrameLoop:
         result.frames = n
         result.dropped_frames = int(getattr(self.camera, "dropped_frames", 0))
         return result
+
+
+def _nearest_truth(truth: Any, obs: Observation) -> tuple[int, float, float, float]:
+    """Ground truth of the simulated object nearest to the measurement (twin only)."""
+    if truth is None or not obs.found or len(truth.object_id) == 0:
+        return -1, np.nan, np.nan, np.nan
+    d2 = (truth.x_um - obs.x_um) ** 2 + (truth.y_um - obs.y_um) ** 2
+    k = int(np.argmin(d2))
+    return (int(truth.object_id[k]), float(truth.x_um[k]), float(truth.y_um[k]),
+            float(truth.extension_um[k]))
 
 
 def _raise_terminated(signum: int, frame: Any) -> None:

@@ -100,6 +100,9 @@ class SimulatedMicroscope:
         seed: random seed (defaults to ``settings.seed``); same seed → identical run.
         inflow: whether molecules keep arriving from the inlets.
         clock: a virtual clock to share with the control loop (a new one by default).
+        prefill: start with the channel holding sample at the configured concentration
+            (objects placed uniformly in the cross within the simulated region); default: the
+            same as ``inflow``.
     """
 
     def __init__(
@@ -108,6 +111,7 @@ class SimulatedMicroscope:
         seed: int | None = None,
         inflow: bool = True,
         clock: VirtualClock | None = None,
+        prefill: bool | None = None,
     ) -> None:
         self.settings = settings
         dev = settings.device
@@ -141,6 +145,7 @@ class SimulatedMicroscope:
             full_well_e=cam.full_well_e,
             dark_current_e_per_px_per_s=cam.dark_current_e_per_px_per_s,
             hot_pixel_fraction=cam.hot_pixel_fraction,
+            hot_pixel_e_per_s=cam.hot_pixel_e_per_s,
             seed_pattern=int(settings.seed) + 7919,
             sensor_shape=(cam.sensor_height_px, cam.sensor_width_px),
         )
@@ -159,6 +164,7 @@ class SimulatedMicroscope:
         }
         self.objects: dict[int, SimObject] = {}
         self._next_id = 0
+        self._pending_arrivals: list[np.ndarray] = []
         self._packed = _Packed()
         self._dirty = True
         self.world_t_s = self.clock.now()
@@ -169,8 +175,11 @@ class SimulatedMicroscope:
         self.roi = self._centered_roi(sz)
         self._seq_t0: float | None = None
         self._next_frame_n = 0
+        self._frame_base = 0
         self.frames_delivered = 0
         self.dropped_frames = 0
+        if inflow if prefill is None else prefill:
+            self._prefill()
 
     # ------------------------------------------------------------------ coordinates
     @property
@@ -239,8 +248,11 @@ class SimulatedMicroscope:
         return self.settings.device.camera.transfer_s(self.roi[2] * self.roi[3])
 
     def start_sequence(self) -> None:
-        """Start continuous acquisition now (frame 0 begins exposing at clock.now())."""
-        self._seq_t0 = self.clock.now()
+        """Start continuous acquisition now (its first frame begins exposing at clock.now()).
+
+        Frame numbers keep counting across sequences (like a camera's image counter)."""
+        self._frame_base += self._next_frame_n
+        self._seq_t0 = max(self.clock.now(), self.world_t_s)
         self._next_frame_n = 0
 
     def stop_sequence(self) -> None:
@@ -314,24 +326,48 @@ class SimulatedMicroscope:
                          broken=broken, contour_um=contour, chain=params,
                          t_created_s=self.world_t_s)
 
-    def _arrivals(self, duration_s: float, v1: float, v2: float) -> None:
-        if not self.inflow or self.density_per_um3 <= 0 or duration_s <= 0:
+    def _arrivals(self, duration_s: float, v1: float, v2: float, freeze: bool) -> None:
+        """Draw inlet arrivals; while an exposure is being sampled (freeze) they wait."""
+        if self.inflow and self.density_per_um3 > 0 and duration_s > 0:
+            mu = abs(self.settings.object.mobility_um2_per_V_s)
+            pts = self.inlets.draw_arrivals(self.rng, duration_s, v1, v2, mu,
+                                            self.density_per_um3)
+            self._pending_arrivals.extend(pts)
+        if freeze or not self._pending_arrivals:
             return
-        if len(self.objects) >= self.settings.sample.max_objects:
-            return
-        mu = abs(self.settings.object.mobility_um2_per_V_s)
-        pts = self.inlets.draw_arrivals(self.rng, duration_s, v1, v2, mu, self.density_per_um3)
+        pts, self._pending_arrivals = self._pending_arrivals, []
         for xy in pts:
             if len(self.objects) >= self.settings.sample.max_objects:
                 break
-            name = self._mix_names[self.rng.choice(len(self._mix_names), p=self._mix_p)]
-            cfg = self._mix_cfg[name]
-            broken = cfg.kind == "dna" and self.rng.random() < cfg.broken_fraction
-            frac = float(self.rng.uniform(0.2, 0.8)) if broken else 1.0
             self._sync_back()
-            obj = self._make_object(cfg, xy, broken, frac)
-            self.objects[obj.object_id] = obj
-            self._dirty = True
+            self._add_random_object(xy)
+
+    def _prefill(self) -> None:
+        """Fill the cross with objects at the sample concentration (a loaded device)."""
+        half_w = self.settings.device.geometry.arm_width_um / 2
+        r = _REMOVE_BEYOND_UM * 0.95
+        area = 2 * (2 * r) * (2 * half_w) - (2 * half_w) ** 2
+        depth = self.settings.device.geometry.depth_um
+        n = self.rng.poisson(self.density_per_um3 * depth * area)
+        n = min(int(n), self.settings.sample.max_objects)
+        placed = 0
+        while placed < n:
+            x, y = self.rng.uniform(-r, r, 2)
+            if abs(x) > half_w and abs(y) > half_w:
+                continue  # outside the cross
+            self._add_random_object(np.array([x, y]))
+            placed += 1
+
+    def _add_random_object(self, xy: np.ndarray) -> None:
+        """A sample object at device position xy: preset drawn from the mixture, DNA broken
+        into a 20–80 % fragment with the preset's broken fraction."""
+        name = self._mix_names[self.rng.choice(len(self._mix_names), p=self._mix_p)]
+        cfg = self._mix_cfg[name]
+        broken = cfg.kind == "dna" and self.rng.random() < cfg.broken_fraction
+        frac = float(self.rng.uniform(0.2, 0.8)) if broken else 1.0
+        obj = self._make_object(cfg, xy, broken, frac)
+        self.objects[obj.object_id] = obj
+        self._dirty = True
 
     # ------------------------------------------------------------------ packing
     def _sync_back(self) -> None:
@@ -372,11 +408,14 @@ class SimulatedMicroscope:
         self._dirty = False
 
     # ------------------------------------------------------------------ dynamics
-    def _integrate(self, t1: float) -> None:
-        """Advance the world from world_t_s to t1 under the scheduled voltages."""
+    def _integrate(self, t1: float, freeze: bool = False) -> None:
+        """Advance the world from world_t_s to t1 under the scheduled voltages.
+
+        With ``freeze`` (inside an exposure) no object enters or leaves, so the samples of one
+        exposure all describe the same set of objects."""
         dt_max = self.settings.timing.dt_s
         for s, e, v1, v2 in self.voltages.segments(self.world_t_s, t1):
-            self._arrivals(e - s, v1, v2)
+            self._arrivals(e - s, v1, v2, freeze)
             self._pack()
             n = max(1, math.ceil((e - s) / dt_max - 1e-9))
             dt = (e - s) / n
@@ -391,7 +430,9 @@ class SimulatedMicroscope:
                                 v1, v2, dt, n, self.rng)
             self.world_t_s = e
         self.world_t_s = t1
-        self._remove_far()
+        if not freeze:
+            self._arrivals(0.0, 0.0, 0.0, False)
+            self._remove_far()
 
     def _remove_far(self) -> None:
         self._pack()
@@ -453,20 +494,21 @@ class SimulatedMicroscope:
         t_avail = t_end + lat
         self.clock.sleep_until(t_avail)
         self.frames_delivered += 1
-        return SimFrame(image, n, t_start, t_end, t_avail, self.roi, truth)
+        return SimFrame(image, self._frame_base + n, t_start, t_end, t_avail, self.roi, truth)
 
     def _expose(self, t_start: float, t_end: float) -> tuple[np.ndarray, FrameTruth]:
         k = self.settings.timing.blur_samples
         edges = np.linspace(t_start, t_end, k + 1)
         mids = 0.5 * (edges[:-1] + edges[1:])
         bead_samples, chain_samples = [], []
+        self._integrate(t_start)
         for tm in mids:
-            self._integrate(tm)
+            self._integrate(tm, freeze=True)
             self._pack()
             b, c = self._snapshot()
             bead_samples.append(b)
             chain_samples.append(c)
-        self._integrate(t_end)
+        self._integrate(t_end, freeze=True)
         v1m, v2m = self.voltages.mean(t_start, t_end)
         self._pack()
         p = self._packed
@@ -512,6 +554,7 @@ class SimulatedMicroscope:
                               background_photons_per_px=bg, roi_origin=(x0, y0))
         for o in self.objects.values():
             o.illuminated_s += exp_s
+        self._arrivals(0.0, 0.0, 0.0, False)
         # truth, exposure-averaged
         sx, sy = self.stagnation_um
         n_obj = len(ids)
