@@ -7,6 +7,8 @@ import click
 from ekstretch import __version__
 from ekstretch.commands.config_show import config
 from ekstretch.commands.simulate import simulate
+from ekstretch.commands.sweep import sweep
+from ekstretch.commands.trap import trap
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -18,6 +20,8 @@ def main() -> None:
 
 main.add_command(config)
 main.add_command(simulate)
+main.add_command(trap)
+main.add_command(sweep)
 
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,0 +1,129 @@
+"""``ekstretch sweep``: the paper's gain sweep (Fig. 4a), one trap run per gain."""
+
+from __future__ import annotations
+
+import math
+
+import click
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from ekstretch.commands.common import (
+    build_settings,
+    prepare_out_dir,
+    settings_options,
+    write_json,
+)
+from ekstretch.commands.experiment import (
+    experiment_options,
+    finish,
+    fit_time_step,
+    obtain_calibration,
+    save_trajectory,
+    timing_overrides,
+)
+
+
+def parse_gains(text: str) -> list[float]:
+    """'1:11:1' (start:stop:step, stop included) or '1,2,5.5' → gains in V/µm."""
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+                raise ValueError
+            n = int(math.floor((parts[1] - parts[0]) / parts[2] + 1e-9)) + 1
+            gains = [parts[0] + i * parts[2] for i in range(n)]
+        else:
+            gains = [float(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise click.BadParameter(
+            f"{text!r}: use start:stop:step (e.g. 1:11:1) or a list (e.g. 1,2,5.5)"
+        ) from None
+    if not gains or min(gains) < 0 or len(gains) > 200:
+        raise click.BadParameter(f"{text!r}: need 1–200 gains, all ≥ 0 V/µm")
+    return [round(g, 10) for g in gains]
+
+
+@click.command()
+@settings_options
+@click.option("--voltage", type=click.FloatRange(min=0), default=50.0, show_default=True,
+              help="Stretching voltage Vs, V.")
+@click.option("--gains", default="1:11:1", show_default=True,
+              help="Gains in V/µm: start:stop:step or a comma list.")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=60.0,
+              show_default=True, help="Hold time per gain, s.")
+@experiment_options
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
+def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
+          calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
+    """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain: the trap
+    summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories."""
+    from ekstretch.analysis.spectra import ringing_frequency_hz
+    from ekstretch.control.controllers import ProportionalController
+    from ekstretch.protocols.backend import make_instrument
+    from ekstretch.protocols.trap import TrapParams, run_trap
+
+    gain_list = parse_gains(gains)
+    base = build_settings(preset, config_path, seed)
+    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base.timing.dt_s)
+    ov.update({"control.stretch_voltage_V": voltage, "control.timing": timing,
+               "control.controller": controller})
+    s = build_settings(preset, config_path, seed, **ov)
+    out_dir = prepare_out_dir(out)
+    (out_dir / "trajectories").mkdir(exist_ok=True)
+    ins = make_instrument(s, backend)
+    rows = []
+    stop_reason = "completed"
+    error = None
+    try:
+        cal = obtain_calibration(ins, s, calibration_path, as_json)
+        cal.to_json(out_dir / "calibration.json")
+        bar = tqdm(gain_list, unit="gain", desc="sweep", disable=as_json, leave=False)
+        for g in bar:
+            bar.set_postfix_str(f"G={g:g} V/µm")
+            ctrl = ProportionalController(g, voltage, s.device.electronics.v_max_V)
+            params = TrapParams(
+                vs_V=voltage, hold_s=duration, search_px=s.tracking.search_px,
+                roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,
+                max_jump_um=s.tracking.jump_um,
+                capture_gain_V_per_um=s.control.gain_V_per_um,
+            )
+            run = run_trap(ins, s, cal, params, ctrl, s.control.timing)
+            save_trajectory(run.records, out_dir / "trajectories" / f"gain_{g:g}.parquet")
+            sm = dict(run.summary)
+            hold = run.records["phase"] == "hold"
+            x = run.records["x_um"][hold]
+            x = x[np.isfinite(x)]
+            sm["ringing_hz"] = (ringing_frequency_hz(x, s.timing.frame_s)
+                                if x.size >= 256 else math.nan)
+            sm["gain_V_per_um"] = g
+            rows.append(sm)
+            if sm["stop_reason"] in ("error", "camera_timeout", "voltage_limit",
+                                     "processing_overrun", "interrupted", "terminated"):
+                stop_reason, error = sm["stop_reason"], sm["error"]
+                break
+        bar.close()
+    finally:
+        ins.close()
+    df = pd.DataFrame(rows)
+    if len(df):
+        df.to_parquet(out_dir / "sweep.parquet", index=False)
+    best = df.loc[df["sigma_x_um"].idxmin()] if len(df) and df["sigma_x_um"].notna().any() \
+        else None
+    summary = {
+        "object": s.object.name, "seed": s.seed, "voltage_V": voltage,
+        "timing": s.control.timing, "frame_time_s": s.timing.frame_s,
+        "gains_V_per_um": gain_list[: len(rows)], "hold_s_per_gain": duration,
+        "best_gain_V_per_um": None if best is None else float(best["gain_V_per_um"]),
+        "best_sigma_x_um": None if best is None else float(best["sigma_x_um"]),
+        "stop_reason": stop_reason, "error": error,
+    }
+    write_json(out_dir / "settings.json", s.model_dump(mode="json"))
+    lines = [f"gain sweep of {s.object.name} at {voltage:g} V ({s.control.timing} timing):",
+             "  G (V/µm)  σx (µm)  σy (µm)  ringing (Hz)  stop"]
+    for r in rows:
+        lines.append(f"  {r['gain_V_per_um']:8.2f}  {r['sigma_x_um']:7.3f}  "
+                     f"{r['sigma_y_um']:7.3f}  {r['ringing_hz']:12.2f}  {r['stop_reason']}")
+    lines.append(f"wrote {out_dir}/sweep.parquet")
+    finish(summary, out_dir, as_json, "\n".join(lines))
