@@ -218,6 +218,7 @@ class ChainStepStats(NamedTuple):
     rejections: int  # rejected (halved) sub-steps
     newton_iterations: int  # Newton iterations of accepted and rejected sub-steps
     failures: int  # outer steps abandoned (positions left unchanged), normally 0
+    max_spring_fraction: float  # largest R/Q₀ of any spring at any accepted sub-step
 
 
 # ---------------------------------------------------------------------------------------------
@@ -435,12 +436,14 @@ def step_chains_kernel(
     spring_fraction,
     max_strain,
     stats,
+    max_fraction_seen,
 ):
     """Numba kernel behind :func:`step_chains`; callable from other numba code.
 
     ``end_force`` (n_chains, 2) pN is applied to each chain's last bead and its negative to the
     first bead; ``stats`` (4,) int64 accumulates (substeps, rejections, newton iterations,
-    failures). Chains are advanced one after the other through all ``n_steps``.
+    failures) and ``max_fraction_seen`` (1,) float64 the largest R/Q₀ of any accepted
+    sub-step. Chains are advanced one after the other through all ``n_steps``.
     """
     n_chains = chain_start.shape[0] - 1
     nmax = 1
@@ -539,7 +542,8 @@ def step_chains_kernel(
                     stats[2] += iters
                 else:
                     stats[2] += 80
-                if iters < 0 or not _max_fraction(r, n, q) < MAX_FRACTIONAL_SPRING_EXTENSION:
+                frac_new = _max_fraction(r, n, q)
+                if iters < 0 or not frac_new < MAX_FRACTIONAL_SPRING_EXTENSION:
                     stats[1] += 1
                     halvings += 1
                     dt_try = 0.5 * dts
@@ -548,6 +552,8 @@ def step_chains_kernel(
                         break
                     continue
                 stats[0] += 1
+                if frac_new > max_fraction_seen[0]:
+                    max_fraction_seen[0] = frac_new
                 for i in range(n):
                     r_old[i, 0] = r[i, 0]
                     r_old[i, 1] = r[i, 1]
@@ -653,6 +659,7 @@ def step_chains(
     if not np.all(lengths < beads_q0):
         raise ValueError("every spring must be shorter than its Q0 (and positions finite)")
     stats = np.zeros(4, dtype=np.int64)
+    max_fraction_seen = np.zeros(1)
     step_chains_kernel(
         pos,
         chain_start,
@@ -675,8 +682,9 @@ def step_chains(
         float(spring_fraction),
         float(max_strain),
         stats,
+        max_fraction_seen,
     )
-    return ChainStepStats(*(int(s) for s in stats))
+    return ChainStepStats(*(int(s) for s in stats), float(max_fraction_seen[0]))
 
 
 # ---------------------------------------------------------------------------------------------
