@@ -59,11 +59,14 @@ def _camera(photons: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def dna_frames(shape: tuple[int, int], rng: np.random.Generator, n: int) -> list[np.ndarray]:
-    """``n`` noisy frames of a stretched DNA (80 px ≈ 14.6 µm along x, wiggly) at the centre."""
+    """``n`` noisy frames of a stretched DNA (80 px ≈ 14.6 µm along x, wiggly) at the centre.
+
+    The molecule's shape is fixed (the same in every ROI size); only the noise uses ``rng``.
+    """
     ny, nx = shape
     cx, cy = (nx - 1) / 2.0, (ny - 1) / 2.0
     xs = np.linspace(cx - 40.0, cx + 40.0, 20)
-    ys = cy + rng.normal(0.0, 0.8, xs.size)
+    ys = cy + np.random.default_rng(2024).normal(0.0, 0.8, xs.size)  # same shape in all ROIs
     photons = np.zeros(shape)
     for a, b in zip(
         zip(xs[:-1], ys[:-1], strict=True), zip(xs[1:], ys[1:], strict=True), strict=True
