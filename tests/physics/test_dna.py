@@ -280,7 +280,7 @@ def _measured_relaxation_time(
     """τ from the tail of ⟨X²⟩(t) − ⟨X²⟩_eq after stretching to 30 % in elongation.
 
     X is the end-to-end projection on x; ⟨X²⟩_eq = N_s⟨R²⟩/2 from quadrature. The fit window
-    1τ–3.5τ starts at ≈ 18 % extension, where the chain is nearly linear.
+    1.5τ–4.5τ starts at ≈ 14 % extension, where the chain is nearly linear.
     """
     p = chain_parameters(contour, n_springs, A_UM, tau, 0.0)
     pos, starts, rng = _ensemble(p, n_chains, seed)
@@ -292,13 +292,13 @@ def _measured_relaxation_time(
             break
     else:
         raise AssertionError("chains did not stretch to 30 %")
-    times = np.arange(36) * tau / 10
+    times = np.arange(46) * tau / 10
     x2 = np.empty(times.size)
     for k in range(times.size):
         x2[k] = np.mean(_end_to_end_x(pos, p.n_beads) ** 2)
         _step(pos, p, n_chains, rng, 0.0, tau / 10)
     x2_eq = n_springs * _spring_moment(p.q0_um, 2) / 2
-    window = times >= tau * (1 - 1e-9)
+    window = times >= 1.5 * tau * (1 - 1e-9)
     excess = x2[window] - x2_eq
     assert np.all(excess > 0)
     slope = np.polyfit(times[window], np.log(excess), 1)[0]
@@ -308,7 +308,7 @@ def _measured_relaxation_time(
 def test_relaxation_times_and_their_length_scaling() -> None:
     tau_lambda = 0.02
     tau_t4 = tau_lambda * TAU_RATIO
-    measured_lambda = _measured_relaxation_time(*LAMBDA, tau_lambda, 300, seed=1)
+    measured_lambda = _measured_relaxation_time(*LAMBDA, tau_lambda, 600, seed=1)
     measured_t4 = _measured_relaxation_time(*T4, tau_t4, 150, seed=1)
     assert measured_lambda == pytest.approx(tau_lambda, rel=0.15)
     assert measured_t4 == pytest.approx(tau_t4, rel=0.15)
@@ -322,7 +322,7 @@ def _steady_extension(wi: float, n_chains: int, seed: int) -> float:
     pos, starts, rng = _ensemble(p, n_chains, seed)
     eps = wi / tau
     t_total = max(30 * tau, 30 / eps)
-    n_blocks = 60
+    n_blocks = max(60, math.ceil(eps * t_total))  # recentre at least once per unit strain
     ext = []
     for k in range(n_blocks):
         _step(pos, p, n_chains, rng, eps, t_total / n_blocks)
