@@ -90,7 +90,7 @@ class OpticsConfig(_Model):
         0.30, gt=0, description="Gaussian PSF σ in the sample incl. slit defocus [est]"
     )
     background_photons_per_px_per_s: float = Field(
-        200.0, ge=0, description="autofluorescence + stray light [est]"
+        100.0, ge=0, description="autofluorescence + stray light [est]"
     )
     photobleach_rate_per_s: float = Field(
         0.002, ge=0, description="per second of illumination [est]"
@@ -288,7 +288,9 @@ class Settings(_Model):
         return self
 
 
-def _dna(name: str, bp: int, contour: float, springs: int, tau: float, d: float) -> dict:
+def _dna(
+    name: str, bp: int, contour: float, springs: int, tau: float, d: float, roi_px: int
+) -> dict:
     return {
         "object": {
             "name": name,
@@ -300,12 +302,12 @@ def _dna(name: str, bp: int, contour: float, springs: int, tau: float, d: float)
             "diffusion_um2_per_s": d,
             "persistence_length_um": 0.053,
             "mobility_um2_per_V_s": -17900.0,
-            "photons_per_s": 1.2e3,
+            "photons_per_s": 1.0e4,
             "broken_fraction": 0.15,
         },
         "timing": {"frame_s": 0.05, "exposure_s": 0.05, "dt_s": 1e-3},
         "control": {"gain_V_per_um": 2.2},
-        "tracking": {"min_intensity": 0.0},
+        "tracking": {"min_intensity": 0.0, "roi_px": roi_px},
     }
 
 
@@ -317,23 +319,23 @@ PRESETS: dict[str, dict[str, Any]] = {
     "bead190": {
         "object": {"name": "bead190", "kind": "bead", "diameter_um": 0.19,
                    "diffusion_um2_per_s": 2.0, "photons_per_s": 4.0e5},
-        "timing": {"frame_s": 0.035, "exposure_s": 0.035},
+        "timing": {"frame_s": 0.035, "exposure_s": 0.005},
         "control": {"gain_V_per_um": 1.1},
     },
     "bead800": {
         "object": {"name": "bead800", "kind": "bead", "diameter_um": 0.8,
                    "diffusion_um2_per_s": 0.42, "photons_per_s": 4.0e6},
-        "timing": {"frame_s": 0.02, "exposure_s": 0.02},
+        "timing": {"frame_s": 0.02, "exposure_s": 0.005},
     },
     "bead930": {
         "object": {"name": "bead930", "kind": "bead", "diameter_um": 0.93,
                    "diffusion_um2_per_s": 0.36, "photons_per_s": 5.0e6},
-        "timing": {"frame_s": 0.02, "exposure_s": 0.02},
+        "timing": {"frame_s": 0.02, "exposure_s": 0.005},
     },
-    "lambda": _dna("lambda", 48_502, _L_LAMBDA, 10, _TAU_LAMBDA_S, 0.40),
+    "lambda": _dna("lambda", 48_502, _L_LAMBDA, 10, _TAU_LAMBDA_S, 0.40, 192),
     "t4": _dna(
         "t4", 165_648, _L_T4, 30, _TAU_LAMBDA_S * (_L_T4 / _L_LAMBDA) ** 1.65,
-        0.40 * (_L_T4 / _L_LAMBDA) ** -0.6,
+        0.40 * (_L_T4 / _L_LAMBDA) ** -0.6, 448,
     ),
 }
 DEFAULT_PRESET = "bead190"

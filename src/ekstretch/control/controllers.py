@@ -35,6 +35,9 @@ class ControlInput:
         found: whether the tracker found the object.
         x_um, y_um: measured position relative to the stagnation point, µm (NaN if not found).
         frame_s: frame period, s.
+        exposure_s: exposure of the frame, s (the position is its average over the exposure).
+        delay_s: time from the end of the exposure until the new voltages act, s (asap: readout
+            + transfer + processing; frame timing: one frame period).
     """
 
     t_s: float
@@ -42,6 +45,8 @@ class ControlInput:
     x_um: float
     y_um: float
     frame_s: float
+    exposure_s: float = 0.0
+    delay_s: float = 0.0
 
 
 class Controller(Protocol):

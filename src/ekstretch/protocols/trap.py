@@ -92,6 +92,8 @@ class TrapProtocol:
         frame_s: frame period, s.
         threshold: fixed threshold (ADU) or None for automatic.
         neighborhood, min_density: clustering parameters.
+        timing, processing_s: the loop's timing mode and charged processing time, so the
+            controller knows when its voltages will act.
     """
 
     camera: Camera
@@ -103,6 +105,8 @@ class TrapProtocol:
     threshold: float | None = None
     neighborhood: int = 5
     min_density: int = 6
+    timing: str = "asap"
+    processing_s: float = 0.0
     state: str = SEARCH
     events: list[TrapEvent] = field(default_factory=list)
     t_hold_start_s: float = math.nan
@@ -189,7 +193,9 @@ class TrapProtocol:
         t = frame.t_exposure_end_s
         p = self.params
         vs = self.controller.vs_V
-        inp = ControlInput(t, obs.found, obs.x_um, obs.y_um, self.frame_s)
+        delay = (self.frame_s if self.timing == "frame"
+                 else frame.t_available_s - t + self.processing_s)
+        inp = ControlInput(t, obs.found, obs.x_um, obs.y_um, self.frame_s, frame.exposure_s, delay)
         if self.state == SEARCH:
             if obs.status == "found":
                 self._enter(CAPTURE, t, f"object at x={obs.x_um:.1f} µm, y={obs.y_um:.1f} µm")
@@ -319,7 +325,8 @@ def run_trap(
     proto = TrapProtocol(
         instrument.camera, tuple(calibration.stagnation_px), instrument.camera.pixel_um,
         controller, params, ts.frame_s, settings.tracking.threshold_adu,
-        settings.tracking.neighborhood, settings.tracking.min_density,
+        settings.tracking.neighborhood, settings.tracking.min_density, timing,
+        settings.control.processing_s,
     )
     loop_settings = LoopSettings(
         frame_s=ts.frame_s, timing=timing, processing_s=settings.control.processing_s,
