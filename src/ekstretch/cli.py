@@ -5,9 +5,11 @@ from __future__ import annotations
 import click
 
 from ekstretch import __version__
+from ekstretch.commands.bench import bench
 from ekstretch.commands.config_show import config
 from ekstretch.commands.simulate import simulate
 from ekstretch.commands.sweep import sweep
+from ekstretch.commands.track import track
 from ekstretch.commands.trap import trap
 
 
@@ -22,6 +24,8 @@ main.add_command(config)
 main.add_command(simulate)
 main.add_command(trap)
 main.add_command(sweep)
+main.add_command(track)
+main.add_command(bench)
 
 if __name__ == "__main__":  # pragma: no cover
     main()
