@@ -96,3 +96,16 @@ class ProportionalController:
 
 
 CONTROLLERS = {"proportional": ProportionalController}
+
+
+def make_controller(
+    name: str, gain_V_per_um: float, vs_V: float, v_max_V: float, **params: float
+) -> Controller:
+    """A controller by name (``--controller``); ``params`` go to its constructor."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}"
+        ) from None
+    return cls(gain_V_per_um=gain_V_per_um, vs_V=vs_V, v_max_V=v_max_V, **params)
