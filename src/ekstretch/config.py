@@ -300,7 +300,7 @@ def _dna(
             "n_springs": springs,
             "relaxation_time_s": tau,
             "diffusion_um2_per_s": d,
-            "persistence_length_um": 0.053,
+            "persistence_length_um": 0.07,
             "mobility_um2_per_V_s": -17900.0,
             "photons_per_s": 1.0e4,
             "broken_fraction": 0.15,

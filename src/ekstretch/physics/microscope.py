@@ -223,6 +223,12 @@ class SimulatedMicroscope:
                 f"ROI (x0={x0}, y0={y0}, w={width}, h={height}) must lie inside the "
                 f"{w}×{h} sensor"
             )
+        readout = self.settings.device.camera.readout_s(int(height))
+        if readout > self.frame_s + 1e-12:
+            raise ValueError(
+                f"an ROI of {height} rows reads out in {readout * 1e3:.2f} ms, longer than the "
+                f"{self.frame_s * 1e3:.2f} ms frame; use fewer rows or a longer frame"
+            )
         self.roi = (int(x0), int(y0), int(width), int(height))
         self._seq_t0 = None
 
@@ -231,9 +237,11 @@ class SimulatedMicroscope:
         frame_s = self.frame_s if frame_s is None else frame_s
         if not (0 < exposure_s <= frame_s):
             raise ValueError(f"need 0 < exposure_s ({exposure_s}) <= frame_s ({frame_s})")
-        min_frame = self.readout_s + exposure_s * 0
-        if frame_s < min_frame:
-            raise ValueError(f"frame_s={frame_s} is shorter than the readout {min_frame:.4g} s")
+        if frame_s < self.readout_s:
+            raise ValueError(
+                f"frame_s={frame_s} is shorter than the {self.roi[3]}-row ROI's readout "
+                f"{self.readout_s:.4g} s; use a smaller ROI or a longer frame"
+            )
         self.exposure_s, self.frame_s = float(exposure_s), float(frame_s)
         self._seq_t0 = None
 
