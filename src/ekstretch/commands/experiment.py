@@ -54,13 +54,23 @@ def timing_overrides(frame_ms: float | None, exposure_ms: float | None) -> dict[
     return out
 
 
-def fit_time_step(overrides: dict[str, Any], settings_dt_s: float) -> dict[str, Any]:
-    """Shrink the Brownian step if a short frame needs it (dt ≤ frame/4)."""
+def fit_time_step(overrides: dict[str, Any], base: Settings) -> dict[str, Any]:
+    """Adapt to a short --frame-ms: shrink the Brownian step (dt ≤ frame/4) and the search
+    and tracking ROIs so their rolling readout fits in the frame (noted on stderr)."""
     fs = overrides.get("timing.frame_s")
-    if fs is not None and settings_dt_s > fs / 4:
+    if fs is not None and base.timing.dt_s > fs / 4:
         overrides["timing.dt_s"] = fs / 8
     else:
         overrides.pop("timing.dt_s", None)
+    if fs is not None:
+        max_rows = int(fs / (base.device.camera.line_time_us * 1e-6))
+        for key, cur in (("tracking.search_px", base.tracking.search_px),
+                         ("tracking.roi_px", base.tracking.roi_px)):
+            if cur > max_rows:
+                new = max(16, max_rows - max_rows % 8)
+                overrides[key] = new
+                click.echo(f"note: {key.split('.')[1]} {cur} → {new} px so the readout fits "
+                           f"the {fs * 1e3:g} ms frame", err=True)
     return overrides
 
 

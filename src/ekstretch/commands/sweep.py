@@ -66,7 +66,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
 
     gain_list = parse_gains(gains)
     base = build_settings(preset, config_path, seed)
-    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base.timing.dt_s)
+    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
     ov.update({"control.stretch_voltage_V": voltage, "control.timing": timing,
                "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)

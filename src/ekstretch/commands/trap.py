@@ -42,7 +42,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, backend, c
     from ekstretch.protocols.trap import TrapParams, run_trap
 
     base = build_settings(preset, config_path, seed)
-    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base.timing.dt_s)
+    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
     ov.update({"control.stretch_voltage_V": voltage, "control.gain_V_per_um": gain,
                "control.timing": timing, "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
