@@ -67,7 +67,7 @@ def _error(overrides=None, preset=None, toml=None) -> str:
         ),
         ({"timing": {"dt_s": 0.0}}, ["timing.dt_s", "0.0", "greater than 0"]),
         # exposure longer than the frame
-        ({"timing": {"exposure_s": 0.05}}, ["exposure_s=0.05", "frame_s=0.035"]),
+        ({"timing": {"frame_s": 0.035, "exposure_s": 0.05}}, ["exposure_s=0.05", "frame_s=0.035"]),
         # unknown key
         ({"timing": {"frame_ms": 10}}, ["timing.frame_ms", "10", "unknown setting"]),
         ({"objekt": {"name": "x"}}, ["objekt", "unknown setting"]),

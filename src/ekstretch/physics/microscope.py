@@ -510,6 +510,8 @@ class SimulatedMicroscope:
         mids = 0.5 * (edges[:-1] + edges[1:])
         bead_samples, chain_samples = [], []
         self._integrate(t_start)
+        # before integrating through the exposure: segments() forgets the history it passes
+        v1m, v2m = self.voltages.mean(t_start, t_end)
         for tm in mids:
             self._integrate(tm, freeze=True)
             self._pack()
@@ -517,7 +519,6 @@ class SimulatedMicroscope:
             bead_samples.append(b)
             chain_samples.append(c)
         self._integrate(t_end, freeze=True)
-        v1m, v2m = self.voltages.mean(t_start, t_end)
         self._pack()
         p = self._packed
         x0, y0, w, h = self.roi
