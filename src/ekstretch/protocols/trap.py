@@ -25,8 +25,8 @@ import numpy as np
 from ekstretch.control.controllers import ControlInput, Controller
 from ekstretch.control.loop import Command, Observation
 from ekstretch.hardware.base import Camera, Frame
-from ekstretch.tracking.roi import Roi, RoiPolicy, RoiTracker, TrackStatus
-from ekstretch.tracking.search import find_candidates
+from ekstretch.protocols.follow import Follower
+from ekstretch.tracking.roi import TrackStatus
 
 SEARCH, CAPTURE, HOLD = "search", "capture", "hold"
 
@@ -116,13 +116,11 @@ class TrapProtocol:
     _misses: int = 0
 
     def __post_init__(self) -> None:
-        h, w = self.camera.sensor_shape
         p = self.params
-        self._search_policy = RoiPolicy((h, w), (min(p.search_px, w), min(p.search_px, h)))
-        self._roi_policy = RoiPolicy((h, w), (min(p.roi_px, w), min(p.roi_px, h)))
-        self._tracker = RoiTracker(
-            self.stagnation_px, self.pixel_um, self.threshold, self.neighborhood,
-            self.min_density, max_jump_um=p.max_jump_um, policy=self._roi_policy,
+        self.follower = Follower(
+            self.camera, self.stagnation_px, self.pixel_um, p.search_px, p.roi_px,
+            self.threshold, self.neighborhood, self.min_density, p.max_jump_um,
+            p.exclude_band_um, p.min_intensity,
         )
         self._history: deque[tuple[float, float]] = deque(
             maxlen=max(2, round(p.history_s / self.frame_s))
@@ -131,8 +129,7 @@ class TrapProtocol:
         self._capture_gain = p.capture_gain_V_per_um
         if self._capture_gain is None:
             self._capture_gain = self._hold_gain if self._hold_gain else 1.0
-        self.search_roi = self._search_policy.centred_on(*self.stagnation_px)
-        self.camera.set_roi(*self.search_roi.as_tuple())
+        self.follower.to_search()
 
     # ------------------------------------------------------------------ transitions
     def _enter(self, state: str, t_s: float, reason: str) -> None:
@@ -142,9 +139,8 @@ class TrapProtocol:
         self._misses = 0
         self._history.clear()
         if state == SEARCH:
-            self._tracker.reset()
+            self.follower.to_search()
             self.controller.reset()
-            self.camera.set_roi(*self.search_roi.as_tuple())
         if state == HOLD:
             self.t_hold_start_s = t_s
             self._set_gain(self._hold_gain)
@@ -160,32 +156,7 @@ class TrapProtocol:
         """Find (SEARCH) or follow (CAPTURE/HOLD) the object in this frame."""
         if math.isnan(self._t_state):
             self._enter(SEARCH, frame.t_exposure_end_s, "start")
-        x0, y0, w, h = frame.roi
-        if self.state == SEARCH:
-            if (w, h) != self.search_roi.as_tuple()[2:]:
-                return Observation(False, status="roi_switch")
-            st = (self.stagnation_px[0] - x0, self.stagnation_px[1] - y0)
-            cands = find_candidates(
-                frame.image, st, self.pixel_um, self.threshold,
-                min_intensity=self.params.min_intensity,
-                exclude_band_um=self.params.exclude_band_um,
-            )
-            cands = [c for c in cands if c.passed_intensity]
-            if not cands:
-                return Observation(False, status="searching")
-            c = cands[0]
-            self._tracker.reset((c.x_um, c.y_um))
-            roi = self._roi_policy.centred_on(c.x_px + x0, c.y_px + y0)
-            self.camera.set_roi(*roi.as_tuple())
-            return Observation(True, c.x_um, c.y_um, math.nan, c.intensity, status="found",
-                               extra=c)
-        res = self._tracker.update(frame.image, (x0, y0))
-        m = res.measurement
-        if res.next_roi is not None and res.next_roi != Roi(x0, y0, w, h):
-            self.camera.set_roi(*res.next_roi.as_tuple())
-        usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
-        return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
-                           status=res.status.value, extra=res)
+        return self.follower.observe(frame, self.state == SEARCH)
 
     # ------------------------------------------------------------------ policy
     def policy(self, frame: Frame, obs: Observation) -> Command:

@@ -1,0 +1,95 @@
+"""Finding and following one object: the search frame, then a tracking ROI that follows it.
+
+Shared by every protocol (trap, stretch, sort): ``observe(frame, searching)`` either searches
+the full search frame for the candidate nearest the stagnation point (then moves the camera ROI
+onto it) or tracks it in the ROI (re-centring the ROI as it moves). Positions are µm relative to
+the calibrated stagnation point in sensor coordinates, whatever the ROI.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ekstretch.control.loop import Observation
+from ekstretch.hardware.base import Camera, Frame
+from ekstretch.tracking.roi import Roi, RoiPolicy, RoiTracker, TrackStatus
+from ekstretch.tracking.search import Candidate, find_candidates
+
+
+@dataclass
+class Follower:
+    """Search, then follow, one object.
+
+    Args:
+        camera: the camera whose ROI is moved.
+        stagnation_px: calibrated stagnation point, sensor px (col, row).
+        pixel_um: sample-plane pixel size, µm.
+        search_px, roi_px: sides of the search frame and the tracking ROI, px.
+        threshold: fixed threshold (ADU) or None (automatic per frame).
+        neighborhood, min_density: clustering parameters.
+        max_jump_um: tracker jump limit between frames, µm.
+        exclude_band_um: search ignores |y| below this (None: off), µm.
+        min_intensity: search screen on total intensity, ADU.
+    """
+
+    camera: Camera
+    stagnation_px: tuple[float, float]
+    pixel_um: float
+    search_px: int = 600
+    roi_px: int = 128
+    threshold: float | None = None
+    neighborhood: int = 5
+    min_density: int = 6
+    max_jump_um: float = 8.0
+    exclude_band_um: float | None = None
+    min_intensity: float = 0.0
+    last_candidates: list[Candidate] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        h, w = self.camera.sensor_shape
+        search = RoiPolicy((h, w), (min(self.search_px, w), min(self.search_px, h)))
+        self.roi_policy = RoiPolicy((h, w), (min(self.roi_px, w), min(self.roi_px, h)))
+        self.tracker = RoiTracker(
+            self.stagnation_px, self.pixel_um, self.threshold, self.neighborhood,
+            self.min_density, max_jump_um=self.max_jump_um, policy=self.roi_policy,
+        )
+        self.search_roi: Roi = search.centred_on(*self.stagnation_px)
+
+    def to_search(self) -> None:
+        """Forget the object and show the search frame."""
+        self.tracker.reset()
+        self.camera.set_roi(*self.search_roi.as_tuple())
+
+    def observe(self, frame: Frame, searching: bool) -> Observation:
+        """Search (status 'found'/'searching') or track (status of the tracker) this frame.
+
+        In tracking, ``found`` is True for 'ok' and for 'lost_edge' (a cut-off cluster still
+        steers the feedback); the caller counts losses from ``status``.
+        """
+        x0, y0, w, h = frame.roi
+        if searching:
+            if (w, h) != self.search_roi.as_tuple()[2:]:
+                return Observation(False, status="roi_switch")
+            st = (self.stagnation_px[0] - x0, self.stagnation_px[1] - y0)
+            cands = find_candidates(
+                frame.image, st, self.pixel_um, self.threshold,
+                min_intensity=self.min_intensity, exclude_band_um=self.exclude_band_um,
+            )
+            self.last_candidates = cands
+            passed = [c for c in cands if c.passed_intensity]
+            if not passed:
+                return Observation(False, status="searching")
+            c = passed[0]
+            self.tracker.reset((c.x_um, c.y_um))
+            roi = self.roi_policy.centred_on(c.x_px + x0, c.y_px + y0)
+            self.camera.set_roi(*roi.as_tuple())
+            return Observation(True, c.x_um, c.y_um, math.nan, c.intensity, status="found",
+                               extra=c)
+        res = self.tracker.update(frame.image, (x0, y0))
+        m = res.measurement
+        if res.next_roi is not None and res.next_roi != Roi(x0, y0, w, h):
+            self.camera.set_roi(*res.next_roi.as_tuple())
+        usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
+        return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
+                           status=res.status.value, extra=res)
