@@ -75,7 +75,8 @@ class OrientationField:
             y = row; θ measured from +x towards +y).
         coherence: (λ1 − λ2)/(λ1 + λ2) of the structure tensor, 0 (isotropic) … 1 (one line).
         energy: λ1 + λ2, the smoothed squared gradient, ADU²/px².
-        noise_energy: energy that white noise of the image's robust noise level gives, ADU²/px².
+        noise_energy: median energy that white noise of the image's robust noise level
+            (1.4826·MAD of pixel differences / √2) gives through the same filters, ADU²/px².
     """
 
     cos2: np.ndarray
@@ -113,25 +114,34 @@ def streak_orientation(
             raise ValueError(f"{name} must be a finite number > 0 (px), got {v!r}")
     if not np.all(np.isfinite(img)):
         raise ValueError("image must be finite everywhere")
+    # robust noise level from horizontal pixel differences (streak pixels are a minority)
+    diff = (img[:, 1:] - img[:, :-1]).ravel() / math.sqrt(2.0)
+    sigma_n = _MAD_TO_SIGMA * float(np.median(np.abs(diff - np.median(diff))))
+    scales = (derivative_sigma_px, integration_sigma_px, background_sigma_px)
+    cos2, sin2, coherence, energy = _structure_tensor(img, *scales)
+    # energy of white noise of that level through the same pipeline (median → background →
+    # derivative → integration), measured on a fixed 128×128 noise patch
+    noise = np.random.default_rng(0).normal(0.0, 1.0, (128, 128))
+    noise_energy = sigma_n**2 * float(np.median(_structure_tensor(noise, *scales)[3]))
+    return OrientationField(cos2, sin2, coherence, energy, noise_energy)
+
+
+def _structure_tensor(img: np.ndarray, sigma_d: float, sigma_i: float, sigma_bg: float):
+    """(cos2, sin2, coherence, energy) of the streak direction; see streak_orientation."""
     img = ndimage.median_filter(img, size=3, mode="reflect")
-    img -= ndimage.gaussian_filter(img, background_sigma_px, mode="reflect")
-    ix = ndimage.gaussian_filter(img, derivative_sigma_px, order=(0, 1), mode="reflect")
-    iy = ndimage.gaussian_filter(img, derivative_sigma_px, order=(1, 0), mode="reflect")
-    jxx = ndimage.gaussian_filter(ix * ix, integration_sigma_px, mode="reflect")
-    jyy = ndimage.gaussian_filter(iy * iy, integration_sigma_px, mode="reflect")
-    jxy = ndimage.gaussian_filter(ix * iy, integration_sigma_px, mode="reflect")
+    img = img - ndimage.gaussian_filter(img, sigma_bg, mode="reflect")
+    ix = ndimage.gaussian_filter(img, sigma_d, order=(0, 1), mode="reflect")
+    iy = ndimage.gaussian_filter(img, sigma_d, order=(1, 0), mode="reflect")
+    jxx = ndimage.gaussian_filter(ix * ix, sigma_i, mode="reflect")
+    jyy = ndimage.gaussian_filter(iy * iy, sigma_i, mode="reflect")
+    jxy = ndimage.gaussian_filter(ix * iy, sigma_i, mode="reflect")
     energy = jxx + jyy
     aniso = np.hypot(jxx - jyy, 2.0 * jxy)
     safe = np.where(aniso > 0, aniso, 1.0)
     cos2 = np.where(aniso > 0, -(jxx - jyy) / safe, 1.0)
     sin2 = np.where(aniso > 0, -2.0 * jxy / safe, 0.0)
     coherence = np.where(energy > 0, aniso / np.where(energy > 0, energy, 1.0), 0.0)
-    # robust noise from horizontal pixel differences (streak pixels are a minority)
-    diff = (img[:, 1:] - img[:, :-1]).ravel() / math.sqrt(2.0)
-    sigma_n = _MAD_TO_SIGMA * float(np.median(np.abs(diff - np.median(diff))))
-    # white noise of variance s² through a Gaussian derivative of σd: var = s²/(8πσd⁴) per axis
-    noise_energy = 2.0 * sigma_n**2 / (8.0 * math.pi * derivative_sigma_px**4)
-    return OrientationField(cos2, sin2, coherence, energy, noise_energy)
+    return cos2, sin2, coherence, energy
 
 
 @dataclass(frozen=True)
