@@ -28,7 +28,8 @@ def experiment_options(f: Callable) -> Callable:
         click.option("--calibration", "calibration_path",
                      type=click.Path(exists=True, dir_okay=False), default=None,
                      help="calibration.json to use (default: calibrate first)."),
-        click.option("--controller", type=click.Choice(["proportional"]), default=None,
+        click.option("--controller", type=click.Choice(["proportional", "predictive"]),
+                     default=None,
                      help="Feedback law (default: settings, proportional)."),
         click.option("--exposure-ms", type=click.FloatRange(min=0, min_open=True), default=None,
                      help="Exposure, ms (≤ frame; a strobed exposure). Default: = frame."),
@@ -85,10 +86,17 @@ def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
         except (OSError, ValueError) as exc:
             raise click.UsageError(f"cannot use --calibration {path}: {exc}") from None
     from ekstretch.protocols.calibrate import run_calibration
+    from ekstretch.tracking.calibration import CalibrationError
 
     if not quiet:
         click.echo("calibrating (no --calibration given) …", err=True)
-    return run_calibration(instrument.camera, instrument.output, instrument.clock, settings)
+    try:
+        return run_calibration(instrument.camera, instrument.output, instrument.clock, settings)
+    except CalibrationError as exc:
+        raise click.ClickException(
+            f"calibration failed: {exc} (outputs at 0 V; check the sample and the field of "
+            "view, or pass --calibration FILE)"
+        ) from None
 
 
 class HoldProgress:

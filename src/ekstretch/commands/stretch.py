@@ -1,0 +1,188 @@
+"""``ekstretch stretch``: automated high-throughput stretching into a dataset folder."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+
+import click
+from tqdm import tqdm
+
+from ekstretch import __version__
+from ekstretch.commands.common import build_settings, settings_options
+from ekstretch.commands.experiment import (
+    experiment_options,
+    finish,
+    fit_time_step,
+    obtain_calibration,
+    timing_overrides,
+)
+
+
+def parse_duration(text: str) -> float:
+    """'4h', '30min', '90s', '1h30m' or plain seconds → seconds."""
+    t = text.strip().lower()
+    try:
+        return float(t)
+    except ValueError:
+        pass
+    units = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
+    parts = re.findall(r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)", t)
+    if not parts or re.sub(r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)", "", t).strip():
+        raise click.BadParameter(f"{text!r}: use e.g. 4h, 30min, 90s, 1h30m or seconds")
+    total = sum(float(v) * units[u] for v, u in parts)
+    if total <= 0:
+        raise click.BadParameter(f"{text!r}: the duration must be > 0")
+    return total
+
+
+class StretchProgress:
+    """Progress over experiment time with molecules so far, rate and state."""
+
+    def __init__(self, total_s: float, start_s: float, n0: int, disable: bool) -> None:
+        self.bar = tqdm(total=round(total_s), initial=round(start_s), unit="s", desc="stretch",
+                        disable=disable, leave=False,
+                        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}"
+                                   "{postfix}]")
+        self.start_s = start_s
+        self.n0 = n0
+        self._last = start_s
+
+    def __call__(self, state: str, t_s: float, n: int) -> None:
+        if t_s - self._last >= 5.0:
+            self.bar.update(t_s - self._last)
+            self._last = t_s
+            hours = max(t_s - self.start_s, 1e-9) / 3600
+            self.bar.set_postfix_str(f"{self.n0 + n} molecules, {n / hours:.0f}/h, {state}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@click.command()
+@settings_options
+@click.option("--duration", default="10min", show_default=True,
+              help="Experiment time, e.g. 4h, 30min, 90s.")
+@click.option("--search-voltage", type=click.FloatRange(min=0), default=20.0,
+              show_default=True, help="Vs while searching and capturing, V.")
+@click.option("--stretch-voltage", type=click.FloatRange(min=0), default=50.0,
+              show_default=True, help="Vs while stretching, V.")
+@click.option("--gain", type=click.FloatRange(min=0), default=None,
+              help="Proportional gain, V/µm (default: preset).")
+@click.option("--equilibrate", "equilibrate_s", type=click.FloatRange(min=0), default=10.0,
+              show_default=True, help="Field-off equilibration before stretching, s.")
+@click.option("--min-intensity", type=click.FloatRange(min=0), default=None,
+              help="Screen: minimum total intensity, ADU (default: half the expected "
+                   "intensity of an intact molecule).")
+@click.option("--min-extension", type=click.FloatRange(min=0), default=None,
+              help="Fully stretched needs at least this extension, µm (default: 0.4 × contour).")
+@click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True),
+              default=None, help="Continue an interrupted run in this folder.")
+@experiment_options
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (a new run).")
+def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage, gain,
+            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, backend,
+            calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
+    """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
+    dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
+    from ekstretch.control.controllers import make_controller
+    from ekstretch.data.dataset import DatasetError, RunDataset
+    from ekstretch.protocols.backend import make_instrument
+    from ekstretch.protocols.stretch import (
+        StretchParams,
+        expected_intensity_adu,
+        run_stretch,
+        summarize_stretch,
+    )
+    from ekstretch.tracking.calibration import Calibration
+
+    if (out is None) == (resume_dir is None):
+        raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
+    total_s = parse_duration(duration)
+    if resume_dir is not None:
+        try:
+            ds = RunDataset.resume(resume_dir)
+        except DatasetError as exc:
+            raise click.UsageError(str(exc)) from None
+        meta = ds.meta
+        from ekstretch.config import Settings
+
+        s = Settings.model_validate(meta["settings"])
+        s = s.model_copy(update={"seed": s.seed + 1000 * (meta["sessions"] - 1)})
+        cal = Calibration.from_dict(meta["calibration"])
+        p = StretchParams(**meta["params"])
+        total_s = float(meta["duration_s"])
+        timing_mode = meta["timing"]
+        ins = make_instrument(s, meta.get("backend", "sim"))
+    else:
+        base = build_settings(preset or "t4", config_path, seed)
+        ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
+        ov.update({"control.gain_V_per_um": gain, "control.timing": timing,
+                   "control.controller": controller})
+        s = build_settings(preset or "t4", config_path, seed, **ov)
+        for v, name in ((search_voltage, "--search-voltage"),
+                        (stretch_voltage, "--stretch-voltage")):
+            if v > s.device.electronics.v_max_V:
+                raise click.UsageError(f"{name} {v} V exceeds the amplifier limit "
+                                       f"{s.device.electronics.v_max_V} V")
+        timing_mode = s.control.timing
+        contour = s.object.contour_length_um or 5.0
+        p = StretchParams(
+            search_V=search_voltage, stretch_V=stretch_voltage,
+            gain_V_per_um=s.control.gain_V_per_um,
+            min_intensity=(0.5 * expected_intensity_adu(s) if min_intensity is None
+                           else min_intensity),
+            min_extension_um=0.4 * contour if min_extension is None else min_extension,
+            equilibrate_s=equilibrate_s, exclude_band_um=s.tracking.exclude_band_um or None,
+            search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
+            max_jump_um=s.tracking.jump_um,
+        )
+        ins = make_instrument(s, backend)
+        try:
+            cal = obtain_calibration(ins, s, calibration_path, as_json)
+        except BaseException:
+            ins.close()
+            raise
+        meta = {"software_version": __version__, "seed": s.seed, "backend": backend,
+                "settings": s.model_dump(mode="json"), "calibration": cal.to_dict(),
+                "params": p.__dict__, "duration_s": total_s, "timing": timing_mode}
+        try:
+            ds = RunDataset.create(out, meta)
+        except DatasetError as exc:
+            ins.close()
+            raise click.UsageError(str(exc)) from None
+    start_s = ds.elapsed_s
+    done_before = len(ds.molecules)
+    remaining = max(total_s - start_s, 0.0)
+    ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
+                           s.device.electronics.v_max_V)
+    bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
+    wall0 = time.perf_counter()
+    try:
+        run = run_stretch(ins, s, cal, p, ctrl, ds, remaining, timing_mode, start_s, bar)
+    finally:
+        bar.close()
+        ins.close()
+    elapsed = start_s + (remaining if run.summary["stop_reason"] == "duration"
+                         else ds.elapsed_s - start_s)
+    sm = summarize_stretch(ds.molecules, elapsed)
+    sm.update(run.summary)
+    sm.update(object=s.object.name, seed=s.seed, duration_s=total_s,
+              sessions=ds.meta.get("sessions", 1), wall_s=time.perf_counter() - wall0,
+              software_version=__version__)
+    ds.write_summary({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                      for k, v in sm.items()})
+    ds.close()
+    human = (
+        f"{sm['molecules']} molecules stretched in {elapsed / 60:.1f} min "
+        f"({sm['molecules_per_hour']:.0f}/h); intact & unperturbed "
+        f"{sm['intact_unperturbed_fraction']:.0%}; median extension time "
+        f"{sm['median_extension_time_s']:.2f} s; stop: {sm['stop_reason']}\n"
+        f"wrote {ds.root}/ (molecules.parquet, molecules/, events.jsonl, summary.json)"
+    )
+    if as_json:
+        human = json.dumps(sm, indent=2, sort_keys=True, default=str)
+    finish(sm, ds.root, False, human)
