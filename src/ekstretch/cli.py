@@ -6,8 +6,10 @@ import click
 
 from ekstretch import __version__
 from ekstretch.commands.bench import bench
+from ekstretch.commands.calibrate import calibrate
 from ekstretch.commands.config_show import config
 from ekstretch.commands.simulate import simulate
+from ekstretch.commands.stretch import stretch
 from ekstretch.commands.sweep import sweep
 from ekstretch.commands.track import track
 from ekstretch.commands.trap import trap
@@ -24,8 +26,10 @@ main.add_command(config)
 main.add_command(simulate)
 main.add_command(trap)
 main.add_command(sweep)
+main.add_command(stretch)
 main.add_command(track)
 main.add_command(bench)
+main.add_command(calibrate)
 
 if __name__ == "__main__":  # pragma: no cover
     main()
