@@ -251,7 +251,7 @@ class TrackingConfig(_Model):
 class ControlConfig(_Model):
     """Feedback."""
 
-    controller: Literal["proportional"] = "proportional"
+    controller: Literal["proportional", "predictive"] = "proportional"
     gain_V_per_um: float = Field(1.1, ge=0, description="proportional gain [paper]")
     stretch_voltage_V: float = Field(20.0, ge=0, description="Vs = (V1+V2)/2 [paper]")
     timing: Literal["asap", "frame"] = "asap"
@@ -259,6 +259,19 @@ class ControlConfig(_Model):
         5e-5, ge=0, description="tracking+control time charged on the virtual clock [est]"
     )
     watchdog_frames: float = Field(5.0, gt=1, description="no frame for this many → 0 V")
+    predictive_meas_noise_um: float = Field(
+        0.03, ge=0, description="predictive: RMS localisation error of the tracked x, µm [est]"
+    )
+    predictive_adapt: bool = Field(True, description="predictive: follow ε̇ and drift changes")
+    predictive_adapt_rate_per_sqrt_s: float = Field(
+        0.05, ge=0, description="predictive: relative random walk of ε̇ and drift, 1/√s [est]"
+    )
+    predictive_coast_frames: int = Field(
+        3, ge=0, description="predictive: frames steered on the prediction while lost"
+    )
+    predictive_gain_scale: float = Field(
+        1.0, gt=0, le=1.5, description="predictive: fraction of the predicted offset cancelled"
+    )
 
 
 class Settings(_Model):

@@ -10,10 +10,13 @@ x > 0 gets V1 > V2, which drifts it towards −x (the device's restoring sign).
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+
+from ekstretch.control.predictive import PredictiveController, predictive_params
 
 
 def proportional_voltages(
@@ -95,17 +98,34 @@ class ProportionalController:
         )
 
 
-CONTROLLERS = {"proportional": ProportionalController}
+CONTROLLERS: dict[str, type] = {
+    "proportional": ProportionalController,
+    "predictive": PredictiveController,
+}
 
 
 def make_controller(
-    name: str, gain_V_per_um: float, vs_V: float, v_max_V: float, **params: float
+    name: str, gain_V_per_um: float, vs_V: float, v_max_V: float, **params: Any
 ) -> Controller:
-    """A controller by name (``--controller``); ``params`` go to its constructor."""
+    """A controller by name (``--controller``); ``params`` go to its constructor.
+
+    Controllers without a gain (``predictive``) ignore ``gain_V_per_um``; their model numbers
+    come in ``params`` (see :func:`controller_params`).
+    """
     try:
         cls = CONTROLLERS[name]
     except KeyError:
         raise ValueError(
             f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}"
         ) from None
-    return cls(gain_V_per_um=gain_V_per_um, vs_V=vs_V, v_max_V=v_max_V, **params)
+    if "gain_V_per_um" in inspect.signature(cls).parameters:
+        params = {"gain_V_per_um": gain_V_per_um, **params}
+    return cls(vs_V=vs_V, v_max_V=v_max_V, **params)
+
+
+def controller_params(name: str, settings: Any, calibration: Any) -> dict[str, Any]:
+    """Extra constructor arguments a controller needs from the settings and calibration
+    (none for ``proportional``; the model for ``predictive``)."""
+    if name == "predictive":
+        return predictive_params(settings, calibration)
+    return {}
