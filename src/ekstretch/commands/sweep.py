@@ -60,7 +60,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
     """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain: the trap
     summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories."""
     from ekstretch.analysis.spectra import ringing_frequency_hz
-    from ekstretch.control.controllers import make_controller
+    from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.protocols.backend import make_instrument
     from ekstretch.protocols.trap import TrapParams, run_trap
 
@@ -83,7 +83,8 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
         for g in bar:
             bar.set_postfix_str(f"G={g:g} V/µm")
             ctrl = make_controller(s.control.controller, g, voltage,
-                                   s.device.electronics.v_max_V)
+                                   s.device.electronics.v_max_V,
+                                   **controller_params(s.control.controller, s, cal))
             params = TrapParams(
                 vs_V=voltage, hold_s=duration, search_px=s.tracking.search_px,
                 roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,

@@ -37,7 +37,8 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, backend, c
          controller, exposure_ms, frame_ms, timing, out) -> None:
     """Trap one object at the stagnation point and hold it; writes summary.json and
     trajectory.parquet (one row per frame) into --out."""
-    from ekstretch.control.controllers import make_controller
+    from ekstretch.control.controllers import controller_params, make_controller
+    from ekstretch.control.tuning import tuned_gain_V_per_um
     from ekstretch.protocols.backend import make_instrument
     from ekstretch.protocols.trap import TrapParams, run_trap
 
@@ -51,8 +52,11 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, backend, c
     try:
         cal = obtain_calibration(ins, s, calibration_path, as_json)
         cal.to_json(out_dir / "calibration.json")
-        ctrl = make_controller(s.control.controller, s.control.gain_V_per_um,
-                               s.control.stretch_voltage_V, s.device.electronics.v_max_V)
+        tuned = None if gain is not None else tuned_gain_V_per_um(
+            cal, s, s.control.stretch_voltage_V, s.control.timing)
+        ctrl = make_controller(s.control.controller, tuned or s.control.gain_V_per_um,
+                               s.control.stretch_voltage_V, s.device.electronics.v_max_V,
+                               **controller_params(s.control.controller, s, cal))
         params = TrapParams(
             vs_V=s.control.stretch_voltage_V, hold_s=duration, search_px=s.tracking.search_px,
             roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,
