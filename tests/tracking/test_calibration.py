@@ -17,7 +17,12 @@ from ekstretch.config import load_settings
 from ekstretch.hardware.base import CameraTimeout
 from ekstretch.hardware.sim import SimCamera, SimVoltageOutput
 from ekstretch.physics.microscope import SimulatedMicroscope
-from ekstretch.protocols.calibrate import CalibrationPlan, run_calibration, twin_tracer_settings
+from ekstretch.protocols.calibrate import (
+    CalibrationPlan,
+    analyse_calibration,
+    run_calibration,
+    twin_tracer_settings,
+)
 from ekstretch.tracking.calibration import (
     Calibration,
     CalibrationError,
@@ -265,6 +270,29 @@ def test_calibration_load_errors(tmp_path):
         bad.write_text(json.dumps(dd))
         with pytest.raises(CalibrationError, match=message):
             Calibration.load(bad)
+
+
+def test_analysis_falls_back_to_velocimetry_without_streaks():
+    """A streak image without streaks: the stagnation point comes from velocimetry alone,
+    converted from frame index px to sensor px (ROI origin + 0.5)."""
+    rng = np.random.default_rng(21)
+    xs, ys, eps, dt, pixel_um, d, k_um = 300.0, 290.0, 1.5, 0.035, 0.183, 10.0, 2.4
+    det, times = {}, {}
+    for g, dv in ((0, 0.0), (1, d), (2, -d)):
+        det[g] = flow_tracks(rng, xs=xs, ys=ys, eps=eps, u0=-k_um * dv / pixel_um, dt=dt,
+                             n_frames=80)
+        times[g] = {f: f * dt for f in range(80)}
+    streak = rng.normal(1000.0, 30.0, (600, 600))
+    plan = CalibrationPlan(voltage_V=100.0, step_V=d, search_range_um=30 * pixel_um)
+    cal = analyse_calibration(streak, det, times, {0: 0.0, 1: d, 2: -d},
+                              roi=(300, 310, 600, 600), pixel_um=pixel_um, plan=plan,
+                              frame_s=dt, exposure_s=dt)
+    assert cal.method == "velocimetry" and cal.streak_px is None
+    assert "confident streak pixels" in cal.extra["streak_error"]
+    assert cal.stagnation_px[0] == pytest.approx(300 + xs + 0.5, abs=0.3)
+    assert cal.stagnation_px[1] == pytest.approx(310 + ys + 0.5, abs=0.3)
+    assert cal.strain_rate_per_s_per_V == pytest.approx(eps / 100.0, rel=0.02)
+    assert cal.drift_um_per_s_per_V == pytest.approx(k_um, rel=0.03)
 
 
 # ============================================================================ twin

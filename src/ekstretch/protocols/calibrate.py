@@ -48,7 +48,13 @@ from ekstretch.tracking.calibration import (
     velocity_samples,
 )
 
-__all__ = ["CalibrationPlan", "ProgressCallback", "run_calibration", "twin_tracer_settings"]
+__all__ = [
+    "CalibrationPlan",
+    "ProgressCallback",
+    "analyse_calibration",
+    "run_calibration",
+    "twin_tracer_settings",
+]
 
 ProgressCallback = Callable[[str, float], None]
 """``progress(stage, fraction_done)``; stages: fill, streak, movie 0, movie +d, movie -d,
@@ -209,14 +215,12 @@ def _long_exposure(camera: Camera, plan: CalibrationPlan, frame_s: float,
     camera.start_sequence()
     for _ in range(plan.settle_frames):
         camera.next_frame(plan.timeout_s)
-    acc: np.ndarray | None = None
-    for k in range(n):
-        img = camera.next_frame(plan.timeout_s).image
-        acc = img.astype(np.float64) if acc is None else acc + img
+    acc = camera.next_frame(plan.timeout_s).image.astype(np.float64)
+    for k in range(1, n):
+        acc += camera.next_frame(plan.timeout_s).image
         if k % 20 == 0:
             report("streak", k / n)
     camera.stop_sequence()
-    assert acc is not None
     return acc
 
 

@@ -163,9 +163,12 @@ class StreakFit:
     rms_angle_rad: float
 
 
-def _model_doubled(px: np.ndarray, py: np.ndarray, xs: float, ys: float):
-    dx, dy = px - xs, py - ys
+def _model_doubled(px: np.ndarray, py: np.ndarray, p: np.ndarray):
+    """Doubled-angle unit vector (cos 2θ, sin 2θ) of the direction (x − xs, −(y − ys)),
+    ``p = (xs, ys)``."""
+    dx, dy = px - p[0], py - p[1]
     r2 = dx * dx + dy * dy
+    r2 = np.where(r2 > 0, r2, 1.0)
     return (dx * dx - dy * dy) / r2, -2.0 * dx * dy / r2
 
 
@@ -182,30 +185,32 @@ def _line_intersection(px, py, cos2, sin2, w) -> tuple[float, float]:
     return float(sol[0]), float(sol[1])
 
 
-def _fit_orientation(px, py, cos2, sin2, w, x0, y0, min_radius_px, f_scale):
-    """Robust doubled-angle fit; returns (xs, ys, residual norms, mask used)."""
-    xs, ys = x0, y0
+def _fit_orientation(px, py, cos2, sin2, w, p0, min_radius_px, max_radius_px, f_scale):
+    """Robust doubled-angle fit from parameters p0; returns (p, residual norms, mask used)."""
+    p = np.asarray(p0, dtype=np.float64)
     keep = np.ones(px.shape, dtype=bool)
-    for _ in range(3):
-        keep = np.hypot(px - xs, py - ys) > min_radius_px
+    r_max = math.inf if max_radius_px is None else max_radius_px
+    for _ in range(5):
+        r = np.hypot(px - p[0], py - p[1])
+        keep = (r > min_radius_px) & (r <= r_max)
         if keep.sum() < 10:
             raise CalibrationError("too few confident streak pixels away from the centre")
         sw = np.sqrt(w[keep])
         qx, qy, c2, s2 = px[keep], py[keep], cos2[keep], sin2[keep]
 
-        def resid(p, qx=qx, qy=qy, c2=c2, s2=s2, sw=sw):
-            mc, ms = _model_doubled(qx, qy, p[0], p[1])
+        def resid(q, qx=qx, qy=qy, c2=c2, s2=s2, sw=sw):
+            mc, ms = _model_doubled(qx, qy, q)
             return np.concatenate([sw * (c2 - mc), sw * (s2 - ms)])
 
-        sol = optimize.least_squares(resid, [xs, ys], loss="soft_l1", f_scale=f_scale,
+        sol = optimize.least_squares(resid, p, loss="soft_l1", f_scale=f_scale,
                                      x_scale=10.0)
-        moved = math.hypot(sol.x[0] - xs, sol.x[1] - ys)
-        xs, ys = float(sol.x[0]), float(sol.x[1])
+        moved = math.hypot(sol.x[0] - p[0], sol.x[1] - p[1])
+        p = sol.x
         if moved < 1e-3:
             break
-    mc, ms = _model_doubled(px, py, xs, ys)
+    mc, ms = _model_doubled(px, py, p)
     res = np.hypot(cos2 - mc, sin2 - ms)
-    return xs, ys, res, keep
+    return p, res, keep
 
 
 def fit_streak_stagnation(
@@ -217,6 +222,7 @@ def fit_streak_stagnation(
     min_coherence: float = 0.3,
     min_snr: float = 5.0,
     min_radius_px: float = 40.0,
+    max_radius_px: float | None = None,
     initial_px: tuple[float, float] | None = None,
     n_blocks: int = 4,
 ) -> StreakFit:
@@ -229,7 +235,8 @@ def fit_streak_stagnation(
     (x − xs, −(y − ys)), so the direction to the centre is at −θ), then minimise
     Σ w·|m − f(xs, ys)|² with a soft-L1 loss, where m and f are the measured and model
     doubled-angle vectors and pixels within ``min_radius_px`` of the estimate are left out
-    (the model is singular there and Brownian motion dominates). The standard errors come
+    (the model is singular there and Brownian motion dominates), as are pixels beyond
+    ``max_radius_px`` (None: none) if given. The standard errors come
     from a leave-one-tile-out jackknife over ``n_blocks × n_blocks`` tiles.
 
     Args:
@@ -270,7 +277,9 @@ def fit_streak_stagnation(
         x0, y0 = (float(v) for v in initial_px)
     if not (0 <= x0 < nx and 0 <= y0 < ny):
         x0, y0 = nx / 2, ny / 2
-    xs, ys, res, keep = _fit_orientation(px, py, c2, s2, w, x0, y0, min_radius_px, 0.3)
+    pfit, res, keep = _fit_orientation(px, py, c2, s2, w, [x0, y0], min_radius_px,
+                                       max_radius_px, 0.3)
+    xs, ys = float(pfit[0]), float(pfit[1])
     if not (-0.5 <= xs < nx - 0.5 and -0.5 <= ys < ny - 0.5):
         raise CalibrationError(f"streak fit left the image: ({xs:.1f}, {ys:.1f}) px")
     used = keep
@@ -287,11 +296,11 @@ def fit_streak_stagnation(
         if m.sum() < 10:
             continue
         try:
-            xb, yb, _, _ = _fit_orientation(px[m], py[m], c2[m], s2[m], w[m], xs, ys,
-                                            min_radius_px, 0.3)
+            pb = _fit_orientation(px[m], py[m], c2[m], s2[m], w[m], pfit, min_radius_px,
+                                  max_radius_px, 0.3)[0]
         except CalibrationError:
             continue
-        est.append((xb, yb))
+        est.append((pb[0], pb[1]))
     if len(est) >= 2:
         e = np.array(est)
         k = len(e)
@@ -548,7 +557,6 @@ def fit_flow(
     ng = int(good.sum())
     trk = samples.track[good]
     bread = np.linalg.pinv(jac.T @ jac)
-    meat = np.zeros((p.size, p.size))
     uniq, inv = np.unique(trk, return_inverse=True)
     score = jac * res[:, None]
     cl = np.zeros((uniq.size, p.size))
