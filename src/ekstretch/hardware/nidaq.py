@@ -1,0 +1,198 @@
+"""Electrode voltages through NI-DAQmx analog outputs and a high-voltage amplifier.
+
+:class:`NIDaqVoltageOutput` owns one NI-DAQmx task with two analog-output voltage channels
+(V1 = left reservoir, V2 = right), created with the DAQ range in DAQ volts, started once
+(on-demand timing), and written with single-sample writes of an
+``AnalogMultiChannelWriter``: DAQ volts = electrode volts / amplifier gain.
+
+Safety: every request is validated against [0, v_max_V] electrode volts *before* anything is
+sent; the outputs go to 0 V when the task opens, when it closes, and whenever a write fails.
+``nidaqmx`` is imported only when an output opens; a missing package or a missing NI-DAQmx
+driver gives a :class:`~ekstretch.hardware.base.HardwareError` that says which is missing.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from ekstretch.hardware.base import HardwareError, check_voltage
+from ekstretch.hardware.profile import OutputProfile
+
+log = logging.getLogger(__name__)
+
+DRIVER_MISSING = (
+    "the NI-DAQmx driver is not installed: the Python package 'nidaqmx' is present but cannot "
+    "find the NI-DAQmx C library (nicaiu / libnidaqmx). Install NI-DAQmx from ni.com "
+    "(Linux: `python -m nidaqmx installdriver`), then check the device in NI MAX or with "
+    "`nidaqmxconfig`."
+)
+PACKAGE_MISSING = (
+    "NI-DAQ outputs need the Python package 'nidaqmx' (>= 1.0), which is not installed: "
+    "pip install 'ekstretch[hardware]'"
+)
+
+
+def import_nidaqmx() -> ModuleType:
+    """Import ``nidaqmx`` with the submodules used here.
+
+    Raises:
+        HardwareError: the package is not installed (PACKAGE_MISSING).
+    """
+    try:
+        mod = importlib.import_module("nidaqmx")
+        importlib.import_module("nidaqmx.constants")
+        importlib.import_module("nidaqmx.stream_writers")
+    except ImportError as exc:
+        raise HardwareError(PACKAGE_MISSING) from exc
+    return mod
+
+
+class NIDaqVoltageOutput:
+    """Two electrode voltages through NI-DAQmx (the VoltageOutput protocol).
+
+    Opening creates the task and both channels (``min_val``/``max_val`` = the profile's
+    ``daq_range_V``, DAQ volts), starts the task and writes 0 V. Use as a context manager or
+    call :meth:`close` (0 V, stop, release).
+
+    Args:
+        profile: the output part of a hardware profile (``kind = "nidaqmx"``).
+        nidaqmx: the nidaqmx module (default: imported now; tests pass a fake).
+
+    Raises:
+        HardwareError: nidaqmx or the NI-DAQmx driver missing, or the device refusing the
+            channels (the message names the channel and the range).
+    """
+
+    def __init__(self, profile: OutputProfile, nidaqmx: ModuleType | None = None) -> None:
+        self.profile = profile
+        self._gain = float(profile.amplifier_gain_V_per_V)
+        self._v_max = float(profile.v_max_V)
+        self._closed = False
+        self._task: Any = None
+        self.v = (0.0, 0.0)
+        self.writes = 0
+        nx = nidaqmx if nidaqmx is not None else import_nidaqmx()
+        not_found = _error_class(nx, "DaqNotFoundError")
+        try:
+            self._task = nx.Task()
+        except not_found as exc:
+            raise HardwareError(DRIVER_MISSING) from exc
+        except OSError as exc:  # the C library present but unloadable
+            raise HardwareError(f"{DRIVER_MISSING} ({exc})") from exc
+        lo, hi = (float(v) for v in profile.daq_range_V)
+        try:
+            for name, chan in (("V1", profile.v1_channel), ("V2", profile.v2_channel)):
+                try:
+                    self._task.ao_channels.add_ao_voltage_chan(
+                        chan, name_to_assign_to_channel=name, min_val=lo, max_val=hi,
+                        units=nx.constants.VoltageUnits.VOLTS,
+                    )
+                except Exception as exc:
+                    raise HardwareError(
+                        f"output.{name.lower()}_channel={chan!r}: NI-DAQmx refused an analog "
+                        f"output on it with range [{lo}, {hi}] V: {exc}"
+                    ) from exc
+            self._writer = nx.stream_writers.AnalogMultiChannelWriter(
+                self._task.out_stream, auto_start=False
+            )
+            self._task.start()
+            self._send(0.0, 0.0)
+        except BaseException:
+            self._release()
+            raise
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def v_max_V(self) -> float:
+        """Upper electrode voltage limit, V (the lower limit is 0 V)."""
+        return self._v_max
+
+    @property
+    def gain_V_per_V(self) -> float:
+        """Amplifier gain, electrode V per DAQ V."""
+        return self._gain
+
+    def daq_volts(self, v1: float, v2: float) -> np.ndarray:
+        """DAQ output volts for electrode volts (no validation)."""
+        return np.array([v1 / self._gain, v2 / self._gain], dtype=np.float64)
+
+    def write(self, v1: float, v2: float) -> None:
+        """Set V1, V2 (electrode volts).
+
+        Raises:
+            VoltageLimitError: outside [0, v_max_V] or not finite — nothing is written.
+            HardwareError: the device failed; the outputs were sent to 0 V.
+        """
+        a = check_voltage(v1, self._v_max, "V1")
+        b = check_voltage(v2, self._v_max, "V2")
+        self._send(a, b)
+        self.writes += 1
+
+    def zero(self) -> None:
+        """Both outputs to 0 V."""
+        self._send(0.0, 0.0)
+
+    def close(self) -> None:
+        """0 V, stop and release the task (idempotent; always releases)."""
+        if self._closed:
+            return
+        try:
+            if self._task is not None:
+                self._send(0.0, 0.0)
+        finally:
+            self._release()
+
+    def __enter__(self) -> NIDaqVoltageOutput:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+    def _send(self, v1: float, v2: float) -> None:
+        if self._closed:
+            raise HardwareError("NI-DAQ output is closed")
+        data = self.daq_volts(v1, v2)
+        try:
+            self._writer.write_one_sample(data, timeout=self.profile.write_timeout_s)
+        except Exception as exc:
+            if v1 != 0.0 or v2 != 0.0:
+                self._try_zero()
+            raise HardwareError(
+                f"NI-DAQ write of V1={v1:g} V, V2={v2:g} V failed: {exc}; outputs sent to 0 V"
+            ) from exc
+        self.v = (v1, v2)
+
+    def _try_zero(self) -> None:
+        try:
+            self._writer.write_one_sample(np.zeros(2), timeout=self.profile.write_timeout_s)
+            self.v = (0.0, 0.0)
+        except Exception:  # noqa: BLE001 - already failing; the task close follows
+            log.error("NI-DAQ: could not zero the outputs after a failed write", exc_info=True)
+
+    def _release(self) -> None:
+        self._closed = True
+        task, self._task = self._task, None
+        if task is None:
+            return
+        try:
+            task.stop()
+        except Exception:  # noqa: BLE001 - closing anyway
+            log.debug("NI-DAQ task stop failed", exc_info=True)
+        finally:
+            task.close()
+
+
+def _error_class(nx: ModuleType, name: str) -> type[BaseException]:
+    errors = getattr(nx, "errors", None)
+    cls = getattr(errors, name, None)
+    return cls if isinstance(cls, type) and issubclass(cls, BaseException) else _Never
+
+
+class _Never(Exception):
+    """Placeholder for an error class the module does not define (never raised)."""
