@@ -20,11 +20,18 @@ from ekstretch.config import Settings
 
 
 def experiment_options(f: Callable) -> Callable:
-    """--timing, --frame-ms, --exposure-ms, --controller, --calibration, --backend, --json."""
+    """--timing, --frame-ms, --exposure-ms, --controller, --calibration, --backend,
+    --hardware, --json."""
     opts = [
         click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON."),
-        click.option("--backend", type=click.Choice(["sim"]), default="sim", show_default=True,
-                     help="Instrument backend (the digital twin by default)."),
+        click.option("--hardware", type=str, default=None, callback=_load_hardware_profile,
+                     metavar="PROFILE",
+                     help="Hardware profile for --backend micromanager: a TOML file or a "
+                          "built-in name (twin: the twin through pymmcore-plus, real time)."),
+        click.option("--backend", type=click.Choice(["sim", "micromanager"]), default="sim",
+                     show_default=True,
+                     help="Instrument backend: the digital twin on virtual time (sim), or "
+                          "Micro-Manager camera + NI-DAQ outputs (micromanager)."),
         click.option("--calibration", "calibration_path",
                      type=click.Path(exists=True, dir_okay=False), default=None,
                      help="calibration.json to use (default: calibrate first)."),
@@ -41,6 +48,37 @@ def experiment_options(f: Callable) -> Callable:
     for o in opts:
         f = o(f)
     return f
+
+
+def _load_hardware_profile(ctx: click.Context, param: click.Parameter,
+                           value: str | None) -> Any:
+    """--hardware callback: the validated profile, so a bad profile fails before any run."""
+    if value is None:
+        return None
+    from ekstretch.hardware.profile import ProfileError, load_profile
+
+    try:
+        return load_profile(value)
+    except ProfileError as exc:
+        raise click.BadParameter(str(exc), ctx=ctx, param=param) from None
+
+
+def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
+    """The instrument for --backend/--hardware, with device failures as clear CLI errors."""
+    from ekstretch.hardware.base import HardwareError
+    from ekstretch.protocols.backend import make_instrument
+
+    if backend == "micromanager" and hardware is None:
+        raise click.UsageError("--backend micromanager needs --hardware PROFILE "
+                               "(a TOML file, or the built-in 'twin')")
+    if backend != "micromanager" and hardware is not None:
+        raise click.UsageError(f"--hardware applies to --backend micromanager, not {backend!r}")
+    if backend == "sim":
+        return make_instrument(settings, backend)
+    try:
+        return make_instrument(settings, backend, hardware=hardware)
+    except (HardwareError, ValueError) as exc:
+        raise click.ClickException(f"cannot open hardware {hardware.name!r}: {exc}") from None
 
 
 def timing_overrides(frame_ms: float | None, exposure_ms: float | None) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from ekstretch.commands.experiment import (
     finish,
     fit_time_step,
     obtain_calibration,
+    open_instrument,
     timing_overrides,
 )
 
@@ -84,13 +85,12 @@ class StretchProgress:
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (a new run).")
 def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage, gain,
-            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, backend,
+            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, hardware, backend,
             calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
     """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
     dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
     from ekstretch.control.controllers import make_controller
     from ekstretch.data.dataset import DatasetError, RunDataset
-    from ekstretch.protocols.backend import make_instrument
     from ekstretch.protocols.stretch import (
         StretchParams,
         expected_intensity_adu,
@@ -116,7 +116,7 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
         p = StretchParams(**meta["params"])
         total_s = float(meta["duration_s"])
         timing_mode = meta["timing"]
-        ins = make_instrument(s, meta.get("backend", "sim"))
+        ins = open_instrument(s, meta.get("backend", "sim"), hardware)
     else:
         base = build_settings(preset or "t4", config_path, seed)
         ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
@@ -140,7 +140,7 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
             max_jump_um=s.tracking.jump_um,
         )
-        ins = make_instrument(s, backend)
+        ins = open_instrument(s, backend, hardware)
         try:
             cal = obtain_calibration(ins, s, calibration_path, as_json)
         except BaseException:

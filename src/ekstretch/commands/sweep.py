@@ -20,6 +20,7 @@ from ekstretch.commands.experiment import (
     finish,
     fit_time_step,
     obtain_calibration,
+    open_instrument,
     save_trajectory,
     timing_overrides,
 )
@@ -55,13 +56,12 @@ def parse_gains(text: str) -> list[float]:
               show_default=True, help="Hold time per gain, s.")
 @experiment_options
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
+def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware, backend,
           calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
     """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain: the trap
     summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories."""
     from ekstretch.analysis.spectra import ringing_frequency_hz
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.protocols.backend import make_instrument
     from ekstretch.protocols.trap import TrapParams, run_trap
 
     gain_list = parse_gains(gains)
@@ -72,7 +72,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, backend,
     s = build_settings(preset, config_path, seed, **ov)
     out_dir = prepare_out_dir(out)
     (out_dir / "trajectories").mkdir(exist_ok=True)
-    ins = make_instrument(s, backend)
+    ins = open_instrument(s, backend, hardware)
     rows = []
     stop_reason = "completed"
     error = None

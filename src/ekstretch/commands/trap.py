@@ -18,6 +18,7 @@ from ekstretch.commands.experiment import (
     finish,
     fit_time_step,
     obtain_calibration,
+    open_instrument,
     save_trajectory,
     timing_overrides,
 )
@@ -33,13 +34,12 @@ from ekstretch.commands.experiment import (
               show_default=True, help="Hold time once trapped, s.")
 @experiment_options
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-def trap(preset, config_path, seed, voltage, gain, duration, as_json, backend, calibration_path,
-         controller, exposure_ms, frame_ms, timing, out) -> None:
+def trap(preset, config_path, seed, voltage, gain, duration, as_json, hardware, backend,
+         calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
     """Trap one object at the stagnation point and hold it; writes summary.json and
     trajectory.parquet (one row per frame) into --out."""
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
-    from ekstretch.protocols.backend import make_instrument
     from ekstretch.protocols.trap import TrapParams, run_trap
 
     base = build_settings(preset, config_path, seed)
@@ -48,7 +48,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, backend, c
                "control.timing": timing, "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
     out_dir = prepare_out_dir(out)
-    ins = make_instrument(s, backend)
+    ins = open_instrument(s, backend, hardware)
     try:
         cal = obtain_calibration(ins, s, calibration_path, as_json)
         cal.to_json(out_dir / "calibration.json")

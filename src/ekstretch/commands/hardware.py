@@ -1,0 +1,154 @@
+"""``ekstretch hardware check PROFILE``: open each device, dry-run at 0 V, measure latency."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import click
+import numpy as np
+
+from ekstretch.commands.common import build_settings, settings_options
+
+
+@click.group()
+def hardware() -> None:
+    """Real hardware: Micro-Manager cameras and NI-DAQ outputs from a hardware profile."""
+
+
+@hardware.command("check")
+@click.argument("profile")
+@settings_options
+@click.option("--duration", type=click.FloatRange(min=0.1, max=600), default=2.0,
+              show_default=True, help="Length of the 0 V dry run, s.")
+@click.option("--roi-px", type=click.IntRange(min=8), default=None,
+              help="Side of the centred camera ROI for the dry run (default: tracking ROI).")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON.")
+def check(profile: str, preset: str | None, config_path: str | None, seed: int | None,
+          duration: float, roi_px: int | None, as_json: bool) -> None:
+    """Check a hardware profile (a TOML file, or the built-in 'twin').
+
+    Opens the voltage outputs (0 V) and the camera, runs the frame loop for --duration with
+    both outputs held at 0 V, and reports the camera-to-output latency: from a frame reaching
+    the host to the write of the voltages computed from it (median, p99, histogram).
+    Exit status 1 if a device fails or the dry run does not complete.
+    """
+    from ekstretch.hardware.base import HardwareError
+    from ekstretch.hardware.profile import ProfileError, load_profile
+    from ekstretch.protocols.backend import make_instrument
+
+    try:
+        prof = load_profile(profile)
+    except ProfileError as exc:
+        raise click.BadParameter(str(exc), param_hint="PROFILE") from None
+    s = build_settings(preset, config_path, seed)
+    lines = [f"hardware profile {prof.name!r}: {prof.description or '(no description)'}"]
+    result: dict[str, Any] = {"profile": prof.name, "ok": False}
+    try:
+        ins = make_instrument(s, "micromanager", hardware=prof)
+    except (HardwareError, ValueError) as exc:
+        result["error"] = str(exc)
+        _report(result, lines + [f"  FAIL  open devices: {exc}"], as_json)
+        raise SystemExit(1) from None
+    try:
+        result.update(_dry_run(ins, s, duration, roi_px))
+    finally:
+        ins.close()
+    result["outputs_zeroed"] = tuple(getattr(ins.output, "v", (0.0, 0.0))) == (0.0, 0.0)
+    result["ok"] = bool(result["stop_reason"] == "duration" and result["frames"] > 0
+                        and result["outputs_zeroed"])
+    lines += _describe(result)
+    _report(result, lines, as_json)
+    if not result["ok"]:
+        raise SystemExit(1)
+
+
+def _dry_run(ins: Any, settings: Any, duration: float, roi_px: int | None) -> dict[str, Any]:
+    """Run the frame loop at 0 V; per-frame latencies and camera statistics."""
+    from ekstretch.control.loop import Command, FrameLoop, LoopSettings, Observation
+
+    cam, out, clock = ins.camera, ins.output, ins.clock
+    h, w = cam.sensor_shape
+    side = min(roi_px or settings.tracking.roi_px, h, w)
+    cam.set_roi((w - side) // 2, (h - side) // 2, side, side)
+    ts = settings.timing
+    cam.set_exposure(ts.exposure_s, ts.frame_s)
+    host_ms: list[float] = []
+    total_ms: list[float] = []
+    t_avail: list[float] = []
+
+    def on_frame(frame: Any, obs: Any, cmd: Any) -> None:
+        t = clock.now()
+        host_ms.append((t - frame.t_available_s) * 1e3)
+        total_ms.append((t - frame.t_exposure_end_s) * 1e3)
+        t_avail.append(frame.t_available_s)
+
+    loop = FrameLoop(cam, out, clock,
+                     LoopSettings(frame_s=ts.frame_s, watchdog_frames=max(
+                         settings.control.watchdog_frames, 1.0 / ts.frame_s)),
+                     tracker=lambda frame: Observation(found=False), on_frame=on_frame)
+    res = loop.run(lambda frame, obs: Command(0.0, 0.0, "dry-run"),
+                   until_s=clock.now() + duration)
+    host = np.asarray(host_ms)
+    period = float(np.median(np.diff(t_avail))) if len(t_avail) > 2 else math.nan
+    edges = np.array([0, 0.25, 0.5, 1, 2, 5, 10, 20, 50, np.inf])
+    counts, _ = np.histogram(host, bins=edges) if host.size else (np.zeros(9, int), None)
+    return {
+        "camera": getattr(cam, "label", type(cam).__name__),
+        "sensor_px": list(cam.sensor_shape),
+        "pixel_um": cam.pixel_um,
+        "roi": list(cam.roi),
+        "exposure_s": ts.exposure_s,
+        "frame_s": ts.frame_s,
+        "readout_latency_s": float(getattr(cam, "readout_latency_s", math.nan)),
+        "v_max_V": out.v_max_V,
+        "stop_reason": res.stop_reason,
+        "error": res.error,
+        "frames": res.frames,
+        "frame_period_measured_s": period,
+        "dropped_frames": res.dropped_frames,
+        "buffer_overflows": int(getattr(cam, "buffer_overflows", 0)),
+        "latency_median_ms": float(np.median(host)) if host.size else math.nan,
+        "latency_p99_ms": float(np.percentile(host, 99)) if host.size else math.nan,
+        "latency_max_ms": float(host.max()) if host.size else math.nan,
+        "exposure_end_to_write_median_ms": float(np.median(total_ms)) if total_ms else math.nan,
+        "latency_histogram_edges_ms": [float(e) for e in edges[:-1]],
+        "latency_histogram_counts": [int(c) for c in counts],
+    }
+
+
+def _describe(r: dict[str, Any]) -> list[str]:
+    ok = "ok  " if r["ok"] else "FAIL"
+    out = [
+        f"  ok    outputs: open, zeroed, limit 0…{r['v_max_V']:g} V",
+        f"  ok    camera {r['camera']!r}: sensor {r['sensor_px'][1]}×{r['sensor_px'][0]} px, "
+        f"{r['pixel_um']:.4g} µm/px, ROI {r['roi']}, exposure {r['exposure_s'] * 1e3:g} ms, "
+        f"readout {r['readout_latency_s'] * 1e3:.3g} ms",
+        f"  {ok}  dry run at 0 V: {r['frames']} frames, period "
+        f"{r['frame_period_measured_s'] * 1e3:.2f} ms (set {r['frame_s'] * 1e3:g} ms), "
+        f"dropped {r['dropped_frames']}, buffer overflows {r['buffer_overflows']}, "
+        f"stop: {r['stop_reason']}" + (f" ({r['error']})" if r["error"] else ""),
+        f"  loop latency (frame at host → voltages written): median "
+        f"{r['latency_median_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms, max "
+        f"{r['latency_max_ms']:.3f} ms; exposure end → written: median "
+        f"{r['exposure_end_to_write_median_ms']:.3f} ms",
+    ]
+    edges = r["latency_histogram_edges_ms"] + [math.inf]
+    counts = r["latency_histogram_counts"]
+    top = max(max(counts), 1)
+    for lo, hi, c in zip(edges[:-1], edges[1:], counts, strict=True):
+        label = f"{lo:g}–{hi:g} ms" if math.isfinite(hi) else f"≥ {lo:g} ms"
+        out.append(f"    {label:>12} {c:6d} {'█' * round(40 * c / top)}")
+    if not r["outputs_zeroed"]:
+        out.append("  FAIL  outputs not confirmed at 0 V after the run")
+    return out
+
+
+def _report(result: dict[str, Any], lines: list[str], as_json: bool) -> None:
+    if as_json:
+        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                 for k, v in result.items()}
+        click.echo(json.dumps(clean, indent=2, sort_keys=True))
+    else:
+        click.echo("\n".join(lines))

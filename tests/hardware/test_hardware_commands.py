@@ -1,0 +1,89 @@
+"""`hardware check twin` and `trap --backend micromanager --hardware twin`, in real time."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("pymmcore_plus")
+
+from ekstretch.commands.hardware import hardware  # noqa: E402
+from ekstretch.commands.trap import trap  # noqa: E402
+from ekstretch.config import load_settings  # noqa: E402
+from ekstretch.physics.microscope import SimulatedMicroscope  # noqa: E402
+from ekstretch.tracking.calibration import Calibration  # noqa: E402
+
+
+def test_hardware_check_twin() -> None:
+    res = CliRunner().invoke(hardware, ["check", "twin", "--duration", "1.5", "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.output)
+    assert r["ok"] and r["outputs_zeroed"] and r["stop_reason"] == "duration"
+    assert r["frames"] >= 15  # 35 ms frames for 1.5 s: ~43 on an idle machine
+    assert r["frame_period_measured_s"] == pytest.approx(0.035, rel=0.25)
+    assert 0 <= r["latency_median_ms"] <= r["latency_p99_ms"] <= r["latency_max_ms"]
+    assert r["latency_median_ms"] < 35.0
+    assert sum(r["latency_histogram_counts"]) == r["frames"]
+    human = CliRunner().invoke(hardware, ["check", "twin", "--duration", "0.5"])
+    assert human.exit_code == 0, human.output
+    assert "loop latency" in human.output and "p99" in human.output
+
+
+def test_hardware_check_reports_bad_profile(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[camera]\nkind = "micromanager"\nconfig = "missing.cfg"\n'
+                   'pixel_um = 0.2\n[output]\nv1_channel = "Dev1/ao0"\n'
+                   'v2_channel = "Dev1/ao1"\n')
+    res = CliRunner().invoke(hardware, ["check", str(bad), "--json"])
+    assert res.exit_code == 1
+    err = json.loads(res.output)["error"]
+    assert "nidaqmx" in err or "NI-DAQmx" in err or "missing.cfg" in err
+    res = CliRunner().invoke(hardware, ["check", str(tmp_path / "none.toml")])
+    assert res.exit_code == 2 and "not found" in res.output
+
+
+def truth_calibration(path: Path, seed: int) -> Path:
+    """calibration.json from the twin's true field (tests of the loop, not of calibration)."""
+    s = load_settings("bead190", overrides={"seed": seed})
+    mic = SimulatedMicroscope(s, inflow=False)
+    mu = abs(s.object.mobility_um2_per_V_s)
+    c = mic.field_coefficients
+    Calibration(stagnation_px=mic.stagnation_px, stagnation_sigma_px=(0.0, 0.0),
+                pixel_um=mic.pixel_um, strain_rate_per_s_per_V=c.strain_rate_per_V * mu,
+                drift_um_per_s_per_V=c.drift_per_V * mu, voltage_V=20.0, method="truth",
+                n_tracks=0, timestamp="2026-01-01T00:00:00Z",
+                software_version="test").to_json(path)
+    return path
+
+
+def test_trap_holds_a_bead_in_real_time_through_pymmcore_plus(tmp_path: Path) -> None:
+    cal = truth_calibration(tmp_path / "cal.json", seed=3)
+    cfg = tmp_path / "sample.toml"
+    cfg.write_text("[sample]\nconcentration_pM = 0.1\n")  # a bead near the centre soon
+    out = tmp_path / "run"
+    res = CliRunner().invoke(trap, [
+        "--backend", "micromanager", "--hardware", "twin", "--config", str(cfg),
+        "--seed", "3", "--duration", "3", "--calibration", str(cal), "--out", str(out),
+        "--json",
+    ])
+    assert res.exit_code == 0, res.output
+    sm = json.loads((out / "summary.json").read_text())
+    assert sm["backend"] == "micromanager"
+    assert sm["stop_reason"] == "completed" and sm["reached_hold"] and not sm["lost"]
+    assert sm["trapped_s"] >= 2.9
+    assert sm["sigma_x_um"] < 1.5  # held: free diffusion would spread far more in 3 s
+    assert (out / "trajectory.parquet").exists()
+
+
+def test_micromanager_backend_needs_a_profile(tmp_path: Path) -> None:
+    res = CliRunner().invoke(trap, ["--backend", "micromanager", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--hardware PROFILE" in res.output
+    res = CliRunner().invoke(trap, ["--hardware", "twin", "--out", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "--backend micromanager" in res.output
+    res = CliRunner().invoke(trap, ["--backend", "micromanager", "--hardware", "nope.toml",
+                                    "--out", str(tmp_path / "r3")])
+    assert res.exit_code == 2 and "not found" in res.output
+    assert not (tmp_path / "r3").exists()  # failed before anything ran
