@@ -342,3 +342,42 @@ def test_objects_leave_beyond_the_removal_radius(preset) -> None:
     mic.advance_to(0.002)
     assert keep in mic.objects
     assert gone not in mic.objects and diag not in mic.objects
+
+
+# ------------------------------------------------------------------ object bookkeeping
+
+
+def test_adding_an_object_leaves_the_others_where_they_are() -> None:
+    """Regression: add_object used to rebuild the packed state from stale positions, sending
+    every other object back to where it was at the last repack."""
+    mic = _still_bead()
+    first = mic.add_object(0.0, 0.0)
+    mic.write_voltages(40.0, 0.0)  # drift towards −x at ≈ 50 µm/s
+    for _ in range(20):
+        fr = mic.next_frame()
+    x_before = fr.truth.x_um[0]
+    assert x_before < -20.0
+    # the object's own position is current (device coordinates)
+    assert mic.objects[first].pos[0, 0] - mic.stagnation_um[0] < -20.0
+    mic.add_object(5.0, 5.0)
+    fr = mic.next_frame()
+    k = int(np.flatnonzero(fr.truth.object_id == first)[0])
+    assert fr.truth.x_um[k] < x_before  # kept drifting, did not jump back to 0
+    assert fr.truth.x_um[k] == pytest.approx(x_before, abs=5.0)
+
+
+def test_truth_lists_every_object_once_with_its_kind() -> None:
+    mic = _mic(roi=None)
+    a = mic.add_object(0.0, 0.0)
+    b = mic.add_object(2.0, 0.0, preset="lambda")
+    c = mic.add_object(-2.0, 0.0)
+    fr = mic.next_frame()
+    ids = list(fr.truth.object_id)
+    assert sorted(ids) == sorted([a, b, c])
+    kinds = dict(zip(ids, fr.truth.kind, strict=True))
+    assert kinds[a] == kinds[c] == "bead" and kinds[b] == "dna"
+    k = ids.index(b)
+    assert fr.truth.extension_um[k] > 0.1  # a coil has a finite projected extent
+    assert fr.truth.extension_um[ids.index(a)] == 0.0
+    mic.remove_object(b)
+    assert sorted(mic.next_frame().truth.object_id) == sorted([a, c])

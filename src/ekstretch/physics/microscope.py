@@ -18,10 +18,12 @@ stagnation point, which an asymmetric device moves off the geometric centre.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ekstretch.clock import VirtualClock
 from ekstretch.config import ObjectConfig, Settings, settings_for_preset
@@ -83,6 +85,8 @@ class SimFrame:
 
 @dataclass
 class _Packed:
+    """The objects stacked for the numba kernels (rebuilt when the set of objects changes)."""
+
     bead_idx: list[int] = field(default_factory=list)
     chain_idx: list[int] = field(default_factory=list)
     bead_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -90,6 +94,117 @@ class _Packed:
     bead_mu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     chain_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     chain_start: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    #: (q0, persistence, zeta, d_extra, mobility) per chain, float64
+    chain_params: tuple = field(default_factory=lambda: (np.zeros(0),) * 5)
+    end_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    # per object, beads first then chains (the truth order)
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    preset: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    broken: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    photons_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+# the chain integrator's defaults (step_chains' keyword defaults), used by the fused kernel
+_STEP_CHAINS_DEFAULTS = inspect.signature(dna.step_chains).parameters
+_SPRING_FRACTION = float(_STEP_CHAINS_DEFAULTS["spring_fraction"].default)
+_MAX_STRAIN = float(_STEP_CHAINS_DEFAULTS["max_strain"].default)
+_NO_SAMPLES = np.zeros((0, 0, 2))
+
+
+@njit(cache=True)
+def _step_piece(
+    bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta, d_extra,
+    chain_mu, kT, e, x0, y0, h, v1, v2, dt, n, rng, end_force, spring_fraction, max_strain,
+    stats, max_fraction_seen,
+):  # fmt: skip
+    """n steps of dt at (v1, v2): all beads (``step_beads_kernel``), then all chains
+    (``step_chains_kernel``) — the steps and draws of one ``step_beads`` + ``step_chains``."""
+    if n <= 0:
+        return
+    if bead_pos.shape[0] > 0:
+        brownian.step_beads_kernel(bead_pos, bead_d, bead_mu, e, x0, y0, h, v1, v2, dt, n, rng)
+    if chain_start.shape[0] > 1:
+        dna.step_chains_kernel(
+            chain_pos, chain_start, q0, persistence, zeta, d_extra, chain_mu, kT, e, x0, y0,
+            h, v1, v2, dt, n, rng, end_force, spring_fraction, max_strain, stats,
+            max_fraction_seen,
+        )
+
+
+@njit(cache=True)
+def _take_sample(k, bead_pos, chain_pos, bead_samples, chain_samples):
+    for b in range(bead_pos.shape[0]):
+        bead_samples[k, b, 0] = bead_pos[b, 0]
+        bead_samples[k, b, 1] = bead_pos[b, 1]
+    for b in range(chain_pos.shape[0]):
+        chain_samples[k, b, 0] = chain_pos[b, 0]
+        chain_samples[k, b, 1] = chain_pos[b, 1]
+
+
+@njit(cache=True)
+def _n_steps(s, e, dt_max):
+    """Steps for [s, e] as ``_integrate`` always chose them: ⌈(e − s)/dt_max⌉ (≥ 1)."""
+    return max(1, math.ceil((e - s) / dt_max - 1e-9))
+
+
+@njit(cache=True)
+def _step_pieces_kernel(
+    bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta, d_extra,
+    chain_mu, kT, e, x0, y0, h, seg, sample_t, sample_offset, dt_max, rng, end_force,
+    spring_fraction, max_strain, stats, max_fraction_seen, bead_samples, chain_samples,
+):  # fmt: skip
+    """Advance beads and chains through constant-voltage segments ``seg`` (m, 4) =
+    (start, end, v1, v2), split at the increasing ``sample_t``; at sample time j the positions
+    are copied into blur sample ``sample_offset + j``. Each piece takes ⌈length/dt_max⌉ equal
+    steps — the same pieces, steps and random draws as one integration call per piece."""
+    j = 0
+    n_samples = sample_t.shape[0]
+    for i in range(seg.shape[0]):
+        s = seg[i, 0]
+        t1 = seg[i, 1]
+        v1 = seg[i, 2]
+        v2 = seg[i, 3]
+        while j < n_samples and sample_t[j] <= t1:
+            tm = sample_t[j]
+            if tm > s:
+                n = _n_steps(s, tm, dt_max)
+                _step_piece(
+                    bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta,
+                    d_extra, chain_mu, kT, e, x0, y0, h, v1, v2, (tm - s) / n, n, rng,
+                    end_force, spring_fraction, max_strain, stats, max_fraction_seen,
+                )
+                s = tm
+            _take_sample(sample_offset + j, bead_pos, chain_pos, bead_samples, chain_samples)
+            j += 1
+        if t1 > s:
+            n = _n_steps(s, t1, dt_max)
+            _step_piece(
+                bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta,
+                d_extra, chain_mu, kT, e, x0, y0, h, v1, v2, (t1 - s) / n, n, rng, end_force,
+                spring_fraction, max_strain, stats, max_fraction_seen,
+            )
+
+
+@njit(cache=True)
+def _bead_outputs(bead_samples, ox, oy, pixel_um, half_w, half_h, roi_x0, roi_y0, photons,
+                  xy_out, ph_out, tx, ty):  # fmt: skip
+    """Blur samples of beads → emitters in ROI px (sample-major, as
+    ``device_to_sensor_px(...) − roi origin``) with ``photons`` each, and the exposure-averaged
+    positions (running sum of sample/k, in sample order)."""
+    k = bead_samples.shape[0]
+    nb = bead_samples.shape[1]
+    for kk in range(k):
+        for b in range(nb):
+            x = bead_samples[kk, b, 0]
+            y = bead_samples[kk, b, 1]
+            col = (x - ox) / pixel_um + half_w
+            row = (y - oy) / pixel_um + half_h
+            xy_out[kk * nb + b, 0] = col - roi_x0
+            xy_out[kk * nb + b, 1] = row - roi_y0
+            ph_out[kk * nb + b] = photons[b]
+            tx[b] += x / k
+            ty[b] += y / k
 
 
 class SimulatedMicroscope:
@@ -126,6 +241,13 @@ class SimulatedMicroscope:
             arm_resistance_factors=tuple(g.arm_resistance_factors),
         )
         self.field: FieldGrid = solve_field(self.geometry)
+        self._fx0 = float(self.field.x0_um)
+        self._fy0 = float(self.field.y0_um)
+        self._fh = float(self.field.h_um)
+        self._kT = float(dev.kT_pN_um)
+        #: chain integrator counters (sub-steps, rejections, Newton iterations, failures)
+        self._chain_stats = np.zeros(4, dtype=np.int64)
+        self._chain_max_fraction = np.zeros(1)
         coeffs = linear_coefficients(self.field)
         self.field_coefficients = coeffs
         #: true stagnation point (V1 = V2), device µm
@@ -167,6 +289,7 @@ class SimulatedMicroscope:
         self._pending_arrivals: list[np.ndarray] = []
         self._packed = _Packed()
         self._dirty = True
+        self._far_checked: tuple | None = None
         self.world_t_s = self.clock.now()
         # camera state
         self.exposure_s = settings.timing.exposure_s
@@ -379,16 +502,23 @@ class SimulatedMicroscope:
 
     # ------------------------------------------------------------------ packing
     def _sync_back(self) -> None:
+        """Copy packed positions into the objects (a no-op while they are views into the
+        packed arrays, kept for safety)."""
         p = self._packed
         if self._dirty:
             return
         for k, oid in enumerate(p.bead_idx):
-            self.objects[oid].pos[0] = p.bead_pos[k]
+            pos = self.objects[oid].pos
+            if not np.shares_memory(pos, p.bead_pos):
+                pos[0] = p.bead_pos[k]
         for k, oid in enumerate(p.chain_idx):
-            s, e = p.chain_start[k], p.chain_start[k + 1]
-            self.objects[oid].pos[:] = p.chain_pos[s:e]
+            pos = self.objects[oid].pos
+            if not np.shares_memory(pos, p.chain_pos):
+                pos[:] = p.chain_pos[p.chain_start[k] : p.chain_start[k + 1]]
 
     def _pack(self) -> None:
+        """Stack the objects' positions and parameters into arrays for the kernels; each
+        object's ``pos`` then becomes a view into the packed positions, so it stays current."""
         if not self._dirty:
             return
         p = _Packed()
@@ -406,57 +536,119 @@ class SimulatedMicroscope:
         if chains:
             p.chain_pos = np.ascontiguousarray(np.concatenate([c.pos for c in chains]))
             p.chain_start = np.cumsum([0] + [len(c.pos) for c in chains]).astype(np.int64)
+            ca = dna.chain_arrays([c.chain for c in chains])
+            self._chain_arrays = ca
+            self._chain_mu = np.array([c.mobility for c in chains], dtype=np.float64)
+            p.chain_params = tuple(
+                np.ascontiguousarray(a, dtype=np.float64)
+                for a in (ca.q0, ca.persistence, ca.zeta, ca.d_extra, self._chain_mu)
+            )
         else:
             p.chain_pos = np.zeros((0, 2))
             p.chain_start = np.zeros(1, dtype=np.int64)
-        if chains:
-            self._chain_arrays = dna.chain_arrays([c.chain for c in chains])
-            self._chain_mu = np.array([c.mobility for c in chains], dtype=np.float64)
+            p.chain_params = (np.zeros(0),) * 5
+        for k, b in enumerate(beads):
+            b.pos = p.bead_pos[k : k + 1]
+        for k, c in enumerate(chains):
+            c.pos = p.chain_pos[p.chain_start[k] : p.chain_start[k + 1]]
+        p.end_force = np.zeros((len(chains), 2))
+        ids = p.bead_idx + p.chain_idx
+        objs = [self.objects[i] for i in ids]
+        p.ids = np.array(ids, dtype=np.int64)
+        p.kind = np.array([o.kind for o in objs], dtype=object)
+        p.preset = np.array([o.preset for o in objs], dtype=object)
+        p.broken = np.array([o.broken for o in objs], dtype=bool)
+        p.photons_per_s = np.array([o.photons_per_s for o in objs], dtype=np.float64)
         self._packed = p
         self._dirty = False
 
     # ------------------------------------------------------------------ dynamics
-    def _integrate(self, t1: float, freeze: bool = False) -> None:
+    @staticmethod
+    def _pieces(segs, sample_times) -> list[tuple[float, float, float, float, int]]:
+        """Constant-voltage pieces (start, end, v1, v2, sample) of segments split at the
+        (increasing) sample_times; ``sample`` is the index of the blur sample taken at the end
+        of the piece, or −1 (the same split as ``_step_pieces_kernel``)."""
+        out = []
+        j = 0
+        n_samples = len(sample_times)
+        for s, e, v1, v2 in segs:
+            while j < n_samples and sample_times[j] <= e:
+                tm = sample_times[j]
+                if tm > s:
+                    out.append((s, tm, v1, v2, j))
+                    s = tm
+                else:  # a sample at the start of the piece: nothing to integrate
+                    out.append((s, s, v1, v2, j))
+                j += 1
+            if e > s:
+                out.append((s, e, v1, v2, -1))
+        return out
+
+    def _step_segments(self, seg, sample_t, sample_offset, bead_samples, chain_samples) -> None:
+        """Advance the packed world through segments ``seg`` (m, 4) in one kernel call."""
+        p = self._packed
+        q0, persistence, zeta, d_extra, chain_mu = p.chain_params
+        _step_pieces_kernel(
+            p.bead_pos, p.bead_d, p.bead_mu, p.chain_pos, p.chain_start, q0, persistence,
+            zeta, d_extra, chain_mu, self._kT, self.field.e, self._fx0, self._fy0, self._fh,
+            seg, sample_t, sample_offset, self.settings.timing.dt_s, self.rng, p.end_force,
+            _SPRING_FRACTION, _MAX_STRAIN, self._chain_stats, self._chain_max_fraction,
+            bead_samples, chain_samples,
+        )  # fmt: skip
+
+    def _integrate(self, t1: float, freeze: bool = False, sample_times=(),
+                   bead_samples=None, chain_samples=None, segs=None) -> None:
         """Advance the world from world_t_s to t1 under the scheduled voltages.
 
         With ``freeze`` (inside an exposure) no object enters or leaves, so the samples of one
-        exposure all describe the same set of objects."""
-        dt_max = self.settings.timing.dt_s
-        for s, e, v1, v2 in self.voltages.segments(self.world_t_s, t1):
-            self._arrivals(e - s, v1, v2, freeze)
+        exposure all describe the same set of objects; positions at ``sample_times`` are
+        written to ``bead_samples``/``chain_samples`` (K, n, 2). ``segs``: the schedule's
+        segments from world time to t1, if already known."""
+        if segs is None:
+            segs = self.voltages.segments(self.world_t_s, t1) if t1 > self.world_t_s else []
+        if bead_samples is None:
+            bead_samples = chain_samples = _NO_SAMPLES
+        if segs and (self._draws_arrivals() or self._pending_arrivals):
+            # arrivals are drawn piece by piece, interleaved with the dynamics
+            for s, e, v1, v2, j in self._pieces(segs, sample_times):
+                self._arrivals(e - s, v1, v2, freeze)
+                self._pack()
+                self._step_segments(
+                    np.array([[s, e, v1, v2]]), np.array([e] if j >= 0 else []), max(j, 0),
+                    bead_samples, chain_samples,
+                )
+                self.world_t_s = e
+        elif segs:
             self._pack()
-            n = max(1, math.ceil((e - s) / dt_max - 1e-9))
-            dt = (e - s) / n
-            p = self._packed
-            f = self.field
-            if len(p.bead_idx):
-                brownian.step_beads(p.bead_pos, p.bead_d, p.bead_mu, f, v1, v2, dt, n, self.rng)
-            if len(p.chain_idx):
-                ca = self._chain_arrays
-                dna.step_chains(p.chain_pos, p.chain_start, ca.q0, ca.persistence, ca.zeta,
-                                ca.d_extra, self._chain_mu, self.settings.device.kT_pN_um, f,
-                                v1, v2, dt, n, self.rng)
-            self.world_t_s = e
-        self.world_t_s = t1
+            self._step_segments(np.array(segs, dtype=np.float64),
+                                np.asarray(sample_times, dtype=np.float64), 0, bead_samples,
+                                chain_samples)
+        self.world_t_s = t1  # (as before: may step back by rounding when t1 ≈ world time)
         if not freeze:
             self._arrivals(0.0, 0.0, 0.0, False)
             self._remove_far()
 
+    def _draws_arrivals(self) -> bool:
+        return bool(self.inflow and self.density_per_um3 > 0)
+
     def _remove_far(self) -> None:
         self._pack()
         p = self._packed
-        gone = []
-        for k, oid in enumerate(p.bead_idx):
-            if np.hypot(*p.bead_pos[k]) > _REMOVE_BEYOND_UM:
-                gone.append(oid)
-        for k, oid in enumerate(p.chain_idx):
-            c = p.chain_pos[p.chain_start[k]:p.chain_start[k + 1]].mean(axis=0)
-            if np.hypot(*c) > _REMOVE_BEYOND_UM:
-                gone.append(oid)
-        if gone:
+        if not p.ids.size or self._far_checked == (p, self.world_t_s):
+            return  # nothing to check, or nothing moved or arrived since the last check
+        self._far_checked = (p, self.world_t_s)
+        far = np.zeros(p.ids.size, dtype=bool)
+        nb = len(p.bead_idx)
+        if nb:
+            far[:nb] = np.hypot(p.bead_pos[:, 0], p.bead_pos[:, 1]) > _REMOVE_BEYOND_UM
+        if len(p.chain_idx):
+            st = p.chain_start
+            com = np.add.reduceat(p.chain_pos, st[:-1], axis=0) / np.diff(st)[:, None]
+            far[nb:] = np.hypot(com[:, 0], com[:, 1]) > _REMOVE_BEYOND_UM
+        if far.any():
             self._sync_back()
-            for oid in gone:
-                del self.objects[oid]
+            for oid in p.ids[far]:
+                del self.objects[int(oid)]
             self._dirty = True
 
     def advance_to(self, t_s: float) -> None:
@@ -468,6 +660,7 @@ class SimulatedMicroscope:
     # ------------------------------------------------------------------ imaging
     def _snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions of all beads and chain beads now: (bead_pos, chain_pos) copies."""
+        self._pack()
         p = self._packed
         return p.bead_pos.copy(), p.chain_pos.copy()
 
@@ -506,86 +699,115 @@ class SimulatedMicroscope:
 
     def _expose(self, t_start: float, t_end: float) -> tuple[np.ndarray, FrameTruth]:
         k = self.settings.timing.blur_samples
-        edges = np.linspace(t_start, t_end, k + 1)
-        mids = 0.5 * (edges[:-1] + edges[1:])
-        bead_samples, chain_samples = [], []
+        # midpoints of np.linspace(t_start, t_end, k + 1), computed the same way
+        step = (t_end - t_start) / k
+        edges = [i * step + t_start for i in range(k)] + [t_end]
+        mids = [0.5 * (edges[i] + edges[i + 1]) for i in range(k)]
         self._integrate(t_start)
-        # before integrating through the exposure: segments() forgets the history it passes
-        v1m, v2m = self.voltages.mean(t_start, t_end)
-        for tm in mids:
-            self._integrate(tm, freeze=True)
-            self._pack()
-            b, c = self._snapshot()
-            bead_samples.append(b)
-            chain_samples.append(c)
-        self._integrate(t_end, freeze=True)
+        # the exposure's voltage segments, read before integrating through them (segments()
+        # forgets the history it passes); their time average is VoltageSchedule.mean's
+        segs = self.voltages.segments(t_start, t_end)
+        if segs:
+            total = sum(e - s for s, e, _, _ in segs)
+            v1m = sum((e - s) * a for s, e, a, _ in segs) / total
+            v2m = sum((e - s) * b for s, e, _, b in segs) / total
+        else:
+            v1m, v2m = self.voltages.at(t_start)
         self._pack()
         p = self._packed
+        nb = len(p.bead_idx)
+        nc = len(p.chain_idx)
+        bead_samples = np.empty((k, nb, 2))
+        chain_samples = np.empty((k, p.chain_pos.shape[0], 2))
+        self._integrate(t_end, freeze=True, sample_times=mids, bead_samples=bead_samples,
+                        chain_samples=chain_samples, segs=segs)
         x0, y0, w, h = self.roi
         exp_s = t_end - t_start
         bleach_rate = self.settings.device.optics.photobleach_rate_per_s
-        # emitters, in ROI pixel coordinates
-        xs, ys, ph = [], [], []
-        ids = p.bead_idx + p.chain_idx
-        for kk in range(k):
-            if len(p.bead_idx):
-                bright = np.array(
-                    [self.objects[i].photons_per_s for i in p.bead_idx]
-                ) * np.exp(-bleach_rate * np.array([self.objects[i].illuminated_s
-                                                    for i in p.bead_idx]))
-                col, row = self.device_to_sensor_px(bead_samples[kk][:, 0], bead_samples[kk][:, 1])
-                xs.append(col - x0)
-                ys.append(row - y0)
-                ph.append(bright * exp_s / k)
-            if len(p.chain_idx):
-                bright = np.array(
-                    [self.objects[i].photons_per_s for i in p.chain_idx]
-                ) * np.exp(-bleach_rate * np.array([self.objects[i].illuminated_s
-                                                    for i in p.chain_idx]))
-                exy, eph = optics.emitters_from_chains(
-                    chain_samples[kk], p.chain_start, bright * exp_s / k,
-                    spacing_um=0.4 * self.pixel_um,
+        objects = self.objects
+        illuminated = [objects[i].illuminated_s for i in p.bead_idx + p.chain_idx]
+        bright = p.photons_per_s * np.exp(-bleach_rate * np.array(illuminated))
+        # emitters in ROI pixel coordinates, sample by sample (beads, then chain emitters)
+        cam = self.settings.device.camera
+        ox, oy = cam.view_offset_um
+        half_w = cam.sensor_width_px / 2
+        half_h = cam.sensor_height_px / 2
+        tx = np.zeros(nb + nc)
+        ty = np.zeros(nb + nc)
+        if nb:
+            bead_xy = np.empty((k * nb, 2))
+            bead_ph = np.empty(k * nb)
+            _bead_outputs(bead_samples, float(ox), float(oy), self.pixel_um, half_w, half_h,
+                          float(x0), float(y0), bright[:nb] * exp_s / k, bead_xy, bead_ph,
+                          tx, ty)  # fmt: skip
+        if nc:
+            chain_ph = bright[nb:] * exp_s / k
+            spacing = 0.4 * self.pixel_um
+            if nb:
+                parts = [
+                    optics.emitters_from_chains(chain_samples[kk], p.chain_start, chain_ph,
+                                                spacing_um=spacing)
+                    for kk in range(k)
+                ]
+                cxy = np.concatenate([c for c, _ in parts])
+            else:  # all samples in one call: the samples' chains follow one another
+                n_all = p.chain_pos.shape[0]
+                starts = (p.chain_start[:-1][None, :] + n_all * np.arange(k)[:, None]).ravel()
+                starts = np.append(starts, k * n_all)
+                cxy, cph = optics.emitters_from_chains(
+                    chain_samples.reshape(k * n_all, 2), starts, np.tile(chain_ph, k),
+                    spacing_um=spacing,
                 )
-                col, row = self.device_to_sensor_px(exy[:, 0], exy[:, 1])
-                xs.append(col - x0)
-                ys.append(row - y0)
-                ph.append(eph)
-        if xs:
-            xy = np.column_stack([np.concatenate(xs), np.concatenate(ys)])[None, :, :]
-            photons = np.concatenate(ph)
+            cpx = np.empty_like(cxy)
+            cpx[:, 0] = (cxy[:, 0] - ox) / self.pixel_um + half_w
+            cpx[:, 0] -= x0
+            cpx[:, 1] = (cxy[:, 1] - oy) / self.pixel_um + half_h
+            cpx[:, 1] -= y0
+        if nb and nc:
+            xy_parts, ph_parts = [], []
+            e0 = 0
+            for kk in range(k):
+                m = parts[kk][0].shape[0]
+                xy_parts += [bead_xy[kk * nb : (kk + 1) * nb], cpx[e0 : e0 + m]]
+                ph_parts += [bead_ph[kk * nb : (kk + 1) * nb], parts[kk][1]]
+                e0 += m
+            exy = np.concatenate(xy_parts)
+            eph = np.concatenate(ph_parts)
+        elif nb:
+            exy, eph = bead_xy, bead_ph
+        elif nc:
+            exy, eph = cpx, cph
         else:
-            xy = np.zeros((1, 0, 2))
-            photons = np.zeros(0)
+            exy, eph = np.zeros((0, 2)), np.zeros(0)
         sigma_px = self.settings.device.optics.psf_sigma_um / self.pixel_um
-        expected = optics.render_expected(xy, photons, (h, w), sigma_px)
+        expected = optics.render_expected(exy[None], eph, (h, w), sigma_px)
         bg = self.settings.device.optics.background_photons_per_px_per_s * exp_s
         image = camera.expose(expected, self.sensor, exp_s, self.rng,
                               background_photons_per_px=bg, roi_origin=(x0, y0))
-        for o in self.objects.values():
+        for o in objects.values():
             o.illuminated_s += exp_s
         self._arrivals(0.0, 0.0, 0.0, False)
-        # truth, exposure-averaged
+        # truth, exposure-averaged (running sums in sample order)
         sx, sy = self.stagnation_um
-        n_obj = len(ids)
-        tx = np.zeros(n_obj)
-        ty = np.zeros(n_obj)
-        text = np.zeros(n_obj)
-        nb = len(p.bead_idx)
-        for kk in range(k):
-            if nb:
-                tx[:nb] += bead_samples[kk][:, 0] / k
-                ty[:nb] += bead_samples[kk][:, 1] / k
-            for j in range(len(p.chain_idx)):
-                seg = chain_samples[kk][p.chain_start[j]:p.chain_start[j + 1]]
-                tx[nb + j] += seg[:, 0].mean() / k
-                ty[nb + j] += seg[:, 1].mean() / k
-                text[nb + j] += (seg[:, 0].max() - seg[:, 0].min()) / k
-        objs = [self.objects[i] for i in ids]
+        text = np.zeros(nb + nc)
+        if nc:
+            mx = np.empty((k, nc))
+            my = np.empty((k, nc))
+            for j in range(nc):
+                seg = chain_samples[:, p.chain_start[j] : p.chain_start[j + 1]]
+                mx[:, j] = seg[:, :, 0].mean(axis=1)
+                my[:, j] = seg[:, :, 1].mean(axis=1)
+            st = p.chain_start[:-1]
+            span = (np.maximum.reduceat(chain_samples[:, :, 0], st, axis=1)
+                    - np.minimum.reduceat(chain_samples[:, :, 0], st, axis=1))
+            tx[nb:] = np.cumsum(mx / k, axis=0)[-1]
+            ty[nb:] = np.cumsum(my / k, axis=0)[-1]
+            text[nb:] = np.cumsum(span / k, axis=0)[-1]
         truth = FrameTruth(
-            object_id=np.array(ids, dtype=np.int64),
-            kind=np.array([o.kind for o in objs], dtype=object),
-            preset=np.array([o.preset for o in objs], dtype=object),
-            broken=np.array([o.broken for o in objs], dtype=bool),
+            object_id=p.ids.copy(),
+            kind=p.kind.copy(),
+            preset=p.preset.copy(),
+            broken=p.broken.copy(),
             x_um=tx - sx,
             y_um=ty - sy,
             extension_um=text,
