@@ -29,7 +29,7 @@ def test_bead_held_at_20V_with_sub_micron_sigma(twin):
     hold = run.records["phase"] == "hold"
     assert len(np.unique(run.records["true_id"][hold])) == 1
     err = run.records["x_um"][hold] - run.records["true_x_um"][hold]
-    assert np.sqrt(np.nanmean(err**2)) < 0.2
+    assert np.sqrt(np.nanmean(err**2)) < 0.05
     # the fitted diffusion coefficient is the configured one
     assert sm["diffusion_um2_per_s"] == pytest.approx(s.object.diffusion_um2_per_s, rel=0.15)
     assert ins.output.v == (0.0, 0.0)  # outputs at 0 V after the run

@@ -23,7 +23,10 @@ class Follower:
 
     Args:
         camera: the camera whose ROI is moved.
-        stagnation_px: calibrated stagnation point, sensor px (col, row).
+        stagnation_px: calibrated stagnation point, sensor px (col, row), in the continuous
+            convention of the camera model and the calibration (pixel (i, j) covers
+            [i, i+1) × [j, j+1)). The tracker works in index coordinates (pixel centres at
+            integers); the half-pixel shift is applied here, once.
         pixel_um: sample-plane pixel size, µm.
         search_px, roi_px: sides of the search frame and the tracking ROI, px.
         threshold: fixed threshold (ADU) or None (automatic per frame).
@@ -47,14 +50,15 @@ class Follower:
     last_candidates: list[Candidate] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        self.stagnation_index_px = (self.stagnation_px[0] - 0.5, self.stagnation_px[1] - 0.5)
         h, w = self.camera.sensor_shape
         search = RoiPolicy((h, w), (min(self.search_px, w), min(self.search_px, h)))
         self.roi_policy = RoiPolicy((h, w), (min(self.roi_px, w), min(self.roi_px, h)))
         self.tracker = RoiTracker(
-            self.stagnation_px, self.pixel_um, self.threshold, self.neighborhood,
+            self.stagnation_index_px, self.pixel_um, self.threshold, self.neighborhood,
             self.min_density, max_jump_um=self.max_jump_um, policy=self.roi_policy,
         )
-        self.search_roi: Roi = search.centred_on(*self.stagnation_px)
+        self.search_roi: Roi = search.centred_on(*self.stagnation_index_px)
 
     def to_search(self) -> None:
         """Forget the object and show the search frame."""
@@ -71,7 +75,7 @@ class Follower:
         if searching:
             if (w, h) != self.search_roi.as_tuple()[2:]:
                 return Observation(False, status="roi_switch")
-            st = (self.stagnation_px[0] - x0, self.stagnation_px[1] - y0)
+            st = (self.stagnation_index_px[0] - x0, self.stagnation_index_px[1] - y0)
             cands = find_candidates(
                 frame.image, st, self.pixel_um, self.threshold,
                 min_intensity=self.min_intensity, exclude_band_um=self.exclude_band_um,

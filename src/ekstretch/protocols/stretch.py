@@ -329,8 +329,9 @@ class StretchProtocol:
         if res is None or not getattr(res, "measurement", None):
             return False
         x0, y0 = frame.roi[:2]
-        st = (self.stagnation_px[0] - x0, self.stagnation_px[1] - y0)
-        cands = find_candidates(frame.image, st, self.pixel_um, self.threshold, min_pixels=20)
+        sx, sy = self.follower.stagnation_index_px
+        cands = find_candidates(frame.image, (sx - x0, sy - y0), self.pixel_um, self.threshold,
+                                min_pixels=20)
         if len(cands) < 2:
             return False
         bx, by, bw, bh = res.measurement.bbox  # sensor px
