@@ -295,6 +295,19 @@ def test_analysis_falls_back_to_velocimetry_without_streaks():
     assert cal.drift_um_per_s_per_V == pytest.approx(k_um, rel=0.03)
 
 
+def test_analysis_refuses_too_few_tracers():
+    rng = np.random.default_rng(22)
+    det = {g: flow_tracks(rng, xs=300.0, ys=300.0, eps=1.5, u0=-100.0 * dv, n_particles=3,
+                          n_frames=60)
+           for g, dv in ((0, 0.0), (1, 1.0), (2, -1.0))}
+    times = {g: {f: f * 0.035 for f in range(60)} for g in det}
+    with pytest.raises(CalibrationError, match="too few free tracer particles"):
+        analyse_calibration(np.zeros((600, 600)), det, times, {0: 0.0, 1: 1.0, 2: -1.0},
+                            roi=(0, 0, 600, 600), pixel_um=0.183,
+                            plan=CalibrationPlan(search_range_um=30 * 0.183),
+                            frame_s=0.035, exposure_s=0.035)
+
+
 # ============================================================================ twin
 @pytest.fixture(scope="module")
 def twin_run():
@@ -353,6 +366,18 @@ def test_outputs_zero_after_camera_failure(fail_after):
     assert out.writes >= 1
     if fail_after == 35:
         assert "movie +d" in seen
+
+
+def test_twin_without_tracers_fails_cleanly():
+    """At the experiment's low concentration there is nothing to calibrate on: a
+    CalibrationError, outputs at 0 V."""
+    s = load_settings(None, None, {"seed": 4, "sample": {"concentration_pM": 0.0}})
+    mic = SimulatedMicroscope(s)
+    cam, out = SimCamera(mic), SimVoltageOutput(mic)
+    with pytest.raises(CalibrationError):
+        run_calibration(cam, out, mic.clock, s, plan=_SHORT)
+    assert out.v == (0.0, 0.0)
+    assert mic.voltages.at(mic.clock.now() + 1e-5) == (0.0, 0.0)
 
 
 def test_plan_voltages_checked_before_any_write():

@@ -84,6 +84,8 @@ class CalibrationPlan:
         search_range_um: trackpy search range, µm.
         fit_radius_um: velocity vectors farther than this from the centre are not fitted, µm.
         min_track_frames: shortest track used, frames.
+        min_tracks: fewer tracks in the flow fit → CalibrationError (too few tracers).
+        max_sigma_um: a stagnation-point standard error above this → CalibrationError, µm.
         timeout_s: camera frame timeout, s.
     """
 
@@ -100,6 +102,8 @@ class CalibrationPlan:
     search_range_um: float = 6.0
     fit_radius_um: float = 40.0
     min_track_frames: int = 5
+    min_tracks: int = 30
+    max_sigma_um: float = 1.0
     timeout_s: float = 2.0
 
     @property
@@ -164,8 +168,8 @@ def run_calibration(
 
     Raises:
         ValueError: the plan's voltages exceed the output's range.
-        CalibrationError: neither the streak nor the velocimetry analysis succeeded, or the
-            step test gave no drift.
+        CalibrationError: the velocimetry failed, too few tracks (``plan.min_tracks``), a
+            stagnation-point error above ``plan.max_sigma_um``, or no positive drift.
         HardwareError: a device failed (outputs are zeroed first).
     """
     plan = plan or CalibrationPlan()
@@ -287,6 +291,11 @@ def analyse_calibration(
     centre = (streak_fit.x_px, streak_fit.y_px) if streak_fit is not None else None
     flow: FlowFit = fit_flow(samples, center_px=centre,
                              max_radius_px=plan.fit_radius_um / pixel_um)
+    if flow.n_tracks < plan.min_tracks:
+        raise CalibrationError(
+            f"only {flow.n_tracks} particle tracks (need {plan.min_tracks}): too few free "
+            "tracer particles in the field (raise their concentration or the movie duration)"
+        )
     drift, drift_se = drift_per_volt(flow, step_V, pixel_um)
     if not drift > 0:
         raise CalibrationError(
@@ -302,6 +311,11 @@ def analyse_calibration(
         method = "streak+velocimetry"
     x, sx, birge_x = combine_estimates(est_x)
     y, sy, birge_y = combine_estimates(est_y)
+    if max(sx, sy) * pixel_um > plan.max_sigma_um:
+        raise CalibrationError(
+            f"stagnation point uncertain by ({sx * pixel_um:.2g}, {sy * pixel_um:.2g}) µm "
+            f"(limit {plan.max_sigma_um:g} µm): more tracers or a longer movie needed"
+        )
     vs = plan.voltage_V
     return Calibration(
         stagnation_px=(x + ox, y + oy),
