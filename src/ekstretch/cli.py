@@ -8,6 +8,7 @@ from ekstretch import __version__
 from ekstretch.commands.bench import bench
 from ekstretch.commands.calibrate import calibrate
 from ekstretch.commands.config_show import config
+from ekstretch.commands.hardware import hardware
 from ekstretch.commands.simulate import simulate
 from ekstretch.commands.stretch import stretch
 from ekstretch.commands.sweep import sweep
@@ -30,6 +31,7 @@ main.add_command(stretch)
 main.add_command(track)
 main.add_command(bench)
 main.add_command(calibrate)
+main.add_command(hardware)
 
 if __name__ == "__main__":  # pragma: no cover
     main()
