@@ -123,12 +123,14 @@ def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
             return Calibration.load(path)
         except (OSError, ValueError) as exc:
             raise click.UsageError(f"cannot use --calibration {path}: {exc}") from None
-    from ekstretch.protocols.calibrate import run_calibration
+    from ekstretch.protocols.calibrate import calibrate_twin, run_calibration
     from ekstretch.tracking.calibration import CalibrationError
 
     if not quiet:
         click.echo("calibrating (no --calibration given) …", err=True)
     try:
+        if instrument.microscope is not None:  # the twin: calibrate on a tracer sample
+            return calibrate_twin(settings)
         return run_calibration(instrument.camera, instrument.output, instrument.clock, settings)
     except CalibrationError as exc:
         raise click.ClickException(

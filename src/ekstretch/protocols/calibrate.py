@@ -353,3 +353,36 @@ def analyse_calibration(
             **notes,
         },
     )
+
+
+def tracer_settings_for(settings: Settings) -> Settings:
+    """Settings of a tracer sample for calibrating the twin before an experiment.
+
+    The device (field, camera, electronics) is the experiment's, so the calibration transfers.
+    Bead experiments calibrate on their own beads at a raised concentration. DNA experiments
+    calibrate on 190 nm tracer beads given the DNA's electrokinetic mobility — the strain rate
+    and drift scale with mobility, so equal mobility gives the DNA's numbers, and simulating
+    hundreds of free chains for a streak image would cost minutes. (On a real device, calibrate
+    with the sample itself or with tracers of known, equal mobility.)
+    """
+    from ekstretch.config import settings_for_preset
+
+    s = copy.deepcopy(settings)
+    if s.object.kind == "dna":
+        bead = settings_for_preset("bead190", s)
+        s.object = bead.model_copy(update={"mobility_um2_per_V_s": s.object.mobility_um2_per_V_s})
+        s.sample.mixture = {}
+    return twin_tracer_settings(s)
+
+
+def calibrate_twin(settings: Settings, progress: ProgressCallback | None = None) -> Calibration:
+    """Calibrate a fresh twin of the same device loaded with tracers (see tracer_settings_for);
+    outputs at 0 V on every exit."""
+    from ekstretch.protocols.backend import make_instrument
+
+    cal_settings = tracer_settings_for(settings)
+    ins = make_instrument(cal_settings, "sim")
+    try:
+        return run_calibration(ins.camera, ins.output, ins.clock, cal_settings, progress=progress)
+    finally:
+        ins.close()
