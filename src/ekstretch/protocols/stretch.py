@@ -181,6 +181,11 @@ class StretchProtocol:
         if self.on_event is not None:
             self.on_event(t_s + self.t_offset_s, state, reason)
 
+    def shift_timers(self, dt_s: float) -> None:
+        """Leave ``dt_s`` out of the state timers (timeouts, equilibration), e.g. after a pause
+        (live control)."""
+        self._t_state += dt_s
+
     def _end_recording(self, outcome: str, t_s: float) -> None:
         m = self.molecule
         if m is not None and not math.isnan(m.t_stretch_s) and self.on_record_end is not None:
@@ -420,9 +425,16 @@ def run_stretch(
     timing: str = "asap",
     t_offset_s: float = 0.0,
     progress: Callable[[str, float, int], None] | None = None,
+    observer: Any = None,
 ) -> StretchRun:
     """Run the protocol for ``duration_s`` of experiment time, writing into ``dataset``
-    (a :class:`~ekstretch.data.dataset.RunDataset`); outputs at 0 V on every exit."""
+    (a :class:`~ekstretch.data.dataset.RunDataset`); outputs at 0 V on every exit.
+
+    ``observer`` (optional, a dashboard's :class:`ekstretch.dashboard.LiveHub`):
+    ``observer.attach(loop, protocol, controller)`` is called once before the run and returns
+    the policy to run (it may wrap ``loop.tracker`` and ``loop.on_frame``);
+    ``observer.on_event(t_s, state, reason)`` and ``observer.on_molecule(row)`` follow the
+    state transitions and finished molecules."""
     from ekstretch.analysis.stretching import extension_time_s
     from ekstretch.control.loop import FrameLoop, LoopSettings
 
@@ -433,6 +445,8 @@ def run_stretch(
     def on_event(t_s: float, state: str, reason: str) -> None:
         dataset.log("state", t_s=t_s, state=state, reason=reason,
                     molecule_id=proto.molecule.molecule_id if proto.molecule else None)
+        if observer is not None:
+            observer.on_event(t_s, state, reason)
 
     def on_record_start(m: MoleculeState, frame: Frame) -> None:
         shape = (frame.roi[3], frame.roi[2])
@@ -476,6 +490,8 @@ def run_stretch(
         rows.append(row)
         dataset.finish_molecule(current.pop("rec"), row)
         dataset.log("molecule", t_s=t_end_s, **{k: v for k, v in row.items()})
+        if observer is not None:
+            observer.on_molecule(row)
 
     proto = StretchProtocol(
         instrument.camera, tuple(calibration.stagnation_px), instrument.camera.pixel_um,
@@ -494,7 +510,8 @@ def run_stretch(
     )
     instrument.camera.set_exposure(ts.exposure_s, ts.frame_s)
     t0 = instrument.clock.now()
-    res = loop.run(proto.policy, until_s=t0 + duration_s, recorder=_NullRecorder())
+    policy = proto.policy if observer is None else observer.attach(loop, proto, controller)
+    res = loop.run(policy, until_s=t0 + duration_s, recorder=_NullRecorder())
     if "rec" in current:  # stopped mid-recording: keep what is there, mark it incomplete
         current["rec"].abandon()
         dataset.log("record_abandoned", t_s=instrument.clock.now() + t_offset_s,

@@ -151,6 +151,18 @@ class TrapProtocol:
         if gain is not None and hasattr(self.controller, "gain_V_per_um"):
             self.controller.gain_V_per_um = gain  # type: ignore[attr-defined]
 
+    # ------------------------------------------------------------------ external control
+    def set_gain(self, gain_V_per_um: float) -> None:
+        """Use this proportional gain from now on, in capture and hold (live control)."""
+        self._hold_gain = self._capture_gain = gain_V_per_um
+        self._set_gain(gain_V_per_um)
+
+    def shift_timers(self, dt_s: float) -> None:
+        """Leave ``dt_s`` out of the state timers (hold time, timeouts), e.g. after a pause."""
+        self._t_state += dt_s
+        if not math.isnan(self.t_hold_start_s):
+            self.t_hold_start_s += dt_s
+
     # ------------------------------------------------------------------ tracker
     def track(self, frame: Frame) -> Observation:
         """Find (SEARCH) or follow (CAPTURE/HOLD) the object in this frame."""
@@ -277,6 +289,7 @@ def run_trap(
     controller: Controller,
     timing: str = "asap",
     progress: Any = None,
+    observer: Any = None,
 ) -> TrapRun:
     """Run search → capture → hold on an instrument; outputs at 0 V on every exit.
 
@@ -289,6 +302,9 @@ def run_trap(
         controller: the hold controller.
         timing: 'asap' or 'frame'.
         progress: optional callable (state, t_s) called once per frame.
+        observer: optional live observer (a dashboard, :class:`ekstretch.dashboard.LiveHub`):
+            ``observer.attach(loop, protocol, controller)`` is called once before the run and
+            returns the policy to run; it may wrap ``loop.tracker`` and ``loop.on_frame``.
     """
     from ekstretch.control.loop import FrameLoop, LoopSettings
 
@@ -311,7 +327,8 @@ def run_trap(
     loop = FrameLoop(instrument.camera, instrument.output, instrument.clock, loop_settings,
                      proto.track, on_frame)
     instrument.camera.set_exposure(ts.exposure_s, ts.frame_s)
-    res = loop.run(proto.policy)
+    policy = proto.policy if observer is None else observer.attach(loop, proto, controller)
+    res = loop.run(policy)
     rec = res.records.columns()
     vs = params.vs_V
     strain = calibration.strain_rate_per_s_per_V * vs
