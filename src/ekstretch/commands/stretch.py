@@ -64,8 +64,9 @@ class StretchProgress:
 
 @click.command()
 @settings_options
-@click.option("--duration", default="10min", show_default=True,
-              help="Experiment time, e.g. 4h, 30min, 90s.")
+@click.option("--duration", default=None,
+              help="Experiment time, e.g. 4h, 30min, 90s (default 10min; with --resume: the "
+                   "run's planned total, or a new total).")
 @click.option("--search-voltage", type=click.FloatRange(min=0), default=20.0,
               show_default=True, help="Vs while searching and capturing, V.")
 @click.option("--stretch-voltage", type=click.FloatRange(min=0), default=50.0,
@@ -101,7 +102,7 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
-    total_s = parse_duration(duration)
+    total_s = parse_duration(duration or "10min")
     if resume_dir is not None:
         try:
             ds = RunDataset.resume(resume_dir)
@@ -114,7 +115,7 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
         s = s.model_copy(update={"seed": s.seed + 1000 * (meta["sessions"] - 1)})
         cal = Calibration.from_dict(meta["calibration"])
         p = StretchParams(**meta["params"])
-        total_s = float(meta["duration_s"])
+        total_s = float(meta["duration_s"]) if duration is None else total_s
         timing_mode = meta["timing"]
         ins = open_instrument(s, meta.get("backend", "sim"), hardware)
     else:

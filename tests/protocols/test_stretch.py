@@ -1,0 +1,143 @@
+"""The automated stretch protocol in the twin, and surviving a SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from conftest import write_truth_calibration
+
+from ekstretch.commands.stretch import parse_duration, stretch
+from ekstretch.control.controllers import ProportionalController
+from ekstretch.data.dataset import RunDataset
+from ekstretch.protocols.stretch import (
+    CAPTURE,
+    EQUILIBRATE,
+    RELEASE,
+    SCREEN,
+    SEARCH,
+    STRETCH,
+    StretchParams,
+    expected_intensity_adu,
+    run_stretch,
+    summarize_stretch,
+)
+
+
+def test_state_machine_records_stretched_molecules(twin, tmp_path):
+    s, ins, cal = twin("t4", seed=5)
+    ds = RunDataset.create(tmp_path / "run", {"seed": 5})
+    p = StretchParams(min_intensity=0.5 * expected_intensity_adu(s), equilibrate_s=2.0,
+                      min_extension_um=0.4 * s.object.contour_length_um)
+    run = run_stretch(ins, s, cal, p, ProportionalController(2.2, 20.0, 200.0), ds, 120.0)
+    ds.close()
+    assert run.summary["stop_reason"] == "duration"
+    assert ins.output.v == (0.0, 0.0)
+    mols = pd.read_parquet(tmp_path / "run" / "molecules.parquet")
+    done = mols[mols["outcome"] == "stretched"]
+    assert len(done) >= 3
+    assert list(mols["molecule_id"]) == list(range(1, len(mols) + 1))
+    # each stretched molecule reached the minimum extension and is the molecule the twin had
+    assert (done["max_extension_um"] > p.min_extension_um).all()
+    assert not done["true_switched"].any()
+    for mid in done["molecule_id"]:
+        traj = pd.read_parquet(tmp_path / "run" / "molecules" / f"mol_{mid:05d}" /
+                               "trajectory.parquet")
+        assert set(traj["phase"]) == {STRETCH}
+        assert np.all(np.diff(traj["t_s"]) > 0)
+    # the event log shows the protocol's path with reasons
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    states = [e["state"] for e in events if e["event"] == "state"]
+    first = states.index(STRETCH)
+    assert states[first - 4:first + 2] == [SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH,
+                                           RELEASE][: len(states[first - 4:first + 2])]
+    assert all(e["reason"] for e in events if e["event"] == "state")
+    sm = summarize_stretch(mols, 120.0)
+    assert sm["molecules"] == len(done)
+    assert 0.0 <= sm["intact_unperturbed_fraction"] <= 1.0
+
+
+@pytest.mark.parametrize(("text", "seconds"), [("4h", 14400), ("30min", 1800), ("90s", 90),
+                                               ("1h30m", 5400), ("12.5", 12.5)])
+def test_parse_duration(text, seconds):
+    assert parse_duration(text) == seconds
+
+
+def test_bad_duration_and_missing_out():
+    r = CliRunner().invoke(stretch, ["--duration", "soon", "--out", "x"])
+    assert r.exit_code != 0 and "4h" in r.output
+    r = CliRunner().invoke(stretch, ["--duration", "1min"])
+    assert r.exit_code != 0 and "--resume" in r.output
+
+
+def _event_kinds(path) -> list[str]:
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    return [json.loads(x)["event"] for x in lines if x.strip().endswith("}")]
+
+
+def _wait_for(pred, timeout_s: float) -> bool:
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        if pred():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp_path):
+    cal = write_truth_calibration(tmp_path / "cal.json", "t4", seed=7)
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "ekstretch.cli", "stretch", "--preset", "t4", "--seed", "7",
+           "--duration", "20min", "--equilibrate", "1", "--calibration", str(cal),
+           "--out", str(run_dir)]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        events = run_dir / "events.jsonl"
+
+        def recording_after_one_molecule() -> bool:
+            kinds = _event_kinds(events)
+            return "molecule" in kinds and kinds[-1] == "record_start"
+
+        assert _wait_for(recording_after_one_molecule, 240), "no molecule recorded in time"
+        proc.send_signal(signal.SIGKILL)  # mid-recording (checked from the log below)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = [json.loads(x) for x in events.read_text().splitlines() if x.strip().endswith("}")]
+    starts = [e["molecule_id"] for e in log if e["event"] == "record_start"]
+    finished = [e["molecule_id"] for e in log if e["event"] == "molecule"]
+    in_progress = [m for m in starts if m not in finished]
+    print("in progress at the kill:", in_progress)
+    before = pd.read_parquet(run_dir / "molecules.parquet")
+    n_before = len(before)
+    assert n_before >= 1 and (before["outcome"] == "stretched").all()
+    assert list(before["molecule_id"]) == finished  # every finished molecule is kept
+    # resume for a short while: ids continue, the killed molecule is marked incomplete
+    r = subprocess.run([sys.executable, "-m", "ekstretch.cli", "stretch", "--resume",
+                        str(run_dir), "--duration", "4min"], capture_output=True, text=True,
+                       env=env, timeout=400)
+    assert r.returncode == 0, r.stderr[-2000:]
+    after = pd.read_parquet(run_dir / "molecules.parquet")
+    ids = list(after["molecule_id"])
+    assert ids == sorted(ids) and len(set(ids)) == len(ids)
+    assert list(after["molecule_id"][:n_before]) == list(before["molecule_id"])
+    incomplete = after[after["outcome"] == "incomplete"]
+    assert list(incomplete["molecule_id"]) == in_progress  # the killed molecule, if any
+    assert all("incomplete" in f for f in incomplete["flags"])
+    assert len(after) > n_before + 1  # new molecules after the resume
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["sessions"] == 2
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["sessions"] == 2
