@@ -191,6 +191,35 @@ class StretchProtocol:
         if m is not None and not math.isnan(m.t_stretch_s) and self.on_record_end is not None:
             self.on_record_end(m, outcome, t_s + self.t_offset_s)
 
+    # ------------------------------------------------------------------ extension points
+    # (the defaults are the stretch protocol; the sort protocol overrides them)
+    def _screen_reject(self, level: float) -> str | None:
+        """Why a molecule of mean screen intensity ``level`` (ADU) is rejected, or None."""
+        p = self.params
+        if level >= p.min_intensity:
+            return None
+        return f"intensity {level:.0f} < {p.min_intensity:.0f}"
+
+    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str) -> Command:
+        """Fully stretched: end the recording and release."""
+        self._end_recording("stretched", t)
+        self._start_release(obs, t, reason)
+        return self._release_command(self.params)
+
+    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float) -> Command:
+        """Stretch timeout: end the recording and release."""
+        self._end_recording("timeout", t)
+        self._start_release(obs, t, "stretch timeout")
+        return self._release_command(self.params)
+
+    def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
+        """Command for states a subclass adds (after loss handling); None: not one of them."""
+        return None
+
+    def extra_row(self, m: MoleculeState) -> dict[str, Any]:
+        """Extra molecules.parquet columns for a finished molecule (none here)."""
+        return {}
+
     # ------------------------------------------------------------------ tracker
     def track(self, frame: Frame) -> Observation:
         """Search in SEARCH, follow the molecule otherwise."""
@@ -231,19 +260,22 @@ class StretchProtocol:
                 self._enter(SEARCH, t, f"lost in {self.state} ({obs.status})")
             return Command(p.search_V, p.search_V, SEARCH)
         m = self.molecule
+        other = self._policy_other(frame, obs, dt_state)
+        if other is not None:
+            return other
 
         if self.state == SCREEN:
             if obs.status == TrackStatus.OK.value and np.isfinite(obs.intensity):
                 m.screen_intensity.append(obs.intensity)
             if len(m.screen_intensity) >= p.screen_frames:
                 level = float(np.mean(m.screen_intensity))
-                if level >= p.min_intensity:
+                rejected = self._screen_reject(level)
+                if rejected is None:
                     self._enter(CAPTURE, t, f"intact: intensity {level:.0f} ≥ "
                                 f"{p.min_intensity:.0f}")
                 else:
                     self.screened_out += 1
-                    self._start_release(obs, t, f"screened out: intensity {level:.0f} < "
-                                        f"{p.min_intensity:.0f}")
+                    self._start_release(obs, t, f"screened out: {rejected}")
                     return self._release_command(p)
             elif dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "screen timeout")
@@ -285,14 +317,11 @@ class StretchProtocol:
             if len(self._ext_hist) == self._ext_hist.maxlen:
                 rng = max(self._ext_hist) - min(self._ext_hist)
                 if rng < p.stretched_range_um and self._ext_hist[-1] > p.min_extension_um:
-                    self._end_recording("stretched", t)
-                    self._start_release(obs, t, f"fully stretched: {self._ext_hist[-1]:.1f} µm "
-                                        f"(range {rng:.2f} µm over {p.history_s:g} s)")
-                    return self._release_command(p)
+                    return self._on_stretched(
+                        frame, obs, t, f"fully stretched: {self._ext_hist[-1]:.1f} µm "
+                        f"(range {rng:.2f} µm over {p.history_s:g} s)")
             if dt_state > p.stretch_timeout_s:
-                self._end_recording("timeout", t)
-                self._start_release(obs, t, "stretch timeout")
-                return self._release_command(p)
+                return self._on_stretch_timeout(frame, obs, t)
             return cmd
 
         # RELEASE
@@ -426,6 +455,9 @@ def run_stretch(
     t_offset_s: float = 0.0,
     progress: Callable[[str, float, int], None] | None = None,
     observer: Any = None,
+    protocol_cls: type[StretchProtocol] | None = None,
+    protocol_kwargs: dict[str, Any] | None = None,
+    flags: Callable[[list[dict[str, Any]]], dict[int, str]] | None = None,
 ) -> StretchRun:
     """Run the protocol for ``duration_s`` of experiment time, writing into ``dataset``
     (a :class:`~ekstretch.data.dataset.RunDataset`); outputs at 0 V on every exit.
@@ -434,7 +466,12 @@ def run_stretch(
     ``observer.attach(loop, protocol, controller)`` is called once before the run and returns
     the policy to run (it may wrap ``loop.tracker`` and ``loop.on_frame``);
     ``observer.on_event(t_s, state, reason)`` and ``observer.on_molecule(row)`` follow the
-    state transitions and finished molecules."""
+    state transitions and finished molecules.
+
+    ``protocol_cls`` (default :class:`StretchProtocol`) and ``protocol_kwargs`` let a protocol
+    built on this one (the sort protocol) run through the same dataset plumbing; its
+    :meth:`StretchProtocol.extra_row` columns join each molecule's row. ``flags(rows)`` replaces
+    the quality flags of :func:`molecule_flags` (same return)."""
     from ekstretch.analysis.stretching import extension_time_s
     from ekstretch.control.loop import FrameLoop, LoopSettings
 
@@ -485,20 +522,25 @@ def run_stretch(
             row.update(true_object_id=int(ids[np.argmax(counts)]),
                        true_broken=bool(m.true_broken), true_perturbed=bool(m.true_perturbed),
                        true_switched=bool(len(ids) > 1))
-        row["flags"] = molecule_flags(rows + [row],
-                                      min_sightings=params.perturb_min_sightings)[m.molecule_id]
+        row.update(proto.extra_row(m))
+        row["flags"] = flag_rows(rows + [row])[m.molecule_id]
         rows.append(row)
         dataset.finish_molecule(current.pop("rec"), row)
         dataset.log("molecule", t_s=t_end_s, **{k: v for k, v in row.items()})
         if observer is not None:
             observer.on_molecule(row)
 
-    proto = StretchProtocol(
+    def flag_rows(rs: list[dict[str, Any]]) -> dict[int, str]:
+        if flags is not None:
+            return flags(rs)
+        return molecule_flags(rs, min_sightings=params.perturb_min_sightings)
+
+    proto = (protocol_cls or StretchProtocol)(
         instrument.camera, tuple(calibration.stagnation_px), instrument.camera.pixel_um,
         controller, params, ts.frame_s, settings.tracking.threshold_adu,
         settings.tracking.neighborhood, settings.tracking.min_density, timing,
         settings.control.processing_s, dataset.next_molecule_id, t_offset_s,
-        on_event, on_record_start, on_record_frame, on_record_end,
+        on_event, on_record_start, on_record_frame, on_record_end, **(protocol_kwargs or {}),
     )
     loop = FrameLoop(
         instrument.camera, instrument.output, instrument.clock,
@@ -519,7 +561,7 @@ def run_stretch(
     # flags depend on the run-wide median intensity: re-evaluate them over the whole run
     all_rows = dataset.molecules.to_dict("records")
     if all_rows:
-        dataset.update_flags(molecule_flags(all_rows, min_sightings=params.perturb_min_sightings))
+        dataset.update_flags(flag_rows(all_rows))
     dataset.log("session_end", t_s=t0 + duration_s + t_offset_s
                 if res.stop_reason == "duration" else instrument.clock.now() + t_offset_s,
                 stop_reason=res.stop_reason, error=res.error)
