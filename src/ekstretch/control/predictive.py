@@ -166,7 +166,8 @@ class PredictiveController:
         coast_frames: frames to keep steering on the prediction while the object is lost.
         gain_scale: fraction of the predicted offset cancelled per frame (1: deadbeat).
         max_ratio: use the next exposure as the target only while the remaining time of the
-            voltages' interval after its middle is at most this multiple of the time before it.
+            voltages' interval after its middle is at most this multiple of the time before it
+            (the hidden overshoot then decays by this factor per frame; must be < 1).
         prior_rel_sigma: relative prior uncertainty of the two coefficients.
         use_y: also filter y (it relaxes at −ε̇ in the compressional well, with no feedback
             input): this makes the strain rate identifiable independently of the drift.
@@ -184,7 +185,7 @@ class PredictiveController:
     adapt_rate_per_sqrt_s: float = 0.05
     coast_frames: int = 3
     gain_scale: float = 1.0
-    max_ratio: float = 0.5
+    max_ratio: float = 0.8
     prior_rel_sigma: float = 0.2
     use_y: bool = True
     innovations: deque = field(default_factory=lambda: deque(maxlen=20000), repr=False)
@@ -204,6 +205,8 @@ class PredictiveController:
             raise ValueError(f"meas_noise_um must be ≥ 0, got {self.meas_noise_um}")
         if not 0 < self.gain_scale <= 1.5:
             raise ValueError(f"gain_scale must lie in (0, 1.5], got {self.gain_scale}")
+        if not 0 < self.max_ratio < 1:
+            raise ValueError(f"max_ratio must lie in (0, 1), got {self.max_ratio}")
         if self.coast_frames < 0:
             raise ValueError(f"coast_frames must be ≥ 0, got {self.coast_frames}")
         self._prior = (self.strain_rate_per_s_per_V, self.drift_um_per_s_per_V)
