@@ -3,6 +3,7 @@ calibration, progress, and writing results so that nothing is lost on failure.""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -48,6 +49,34 @@ def experiment_options(f: Callable) -> Callable:
     for o in opts:
         f = o(f)
     return f
+
+
+def dashboard_options(f: Callable) -> Callable:
+    """--dashboard, --host, --port, --realtime, passed on as one ``dashboard`` argument (a
+    :class:`~ekstretch.dashboard.session.DashboardOptions`); use it with
+    ``with dashboard_session(dashboard, title, instrument) as hub: run_…(…, observer=hub)``."""
+
+    @functools.wraps(f)
+    def wrapper(*args: Any, dashboard_on: bool, dash_host: str, dash_port: int,
+                realtime: bool, **kwargs: Any) -> Any:
+        from ekstretch.dashboard.session import DashboardOptions
+
+        opts = DashboardOptions(dashboard_on, dash_host, dash_port, realtime)
+        return f(*args, dashboard=opts, **kwargs)
+
+    opts = [
+        click.option("--realtime", is_flag=True,
+                     help="Pace the twin to wall time (a watched dashboard, demos)."),
+        click.option("--port", "dash_port", type=click.IntRange(0, 65535), default=8765,
+                     show_default=True, help="Dashboard port (0: a free one, printed)."),
+        click.option("--host", "dash_host", default="127.0.0.1", show_default=True,
+                     help="Dashboard address; off loopback, controls need the printed token."),
+        click.option("--dashboard", "dashboard_on", is_flag=True,
+                     help="Serve a live web dashboard of the run (URL printed on stderr)."),
+    ]
+    for o in opts:
+        wrapper = o(wrapper)
+    return wrapper
 
 
 def _load_hardware_profile(ctx: click.Context, param: click.Parameter,

@@ -14,6 +14,7 @@ from ekstretch.commands.common import (
 )
 from ekstretch.commands.experiment import (
     HoldProgress,
+    dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
@@ -33,13 +34,15 @@ from ekstretch.commands.experiment import (
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=60.0,
               show_default=True, help="Hold time once trapped, s.")
 @experiment_options
+@dashboard_options
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 def trap(preset, config_path, seed, voltage, gain, duration, as_json, hardware, backend,
-         calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
+         calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
     """Trap one object at the stagnation point and hold it; writes summary.json and
     trajectory.parquet (one row per frame) into --out."""
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
+    from ekstretch.dashboard.session import dashboard_session
     from ekstretch.protocols.trap import TrapParams, run_trap
 
     base = build_settings(preset, config_path, seed)
@@ -62,15 +65,22 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, hardware, 
             roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,
             max_jump_um=s.tracking.jump_um,
         )
-        bar = HoldProgress(duration, disable=as_json)
-        try:
-            run = run_trap(ins, s, cal, params, ctrl, s.control.timing, bar)
-        finally:
-            bar.close()
+        controls: list[dict] = []
+        with dashboard_session(dashboard, f"trap {s.object.name}", ins) as hub:
+            bar = HoldProgress(duration, disable=as_json)
+            try:
+                run = run_trap(ins, s, cal, params, ctrl, s.control.timing, bar, observer=hub)
+            finally:
+                bar.close()
+            if hub is not None:
+                hub.run_finished(run.summary["stop_reason"])
+                run.summary.update(hub.summary_fields())
+                controls = hub.actions
     finally:
         ins.close()
     save_trajectory(run.records, out_dir / "trajectory.parquet")
-    write_json(out_dir / "events.json", {"events": [asdict(e) for e in run.events]})
+    write_json(out_dir / "events.json", {"events": [asdict(e) for e in run.events],
+                                         "controls": controls})
     sm = run.summary
     sm.update(object=s.object.name, seed=s.seed, backend=backend,
               diffusion_configured_um2_per_s=s.object.diffusion_um2_per_s)
