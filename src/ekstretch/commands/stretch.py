@@ -13,6 +13,7 @@ from tqdm import tqdm
 from ekstretch import __version__
 from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
+    dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
@@ -83,14 +84,16 @@ class StretchProgress:
 @click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True),
               default=None, help="Continue an interrupted run in this folder.")
 @experiment_options
+@dashboard_options
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (a new run).")
 def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage, gain,
             equilibrate_s, min_intensity, min_extension, resume_dir, as_json, hardware, backend,
-            calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
+            calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
     """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
     dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
     from ekstretch.control.controllers import make_controller
+    from ekstretch.dashboard.session import dashboard_session
     from ekstretch.data.dataset import DatasetError, RunDataset
     from ekstretch.protocols.stretch import (
         StretchParams,
@@ -160,17 +163,28 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
     remaining = max(total_s - start_s, 0.0)
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
                            s.device.electronics.v_max_V)
-    bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
     wall0 = time.perf_counter()
+    dash_fields: dict = {}
     try:
-        run = run_stretch(ins, s, cal, p, ctrl, ds, remaining, timing_mode, start_s, bar)
+        with dashboard_session(dashboard, f"stretch {s.object.name}", ins) as hub:
+            if hub is not None:
+                hub.event_sink = lambda **entry: ds.log("control", **entry)
+            bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
+            try:
+                run = run_stretch(ins, s, cal, p, ctrl, ds, remaining, timing_mode, start_s, bar,
+                                  observer=hub)
+            finally:
+                bar.close()
+            if hub is not None:
+                hub.run_finished(run.summary["stop_reason"])
+                dash_fields = hub.summary_fields()
     finally:
-        bar.close()
         ins.close()
     elapsed = start_s + (remaining if run.summary["stop_reason"] == "duration"
                          else ds.elapsed_s - start_s)
     sm = summarize_stretch(ds.molecules, elapsed)
     sm.update(run.summary)
+    sm.update(dash_fields)
     sm.update(object=s.object.name, seed=s.seed, duration_s=total_s,
               sessions=ds.meta.get("sessions", 1), wall_s=time.perf_counter() - wall0,
               software_version=__version__)
