@@ -421,8 +421,9 @@ def read_table(path: str | Path) -> pd.DataFrame:
     try:
         if suffix in (".parquet", ".pq"):
             return pd.read_parquet(p)
-        sep = "\t" if suffix == ".tsv" else None
-        return pd.read_csv(p, sep=sep, engine="python", comment="#")
+        if suffix == ".txt":  # delimiter sniffed (comma, tab, semicolon, space)
+            return pd.read_csv(p, sep=None, engine="python", comment="#")
+        return pd.read_csv(p, sep="\t" if suffix == ".tsv" else ",", comment="#")
     except (OSError, ValueError) as exc:
         raise AnalysisInputError(f"{p}: cannot read table: {exc}") from None
 

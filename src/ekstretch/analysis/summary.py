@@ -51,6 +51,7 @@ __all__ = [
     "analyze",
     "analyze_molecule",
     "analyze_stretch",
+    "chain_conformation",
     "confinement_estimate",
     "longest_finite_run",
     "molecule_profile",
@@ -446,6 +447,79 @@ def molecule_profile(
     c0 = max(int(pix[:, 1].min()) - pad_px, 0)
     c1 = min(int(pix[:, 1].max()) + pad_px + 1, w)
     return sub[r0:r1, c0:c1].sum(axis=0), (c0, r0, c1 - c0, r1 - r0)
+
+
+def _contour_in_window(x: FloatArray, seg_len: FloatArray, lo: float, hi: float) -> float:
+    """Contour (µm) of a polyline whose segments spread their length uniformly over their
+    x-projection, lying in ``lo ≤ x ≤ hi``."""
+    a, b = np.minimum(x[:-1], x[1:]), np.maximum(x[:-1], x[1:])
+    span = b - a
+    overlap = np.clip(np.minimum(b, hi) - np.maximum(a, lo), 0.0, None)
+    point = span < 1e-9
+    frac = np.where(point, ((a >= lo) & (a <= hi)).astype(float),
+                    overlap / np.where(point, 1.0, span))
+    return float(np.dot(frac, seg_len))
+
+
+def chain_conformation(
+    nodes_um: npt.ArrayLike,
+    contour_um: float | None = None,
+    coiled_max_extension_um: float = 3.0,
+    coiled_max_fraction_of_contour: float = 0.15,
+    fold_min_um: float = 2.5,
+    end_window_um: float = 1.5,
+    min_end_excess_fraction: float = 0.05,
+) -> str:
+    """Ground-truth conformation of a chain from its node positions (geometric rule).
+
+    Used to check the image-based classifier against the twin. ``nodes_um`` (N, 2|3) are the
+    chain's beads in contour order; x is the stretching axis. ``contour_um`` is the chain's
+    contour ``L``, shared equally by its segments (a bead-spring chain: a compressed spring
+    still holds ``L/(N − 1)`` of contour, coiled below the spring's resolution); None takes
+    the polyline length (a chain resolved finely enough to be straight between nodes).
+    In order:
+
+    1. ``coiled``: projected extension ``E = max x − min x`` below ``coiled_max_extension_um``
+       or below ``coiled_max_fraction_of_contour × L``;
+    2. ``folded``: both ends on the same side of the centre of mass in x (the paper's
+       definition), or, with the chain oriented so its first end is the left one, an end lying
+       at least ``fold_min_um`` inside the extent (the contour runs past it and folds back);
+    3. ``kinked``: both ends at the tips but the contour runs backwards by ≥ ``fold_min_um``
+       somewhere (largest drawdown of x along the contour) — a fold in the middle;
+    4. ends: the contour within ``end_window_um`` of a tip minus ``end_window_um`` (what a
+       straight strand would hold there) is the end's stored excess; an end is coiled when the
+       excess is ≥ ``min_end_excess_fraction × L``. Both ends → ``dumbbell``, one →
+       ``half-dumbbell``, none → ``extended``.
+    """
+    nodes = np.asarray(nodes_um, dtype=float)
+    if nodes.ndim != 2 or nodes.shape[0] < 3:
+        raise ValueError("nodes_um must be (N >= 3, dims)")
+    x = nodes[:, 0]
+    seg = np.linalg.norm(np.diff(nodes, axis=0), axis=1)
+    if contour_um is not None:
+        if not contour_um > 0:
+            raise ValueError("contour_um must be > 0")
+        seg = np.full(seg.size, contour_um / seg.size)
+    contour = float(seg.sum())
+    lo, hi = float(x.min()), float(x.max())
+    extent = hi - lo
+    if extent < coiled_max_extension_um or extent < coiled_max_fraction_of_contour * contour:
+        return "coiled"
+    com = float(x.mean())
+    if (x[0] - com) * (x[-1] - com) > 0:
+        return "folded"
+    if x[0] > x[-1]:
+        x, seg = x[::-1].copy(), seg[::-1].copy()
+    if x[0] - lo >= fold_min_um or hi - x[-1] >= fold_min_um:
+        return "folded"
+    if float(np.max(np.maximum.accumulate(x) - x)) >= fold_min_um:
+        return "kinked"
+    w = end_window_um
+    n_coiled = sum(
+        _contour_in_window(x, seg, a, b) - w >= min_end_excess_fraction * contour
+        for a, b in ((lo, lo + w), (hi - w, hi))
+    )
+    return ("extended", "half-dumbbell", "dumbbell")[n_coiled]
 
 
 @dataclass(frozen=True, eq=False)
