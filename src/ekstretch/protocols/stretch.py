@@ -193,12 +193,12 @@ class StretchProtocol:
 
     # ------------------------------------------------------------------ extension points
     # (the defaults are the stretch protocol; the sort protocol overrides them)
-    def _screen_reject(self, level: float) -> str | None:
-        """Why a molecule of mean screen intensity ``level`` (ADU) is rejected, or None."""
+    def _screen(self, level: float) -> tuple[bool, str]:
+        """Whether a molecule of mean screen intensity ``level`` (ADU) is accepted, and why."""
         p = self.params
         if level >= p.min_intensity:
-            return None
-        return f"intensity {level:.0f} < {p.min_intensity:.0f}"
+            return True, f"intensity {level:.0f} ≥ {p.min_intensity:.0f}"
+        return False, f"intensity {level:.0f} < {p.min_intensity:.0f}"
 
     def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str) -> Command:
         """Fully stretched: end the recording and release."""
@@ -269,13 +269,12 @@ class StretchProtocol:
                 m.screen_intensity.append(obs.intensity)
             if len(m.screen_intensity) >= p.screen_frames:
                 level = float(np.mean(m.screen_intensity))
-                rejected = self._screen_reject(level)
-                if rejected is None:
-                    self._enter(CAPTURE, t, f"intact: intensity {level:.0f} ≥ "
-                                f"{p.min_intensity:.0f}")
+                accepted, why = self._screen(level)
+                if accepted:
+                    self._enter(CAPTURE, t, f"intact: {why}")
                 else:
                     self.screened_out += 1
-                    self._start_release(obs, t, f"screened out: {rejected}")
+                    self._start_release(obs, t, f"screened out: {why}")
                     return self._release_command(p)
             elif dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "screen timeout")
