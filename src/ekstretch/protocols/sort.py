@@ -1,0 +1,578 @@
+"""Sorting molecules: capture → stretch → classify → relax → move to an outlet → release.
+
+The paper's sorting demonstration (Discussion, Fig. 6) as a state machine built on the stretch
+protocol (:class:`~ekstretch.protocols.stretch.StretchProtocol`): the same search, screen,
+capture, stretch and release, the same dataset, then a decision and a move. Every transition
+is logged with its reason; every state has a timeout::
+
+      SEARCH ──candidate──► SCREEN ──intensity in no class band──► RELEASE (screened out)
+        ▲                     │ intact (intensity in a class band)       │
+        │                     ▼                                          │
+        │                  CAPTURE ──timeout──► RELEASE                  │
+        │                     │ trapped (running RMS)                    │
+        │                     ▼                                          │
+        │                EQUILIBRATE (field off, equilibrate_s; 0 by default)
+        │                     │                                          │
+        │                     ▼                                          │
+        │                  STRETCH  recording, stretch V, feedback at x = 0
+        │                     │ fully stretched (≥ min_stretch_s) or stretch timeout:
+        │                     │ CLASSIFY on the features → (class, side)
+        │        classifier error ──► RELEASE (unsorted)                 │
+        │                     ▼                                          │
+        │                   RELAX  field off (Vs = 0), feedback at x = 0, relax_s
+        │                     │                                          │
+        │                     ▼                                          │
+        │                   MOVE   set-point ramps 0 → left_um / right_um at move speed,
+        │                     │    Vs = move_V, P feedback + calibrated feed-forward
+        │                     │ arrived (|x − target| < arrive_tol) → "sorted"
+        │                     │ or move timeout → "move_timeout"
+        │                     ▼                                          │
+        └──── out of view ── RELEASE  pushed out of that side's outlet ◄─┘
+    lost (any tracking state) → SEARCH (a recorded molecule ends as "lost")
+
+The recording (video + trajectory) runs from STRETCH to the release, so each molecule's
+trajectory shows the stretch, the relaxation and the move (the three panels of Fig. 6).
+
+Molecule outcomes (``molecules.parquet`` column ``outcome``): ``sorted`` (moved to its side and
+released there), ``unsorted`` (the classifier failed; released from the centre),
+``move_timeout`` (decided, not at the target in time; released towards its side), ``lost``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ekstretch.control.loop import Command, Observation
+from ekstretch.hardware.base import Frame
+from ekstretch.protocols.classify import (
+    ClassificationError,
+    Classifier,
+    Decision,
+)
+from ekstretch.protocols.stretch import (
+    STATES,
+    STRETCH,
+    MoleculeState,
+    StretchParams,
+    StretchProtocol,
+    StretchRun,
+    run_stretch,
+)
+
+RELAX, MOVE = "relax", "move"
+SORT_STATES = (*STATES[:-1], RELAX, MOVE, STATES[-1])
+"""All states: the stretch protocol's (search … stretch), relax, move, then release."""
+SORTED, UNSORTED, MOVE_TIMEOUT, LOST = "sorted", "unsorted", "move_timeout", "lost"
+
+
+@dataclass(frozen=True)
+class SortParams:
+    """Sort-specific parameters (µm, s, V, µm/s, ADU).
+
+    Attributes:
+        left_um, right_um: targets of the move, x relative to the stagnation point, µm
+            (the paper's x ≈ −30 µm and +40 µm).
+        move_speed_um_per_s: speed of the set-point ramp, µm/s (> 0).
+        move_V: Vs during the move, V (low: the molecule stays nearly coiled).
+        feedforward: add the calibrated feed-forward (ramp speed and the field's ε̇·x at the
+            set-point) to the proportional feedback during the move.
+        relax_s: field-off time after the decision, s.
+        min_stretch_s: no decision before this much stretching, s.
+        arrive_tol_um: arrived when the ramp is done and |x − target| is below this, µm.
+        move_settle_s: the move times out this long after the ramp ends, s.
+        intensity_bands: screen: accepted (low, high) total-intensity bands, ADU (one per class,
+            intact molecule ± tolerance); empty: ``StretchParams.min_intensity`` only.
+    """
+
+    left_um: float = -30.0
+    right_um: float = 40.0
+    move_speed_um_per_s: float = 10.0
+    move_V: float = 5.0
+    feedforward: bool = True
+    relax_s: float = 3.0
+    min_stretch_s: float = 3.0
+    arrive_tol_um: float = 2.0
+    move_settle_s: float = 5.0
+    intensity_bands: tuple[tuple[float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.left_um < 0 < self.right_um:
+            raise ValueError(f"left_um={self.left_um} must be < 0 < right_um={self.right_um}")
+        if not self.move_speed_um_per_s > 0:
+            raise ValueError(f"move_speed_um_per_s={self.move_speed_um_per_s} must be > 0")
+        for lo, hi in self.intensity_bands:
+            if not 0 <= lo < hi:
+                raise ValueError(f"intensity band ({lo}, {hi}) must satisfy 0 ≤ low < high")
+
+
+def sort_stretch_params(**kw: Any) -> StretchParams:
+    """Stretch parameters suited to sorting: no equilibration, classification within 8 s of
+    stretching whatever the plateau, no minimum extension, release beyond the targets."""
+    base = {"equilibrate_s": 0.0, "stretch_timeout_s": 8.0, "min_extension_um": 0.0,
+            "release_um": 55.0}
+    base.update(kw)
+    return StretchParams(**base)
+
+
+@dataclass
+class Ramp:
+    """A set-point moving from ``start_um`` to ``target_um`` at ``speed_um_per_s`` from
+    ``t0_s``, then holding the target (µm, s)."""
+
+    start_um: float
+    target_um: float
+    speed_um_per_s: float
+    t0_s: float
+
+    @property
+    def duration_s(self) -> float:
+        """Time the ramp takes, s."""
+        return abs(self.target_um - self.start_um) / self.speed_um_per_s
+
+    def setpoint_um(self, t_s: float) -> float:
+        """Set-point at time t_s, µm."""
+        frac = min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0) if self.duration_s else 1
+        return self.start_um + frac * (self.target_um - self.start_um)
+
+    def velocity_um_per_s(self, t_s: float) -> float:
+        """Set-point velocity at time t_s, µm/s (0 before and after the ramp)."""
+        if not self.t0_s <= t_s < self.t0_s + self.duration_s:
+            return 0.0
+        return math.copysign(self.speed_um_per_s, self.target_um - self.start_um)
+
+
+@dataclass
+class SortRecord:
+    """The sort's book-keeping of one molecule (µm, s, ADU)."""
+
+    molecule_id: int
+    ext_y: list[float] = field(default_factory=list)
+    aspect: list[float] = field(default_factory=list)
+    n_stretch: int = 0
+    features: dict[str, float] = field(default_factory=dict)
+    decision: Decision | None = None
+    error: str = ""
+    ramp: Ramp | None = None
+    move_err: list[float] = field(default_factory=list)
+    move_t: list[float] = field(default_factory=list)
+    t_decided_s: float = math.nan
+    t_move_end_s: float = math.nan
+
+
+@dataclass
+class SortProtocol(StretchProtocol):
+    """The stretch protocol plus classify, relax, move (see the module docstring).
+
+    Extra attributes (after those of :class:`StretchProtocol`):
+        classifier: decides each molecule's side.
+        sort: :class:`SortParams`.
+        strain_rate_per_s_per_V, drift_um_per_s_per_V: calibration, for the feed-forward.
+        side_of_class: preset → side (the ground truth side, twin only; optional).
+        on_decision: ``on_decision(t_s, molecule_id, record)`` after each classification
+            (success or failure).
+    """
+
+    classifier: Classifier | None = None
+    sort: SortParams = field(default_factory=SortParams)
+    strain_rate_per_s_per_V: float = math.nan
+    drift_um_per_s_per_V: float = math.nan
+    side_of_class: dict[str, str] = field(default_factory=dict)
+    on_decision: Callable[[float, int, SortRecord], None] | None = None
+    rec: SortRecord | None = None
+    _last_cmd: Command | None = None
+    _true_preset: dict[int, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.classifier is None:
+            raise ValueError("SortProtocol needs a classifier")
+        if self.sort.feedforward and not (
+                self.drift_um_per_s_per_V > 0 and math.isfinite(self.strain_rate_per_s_per_V)):
+            raise ValueError("feed-forward needs the calibration's drift_um_per_s_per_V (> 0) "
+                             "and strain_rate_per_s_per_V")
+        super().__post_init__()
+
+    # ------------------------------------------------------------------ screen
+    def _screen(self, level: float) -> tuple[bool, str]:
+        """Within one of the class intensity bands (or ≥ min_intensity without bands)."""
+        bands = self.sort.intensity_bands
+        if not bands:
+            return super()._screen(level)
+        for lo, hi in bands:
+            if lo <= level <= hi:
+                return True, f"intensity {level:.0f} in class band [{lo:.0f}, {hi:.0f}]"
+        shown = ", ".join(f"[{lo:.0f}, {hi:.0f}]" for lo, hi in bands)
+        return False, f"intensity {level:.0f} in no class band {shown} (broken or aggregate)"
+
+    # ------------------------------------------------------------------ recording
+    def _record(self, frame: Frame, obs: Observation, cmd: Command) -> None:
+        m = self.molecule
+        if self.rec is None or self.rec.molecule_id != m.molecule_id:
+            self.rec = SortRecord(m.molecule_id)
+            self._true_preset.clear()
+        if self.state == STRETCH:
+            meas = getattr(obs.extra, "measurement", None)
+            ok = obs.found and meas is not None
+            self.rec.ext_y.append(meas.extension_y_um if ok else math.nan)
+            self.rec.aspect.append(meas.length_major_um / meas.length_minor_um
+                                   if ok and meas.length_minor_um > 0 else math.nan)
+        self._last_cmd = cmd
+        super()._record(frame, obs, cmd)
+
+    def _truth(self, frame: Frame, obs: Observation, m: MoleculeState) -> None:
+        super()._truth(frame, obs, m)
+        tr = frame.truth
+        if len(tr.object_id) and obs.found and getattr(tr, "preset", None) is not None:
+            k = int(np.argmin((tr.x_um - obs.x_um) ** 2 + (tr.y_um - obs.y_um) ** 2))
+            self._true_preset[int(tr.object_id[k])] = str(tr.preset[k])
+
+    # ------------------------------------------------------------------ classify
+    def features(self, m: MoleculeState, n: int) -> dict[str, float]:
+        """Features of the first ``n`` recorded (stretch) frames of ``m`` (see
+        :data:`~ekstretch.protocols.classify.FEATURES`)."""
+        ext = np.asarray(m.extension[:n], dtype=float)
+        inten = np.asarray(m.intensity[:n], dtype=float)
+        rec = self.rec
+        k = max(1, round(self.params.history_s / self.frame_s))
+
+        def med(a: Any) -> float:
+            a = np.asarray(a, dtype=float)
+            a = a[np.isfinite(a)]
+            return float(np.median(a)) if a.size else math.nan
+
+        ok = ext[np.isfinite(ext)]
+        return {
+            "max_extension_um": float(ok.max()) if ok.size else math.nan,
+            "final_extension_um": med(ext[-k:]),
+            "mean_extension_um": float(ok.mean()) if ok.size else math.nan,
+            "extension_y_um": med(rec.ext_y[-k:]),
+            "aspect_ratio": med(rec.aspect[-k:]),
+            "intensity": float(np.mean(m.screen_intensity)) if m.screen_intensity else math.nan,
+            "stretched_intensity": med(inten),
+            "stretch_s": float(m.t[n - 1] - m.t_stretch_s) if n else 0.0,
+            "n_frames": float(np.isfinite(ext).sum()),
+        }
+
+    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str) -> Command:
+        if t - self.molecule.t_stretch_s < self.sort.min_stretch_s:
+            return self._last_cmd  # keep stretching: too early to decide
+        return self._classify(frame, obs, t, reason)
+
+    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float) -> Command:
+        return self._classify(frame, obs, t, f"stretch time limit "
+                              f"{self.params.stretch_timeout_s:g} s")
+
+    def _classify(self, frame: Frame, obs: Observation, t: float, why: str) -> Command:
+        m, rec = self.molecule, self.rec
+        rec.n_stretch = len(m.t)
+        rec.features = self.features(m, rec.n_stretch)
+        rec.t_decided_s = t
+        try:
+            rec.decision = self.classifier.classify(rec.features)
+        except ClassificationError as exc:
+            rec.error = str(exc)
+        except Exception as exc:  # noqa: BLE001 - a classifier bug must not stop the run
+            rec.error = f"classifier {self.classifier.name} raised {type(exc).__name__}: {exc}"
+        if self.on_decision is not None:
+            self.on_decision(t + self.t_offset_s, m.molecule_id, rec)
+        if rec.decision is None:
+            self._end_recording(UNSORTED, t)
+            self._start_release(obs, t, f"{why}; unsorted: {rec.error}")
+            return self._release_command(self.params)
+        d = rec.decision
+        self._enter(RELAX, t, f"{why}; classified {d.label} → {d.side} ({d.reason}); "
+                    f"field off to relax {self.sort.relax_s:g} s")
+        return self._feedback(frame, obs, 0.0, 0.0, 0.0, RELAX)
+
+    # ------------------------------------------------------------------ relax and move
+    def _feedback(self, frame: Frame, obs: Observation, vs: float, setpoint_um: float,
+                  velocity_um_per_s: float, phase: str) -> Command:
+        """Feedback about ``setpoint_um`` at Vs = ``vs`` (V), plus the feed-forward that moves
+        the set-point at ``velocity_um_per_s`` against the field's ε̇·x (V, µm, µm/s)."""
+        self.controller.setpoint_um = setpoint_um
+        v1, v2 = self._control(frame, obs, vs)
+        if self.sort.feedforward and (velocity_um_per_s or setpoint_um):
+            eps = self.strain_rate_per_s_per_V * vs
+            d = (eps * setpoint_um - velocity_um_per_s) / self.drift_um_per_s_per_V
+            v1, v2 = v1 + d, v2 - d
+            lift = max(0.0, -min(v1, v2))  # unipolar amplifier: raise the common mode
+            vmax = self.controller.v_max_V  # type: ignore[attr-defined]
+            v1, v2 = min(v1 + lift, vmax), min(v2 + lift, vmax)
+        return Command(v1, v2, phase)
+
+    def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
+        if self.state not in (RELAX, MOVE):
+            return None
+        t = frame.t_exposure_end_s
+        s, rec = self.sort, self.rec
+        side = rec.decision.side
+        if self.state == RELAX:
+            if dt_state >= s.relax_s:
+                target = s.left_um if side == "left" else s.right_um
+                rec.ramp = Ramp(0.0, target, s.move_speed_um_per_s, t)
+                self._enter(MOVE, t, f"relaxed {s.relax_s:g} s; moving {side} to x = "
+                            f"{target:+.0f} µm at {s.move_speed_um_per_s:g} µm/s "
+                            f"(Vs {s.move_V:g} V)")
+                return self._move(frame, obs, t, 0.0)
+            cmd = self._feedback(frame, obs, 0.0, 0.0, 0.0, RELAX)
+            self._record(frame, obs, cmd)
+            return cmd
+        return self._move(frame, obs, t, dt_state)
+
+    def _move(self, frame: Frame, obs: Observation, t: float, dt_state: float) -> Command:
+        s, rec = self.sort, self.rec
+        ramp = rec.ramp
+        t_meas = t - 0.5 * frame.exposure_s  # the position is the exposure's average
+        sp = ramp.setpoint_um(t_meas)
+        cmd = self._feedback(frame, obs, s.move_V, sp, ramp.velocity_um_per_s(t_meas), MOVE)
+        self._record(frame, obs, cmd)
+        if obs.found and np.isfinite(obs.x_um):
+            rec.move_err.append(obs.x_um - sp)
+            rec.move_t.append(t)
+        done = t_meas >= ramp.t0_s + ramp.duration_s
+        side = rec.decision.side
+        if done and obs.found and abs(obs.x_um - ramp.target_um) < s.arrive_tol_um:
+            rec.t_move_end_s = t
+            self._end_recording(SORTED, t)
+            self._release_to(obs, t, side, f"arrived at x = {obs.x_um:+.1f} µm "
+                             f"(move rms error {_rms(rec.move_err):.2f} µm); releasing {side}")
+            return self._release_command(self.params)
+        if dt_state > ramp.duration_s + s.move_settle_s:
+            rec.t_move_end_s = t
+            self._end_recording(MOVE_TIMEOUT, t)
+            self._release_to(obs, t, side, f"move timeout at x = {obs.x_um:+.1f} µm "
+                             f"(target {ramp.target_um:+.0f} µm); releasing {side}")
+            return self._release_command(self.params)
+        return cmd
+
+    def _release_to(self, obs: Observation, t: float, side: str, reason: str) -> None:
+        self._start_release(obs, t, reason)
+        self._push_sign = 1.0 if side == "right" else -1.0
+
+    def _enter(self, state: str, t_s: float, reason: str) -> None:
+        self.controller.setpoint_um = 0.0  # every state but MOVE holds x = 0
+        super()._enter(state, t_s, reason)
+
+    # ------------------------------------------------------------------ dataset row
+    def extra_row(self, m: MoleculeState) -> dict[str, Any]:
+        """Decision, features (``feat_*``), move error and ground truth columns."""
+        from ekstretch.analysis.stretching import extension_time_s
+
+        rec = self.rec if self.rec is not None and self.rec.molecule_id == m.molecule_id \
+            else SortRecord(m.molecule_id)
+        n = rec.n_stretch or len(m.t)
+        feats = rec.features or self.features(m, n)
+        d = rec.decision
+        t = np.asarray(m.t[:n]) - m.t_stretch_s
+        ext = np.asarray(m.extension[:n], dtype=float)
+        ok = np.isfinite(ext)
+        row: dict[str, Any] = {
+            "max_extension_um": feats["max_extension_um"],
+            "extension_time_s": extension_time_s(t[ok], ext[ok]) if ok.sum() > 3 else math.nan,
+            "classifier": self.classifier.name,
+            "features_used": ",".join(self.classifier.uses),
+            "class": d.label if d else "",
+            "side": d.side if d else "",
+            "decision_reason": d.reason if d else "",
+            "classifier_error": rec.error,
+            "t_decided_s": rec.t_decided_s + self.t_offset_s,
+            "move_target_um": rec.ramp.target_um if rec.ramp else math.nan,
+            "move_speed_um_per_s": self.sort.move_speed_um_per_s if rec.ramp else math.nan,
+            "move_rms_error_um": _rms(rec.move_err),
+            "move_mean_error_um": float(np.mean(rec.move_err)) if rec.move_err else math.nan,
+            "move_max_error_um": float(np.max(np.abs(rec.move_err))) if rec.move_err
+            else math.nan,
+            "move_s": (rec.t_move_end_s - rec.ramp.t0_s) if rec.ramp else math.nan,
+        }
+        row.update({f"feat_{k}": float(v) for k, v in feats.items()})
+        if m.true_ids:
+            ids, counts = np.unique(m.true_ids, return_counts=True)
+            preset = self._true_preset.get(int(ids[np.argmax(counts)]), "")
+            row["true_preset"] = preset
+            row["true_side"] = self.side_of_class.get(preset, "")
+        return row
+
+
+def _rms(a: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(a)))) if a else math.nan
+
+
+# ============================================================================ run & summary
+def sort_flags(rows: list[dict[str, Any]], broken_fraction: float = 0.9,
+               min_sightings: int = 2) -> dict[int, str]:
+    """Quality flags from the data: 'broken' (intensity below broken_fraction of the median of
+    the sorted molecules of the same class), 'perturbed', 'lost', 'unsorted', 'move_timeout',
+    'incomplete'."""
+    ref: dict[str, float] = {}
+    for cls in {str(r.get("class", "")) for r in rows}:
+        levels = [r["intensity"] for r in rows if r.get("class", "") == cls
+                  and r.get("outcome") == SORTED and np.isfinite(r.get("intensity", np.nan))]
+        if levels:
+            ref[cls] = float(np.median(levels))
+    out = {}
+    for r in rows:
+        f = []
+        lvl = r.get("intensity", np.nan)
+        c = str(r.get("class", ""))
+        if c in ref and np.isfinite(lvl) and lvl < broken_fraction * ref[c]:
+            f.append("broken")
+        if r.get("others_seen", 0) >= min_sightings:
+            f.append("perturbed")
+        if r.get("outcome") in (LOST, UNSORTED, MOVE_TIMEOUT, "incomplete"):
+            f.append(str(r["outcome"]))
+        out[int(r["molecule_id"])] = ",".join(f)
+    return out
+
+
+def run_sort(
+    instrument: Any,
+    settings: Any,
+    calibration: Any,
+    params: StretchParams,
+    sort: SortParams,
+    classifier: Classifier,
+    controller: Any,
+    dataset: Any,
+    duration_s: float,
+    side_of_class: Mapping[str, str] | None = None,
+    timing: str = "asap",
+    t_offset_s: float = 0.0,
+    progress: Callable[[str, float, int], None] | None = None,
+) -> StretchRun:
+    """Sort for ``duration_s`` of experiment time into ``dataset`` (a RunDataset); outputs at
+    0 V on every exit. Each decision is logged (``classified`` / ``classify_error`` events with
+    the features); molecules.parquet gets the columns of :meth:`SortProtocol.extra_row`."""
+
+    def on_decision(t_s: float, mid: int, rec: SortRecord) -> None:
+        d = rec.decision
+        if d is None:
+            dataset.log("classify_error", t_s=t_s, molecule_id=mid, classifier=classifier.name,
+                        error=rec.error, features=rec.features)
+        else:
+            dataset.log("classified", t_s=t_s, molecule_id=mid, classifier=classifier.name,
+                        label=d.label, side=d.side, reason=d.reason,
+                        features_used=list(classifier.uses), features=rec.features)
+
+    return run_stretch(
+        instrument, settings, calibration, params, controller, dataset, duration_s, timing,
+        t_offset_s, progress, protocol_cls=SortProtocol,
+        protocol_kwargs={
+            "classifier": classifier, "sort": sort,
+            "strain_rate_per_s_per_V": float(calibration.strain_rate_per_s_per_V),
+            "drift_um_per_s_per_V": float(calibration.drift_um_per_s_per_V),
+            "side_of_class": dict(side_of_class or {}), "on_decision": on_decision,
+        },
+        flags=lambda rows: sort_flags(rows, min_sightings=params.perturb_min_sightings),
+    )
+
+
+def summarize_sort(molecules: Any, elapsed_s: float) -> dict[str, Any]:
+    """Run-level numbers from molecules.parquet (a DataFrame).
+
+    ``sorted``: molecules moved to their side and released there; ``sent_left/right``;
+    ``classified``: molecules with a decision (incl. those lost or late during the move).
+    Against the twin's ground truth (``true_side``: the side of the molecule's true preset):
+    ``purity_left/right`` = fraction of the molecules sent to that side whose true class
+    belongs there; ``purity`` = their mean over the sides that received molecules;
+    ``recovery_<class>`` = fraction of the classified molecules of that class that were sent to
+    its side; ``recovery`` = their mean. ``molecules_per_hour`` counts sorted molecules.
+    """
+    import pandas as pd
+
+    df = molecules if isinstance(molecules, pd.DataFrame) else pd.DataFrame(molecules)
+
+    def col(c: str) -> Any:
+        return df[c] if c in df.columns else pd.Series([np.nan] * len(df), dtype=object)
+
+    side = col("side").fillna("").astype(str)
+    outcome = col("outcome").fillna("").astype(str)
+    sent = outcome == SORTED
+    n = int(sent.sum())
+    out: dict[str, Any] = {
+        "sorted": n,
+        "sent_left": int((sent & (side == "left")).sum()),
+        "sent_right": int((sent & (side == "right")).sum()),
+        "classified": int((side != "").sum()),
+        "unsorted": int((outcome == UNSORTED).sum()),
+        "lost": int((outcome == LOST).sum()),
+        "move_timeouts": int((outcome == MOVE_TIMEOUT).sum()),
+        "molecules_recorded": int(len(df)),
+        "molecules_per_hour": n / (elapsed_s / 3600.0) if elapsed_s > 0 else math.nan,
+        "elapsed_s": elapsed_s,
+        "outcomes": {str(k): int(v) for k, v in outcome.value_counts().items()} if len(df)
+        else {},
+    }
+    rms = col("move_rms_error_um").astype(float)[sent].dropna()
+    out.update(
+        move_rms_error_um_median=float(rms.median()) if len(rms) else math.nan,
+        move_rms_error_um_mean=float(rms.mean()) if len(rms) else math.nan,
+        move_rms_error_um_max=float(rms.max()) if len(rms) else math.nan,
+    )
+    for cls in sorted(c for c in col("class").dropna().astype(str).unique() if c):
+        out[f"sent_{cls}"] = int((sent & (col("class") == cls)).sum())
+    true_side = col("true_side").fillna("").astype(str)
+    if (true_side != "").any():
+        purities = []
+        for sd in ("left", "right"):
+            here = sent & (side == sd) & (true_side != "")
+            p = float((true_side[here] == sd).mean()) if here.any() else math.nan
+            out[f"purity_{sd}"] = p
+            if math.isfinite(p):
+                purities.append(p)
+        out["purity"] = float(np.mean(purities)) if purities else math.nan
+        recs = []
+        preset = col("true_preset").fillna("").astype(str)
+        decided = side != ""
+        for name in sorted(p for p in preset.unique() if p):
+            mine = decided & (preset == name)
+            want = true_side[mine].iloc[0] if mine.any() else ""
+            r = float((sent[mine] & (side[mine] == want)).mean()) if mine.any() else math.nan
+            out[f"recovery_{name}"] = r
+            out[f"classified_{name}"] = int(mine.sum())
+            if math.isfinite(r):
+                recs.append(r)
+        out["recovery"] = float(np.mean(recs)) if recs else math.nan
+        out["misclassified"] = int((decided & (true_side != "") & (side != true_side)).sum())
+    else:
+        out.update(purity=math.nan, recovery=math.nan)
+    return out
+
+
+# ============================================================================ mixture
+def parse_mixture(text: str, known: list[str] | tuple[str, ...]) -> dict[str, float]:
+    """``'lambda:t4=1:1'`` (names ``=`` ratios, both ``:``-separated) → {name: abundance}.
+
+    A bare ``'lambda:t4'`` means equal parts. Raises ValueError naming what is wrong: unknown
+    preset (listing the known ones), repeated names, count mismatch, non-positive ratios.
+    """
+    t = text.strip()
+    if not t:
+        raise ValueError("empty mixture; use e.g. lambda:t4=1:1")
+    names_part, eq, ratio_part = t.partition("=")
+    names = [n.strip() for n in names_part.split(":")]
+    if any(not n for n in names):
+        raise ValueError(f"{text!r}: empty preset name; use e.g. lambda:t4=1:1")
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"{text!r}: unknown preset {', '.join(map(repr, unknown))}; known: "
+                         f"{', '.join(sorted(known))}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{text!r}: a preset is named twice")
+    if not eq:
+        return {n: 1.0 for n in names}
+    parts = [r.strip() for r in ratio_part.split(":")]
+    if len(parts) != len(names):
+        raise ValueError(f"{text!r}: {len(names)} presets but {len(parts)} ratios")
+    ratios = []
+    for r in parts:
+        if not re.fullmatch(r"\d+(\.\d*)?|\.\d+", r):
+            raise ValueError(f"{text!r}: ratio {r!r} is not a positive number")
+        ratios.append(float(r))
+    if any(r <= 0 for r in ratios):
+        raise ValueError(f"{text!r}: ratios must be > 0")
+    return dict(zip(names, ratios, strict=True))
