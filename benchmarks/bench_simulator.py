@@ -10,10 +10,17 @@ Scenes (each after a warm-up that loads/compiles the numba kernels and the field
 * ``stretch``: the stretch protocol's search scene: t4 preset, inflow and prefill at 0.1 pM
   (the 12-object cap is reached: several chains in the 600×600 search view), Vs = 50 V.
 
-Next to every scene the same run measures a baseline: generating only the camera noise
-(:func:`ekstretch.physics.camera.expose` of an empty frame) for the same ROI and exposure.
-``cost/noise`` = wall time per frame of the scene ÷ that of the noise alone, so numbers
-measured on a busy machine remain comparable. Targets: bead ≥ 50×, stretch ≥ 10× real time.
+Next to every scene the same run measures two baselines for the same ROI:
+
+* ``noise``: generating only the camera noise (:func:`ekstretch.physics.camera.expose` of an
+  empty frame) for the same ROI and exposure — what the twin has to pay anyway;
+* ``ref``: a fixed NumPy workload that no change to this package can speed up, one
+  ``Generator.standard_normal`` fill of an ROI-sized float64 buffer.
+
+``cost/noise`` and ``cost/ref`` = wall time per frame of the scene ÷ that of the baseline,
+so numbers measured on a busy machine remain comparable; compare ``cost/ref`` across
+versions (``camera.expose`` itself got faster, so ``cost/noise`` moves less than the cost).
+Targets: bead ≥ 50×, stretch ≥ 10× real time.
 """
 
 from __future__ import annotations
@@ -64,17 +71,36 @@ def _step(mic: SimulatedMicroscope, vs: float, gain: float, fr) -> None:
     mic.write_voltages(vs + gain * x, vs - gain * x)
 
 
-def _noise_ms(mic: SimulatedMicroscope, n_frames: int) -> float:
-    x0, y0, w, h = mic.roi
-    empty = np.zeros((h, w))
-    bg = mic.settings.device.optics.background_photons_per_px_per_s * mic.exposure_s
-    rng = np.random.default_rng(0)
-    out = np.empty((h, w), dtype=np.uint16)
-    camera.expose(empty, mic.sensor, mic.exposure_s, rng, bg, (x0, y0), out)
-    t = time.perf_counter()
-    for _ in range(n_frames):
-        camera.expose(empty, mic.sensor, mic.exposure_s, rng, bg, (x0, y0), out)
-    return (time.perf_counter() - t) / n_frames * 1e3
+class _Baselines:
+    """The two baselines of a scene, run interleaved with its frames (one of each per frame),
+    so that they see the same load of a shared machine as the frames they are compared to."""
+
+    def __init__(self, mic: SimulatedMicroscope) -> None:
+        x0, y0, w, h = mic.roi
+        self.mic = mic
+        self.origin = (x0, y0)
+        self.empty = np.zeros((h, w))
+        self.bg = mic.settings.device.optics.background_photons_per_px_per_s * mic.exposure_s
+        self.noise_rng = np.random.default_rng(0)  # not the scene's generator
+        self.out = np.empty((h, w), dtype=np.uint16)
+        self.buf = np.empty((h, w))
+        self.ref_rng = np.random.default_rng(0)
+        self.noise_s = 0.0
+        self.ref_s = 0.0
+        self.n = 0
+        self.step(timed=False)  # warm-up
+
+    def step(self, timed: bool = True) -> None:
+        t0 = time.perf_counter()
+        camera.expose(self.empty, self.mic.sensor, self.mic.exposure_s, self.noise_rng,
+                      self.bg, self.origin, self.out)
+        t1 = time.perf_counter()
+        self.ref_rng.standard_normal(out=self.buf)
+        t2 = time.perf_counter()
+        if timed:
+            self.noise_s += t1 - t0
+            self.ref_s += t2 - t1
+            self.n += 1
 
 
 def run_scene(name: str, seconds: float, warmup_frames: int = 10) -> dict:
@@ -84,21 +110,25 @@ def run_scene(name: str, seconds: float, warmup_frames: int = 10) -> dict:
     for _ in range(warmup_frames):
         _step(mic, vs, gain, fr)
         fr = mic.next_frame()
+    base = _Baselines(mic)
     t_sim0 = mic.clock.now()
     n = 0
     objects = 0
     in_view = 0
-    wall0 = time.perf_counter()
+    wall = 0.0
     while mic.clock.now() - t_sim0 < seconds:
+        t0 = time.perf_counter()
         _step(mic, vs, gain, fr)
         fr = mic.next_frame()
+        wall += time.perf_counter() - t0
         n += 1
         objects += len(mic.objects)
         in_view += _in_view(mic, fr)
-    wall = time.perf_counter() - wall0
+        base.step()
     sim = mic.clock.now() - t_sim0
     frame_ms = wall / n * 1e3
-    noise_ms = _noise_ms(mic, max(20, min(n, 400)))
+    noise_ms = base.noise_s / base.n * 1e3
+    ref_ms = base.ref_s / base.n * 1e3
     return {
         "scene": name,
         "roi_px": mic.roi[2],
@@ -112,6 +142,8 @@ def run_scene(name: str, seconds: float, warmup_frames: int = 10) -> dict:
         "noise_ms_per_frame": noise_ms,
         "cost_over_noise": frame_ms / noise_ms,
         "noise_only_realtime_factor": mic.frame_s * 1e3 / noise_ms,
+        "ref_ms_per_frame": ref_ms,
+        "cost_over_ref": frame_ms / ref_ms,
         "mean_objects": objects / n,
         "mean_objects_in_view": in_view / n,
         "target_realtime_factor": TARGETS.get(name),
@@ -138,13 +170,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
                           "python": platform.python_version(), "results": results}, indent=2))
         return results
     print(f"{'scene':8} {'ROI':>5} {'frame':>6} {'objs':>5} {'view':>5} {'real-time':>10} "
-          f"{'ms/frame':>9} {'noise ms':>9} {'cost/noise':>10} {'target':>7}")
+          f"{'ms/frame':>9} {'noise ms':>9} {'cost/noise':>10} {'ref ms':>7} {'cost/ref':>8} "
+          f"{'target':>7}")
     for r in results:
         target = f"{r['target_realtime_factor']:.0f}x" if r["target_realtime_factor"] else "-"
         print(f"{r['scene']:8} {r['roi_px']:5d} {r['frame_ms']:5.0f}ms {r['mean_objects']:5.1f} "
               f"{r['mean_objects_in_view']:5.1f} {r['realtime_factor']:9.1f}x "
               f"{r['wall_ms_per_frame']:9.3f} {r['noise_ms_per_frame']:9.3f} "
-              f"{r['cost_over_noise']:10.2f} {target:>7}")
+              f"{r['cost_over_noise']:10.2f} {r['ref_ms_per_frame']:7.3f} "
+              f"{r['cost_over_ref']:8.2f} {target:>7}")
     return results
 
 

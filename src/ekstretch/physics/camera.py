@@ -134,6 +134,22 @@ def hot_pixel_map(sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
     return index, rate
 
 
+@lru_cache(maxsize=64)
+def _roi_hot_pixels(
+    sensor: SensorModel, x0: int, y0: int, nx: int, ny: int, exposure_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The hot pixels inside an ROI: flat ROI index (sorted, row-major) and excess electrons
+    over the exposure; read-only, cached (an ROI and exposure are reused frame after frame)."""
+    hot_flat, hot_rate = hot_pixel_map(sensor)
+    hot_row, hot_col = np.divmod(hot_flat, sensor.sensor_shape[1])
+    inside = (hot_row >= y0) & (hot_row < y0 + ny) & (hot_col >= x0) & (hot_col < x0 + nx)
+    hot_index = (hot_row[inside] - y0) * nx + (hot_col[inside] - x0)  # sorted: row-major
+    hot_lam = hot_rate[inside] * exposure_s
+    hot_index.setflags(write=False)
+    hot_lam.setflags(write=False)
+    return hot_index, hot_lam
+
+
 # --------------------------------------------------------------------------------------------
 # Random numbers inside numba kernels: xoshiro256** (Blackman & Vigna 2018)
 
@@ -411,11 +427,7 @@ def expose(
             f"got {out.dtype} {out.shape}"
         )
 
-    hot_flat, hot_rate = hot_pixel_map(sensor)
-    hot_row, hot_col = np.divmod(hot_flat, cols)
-    inside = (hot_row >= y0) & (hot_row < y0 + ny) & (hot_col >= x0) & (hot_col < x0 + nx)
-    hot_index = (hot_row[inside] - y0) * nx + (hot_col[inside] - x0)  # sorted: row-major
-    hot_lam = hot_rate[inside] * exposure_s
+    hot_index, hot_lam = _roi_hot_pixels(sensor, x0, y0, nx, ny, float(exposure_s))
 
     lam_bg = (
         sensor.qe * background_photons_per_px + sensor.dark_current_e_per_px_per_s * exposure_s
@@ -428,7 +440,12 @@ def expose(
         float(sensor.offset_adu),
         sensor.max_adu,
     )
-    state = rng.integers(0, _U64_MASK, size=4, dtype=np.uint64, endpoint=True)
+    if type(rng.bit_generator) is np.random.PCG64:
+        # the same 4 draws as the integers() call below (for the full uint64 range numpy
+        # returns next_uint64, which is PCG64's raw output), ~10x cheaper
+        state = rng.bit_generator.random_raw(4)
+    else:
+        state = rng.integers(0, _U64_MASK, size=4, dtype=np.uint64, endpoint=True)
     if not state.any():
         state[0] = 1  # xoshiro's state must not be all zero
     bad = _expose_kernel(

@@ -9,9 +9,9 @@ modelled here: a voltage acts from the moment it is written (plus this half ramp
 
 from __future__ import annotations
 
+import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
-
-import numpy as np
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class AmplifierModel:
 
     def clamp(self, v: float) -> float:
         """The electrode voltage the amplifier can produce for a request v, V."""
-        if not np.isfinite(v):
+        if not math.isfinite(v):
             return 0.0
         return float(min(max(v, 0.0), self.v_max_V))
 
@@ -43,7 +43,9 @@ class VoltageSchedule:
     """Piecewise-constant electrode voltages (V1, V2) in time (s), as the electrodes see them.
 
     ``write(t, v1, v2)`` appends a change; ``segments(t0, t1)`` yields (start, end, v1, v2)
-    pieces that tile [t0, t1]. Writes must be made in non-decreasing time order.
+    pieces that tile [t0, t1]. Writes must be made in non-decreasing time order. Reading does
+    not change the schedule; call :meth:`forget_before` to drop history that is no longer
+    needed (the simulated microscope does, as its world time advances).
     """
 
     amplifier: AmplifierModel = field(default_factory=AmplifierModel)
@@ -71,27 +73,30 @@ class VoltageSchedule:
 
     def at(self, t_s: float) -> tuple[float, float]:
         """Electrode voltages in force at time t_s."""
-        i = int(np.searchsorted(self._times, t_s, side="right")) - 1
+        i = bisect_right(self._times, t_s) - 1
         return self._v[max(i, 0)]
 
     def segments(self, t0: float, t1: float) -> list[tuple[float, float, float, float]]:
         """Pieces (start, end, v1, v2) of constant voltage covering [t0, t1]."""
+        times = self._times
+        v = self._v
+        n = len(times)
         out = []
-        i = max(int(np.searchsorted(self._times, t0, side="right")) - 1, 0)
+        i = max(bisect_right(times, t0) - 1, 0)
         start = t0
         while start < t1:
-            end = self._times[i + 1] if i + 1 < len(self._times) else t1
-            end = min(end, t1)
+            end = times[i + 1] if i + 1 < n else t1
+            if end > t1:
+                end = t1
             if end > start:
-                out.append((start, end, *self._v[i]))
+                out.append((start, end, *v[i]))
             start = end
             i += 1
-        self.forget_before(t0)
         return out
 
     def forget_before(self, t_s: float) -> None:
         """Drop history older than t_s (keeps memory bounded on long runs)."""
-        i = int(np.searchsorted(self._times, t_s, side="right")) - 1
+        i = bisect_right(self._times, t_s) - 1
         if i > 0:
             del self._times[:i]
             del self._v[:i]

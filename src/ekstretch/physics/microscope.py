@@ -110,6 +110,8 @@ _STEP_CHAINS_DEFAULTS = inspect.signature(dna.step_chains).parameters
 _SPRING_FRACTION = float(_STEP_CHAINS_DEFAULTS["spring_fraction"].default)
 _MAX_STRAIN = float(_STEP_CHAINS_DEFAULTS["max_strain"].default)
 _NO_SAMPLES = np.zeros((0, 0, 2))
+_NO_TIMES = np.zeros(0)
+_NO_RATES = np.zeros((0, 2))
 
 
 @njit(cache=True)
@@ -149,41 +151,65 @@ def _n_steps(s, e, dt_max):
 
 
 @njit(cache=True)
-def _step_pieces_kernel(
-    bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta, d_extra,
-    chain_mu, kT, e, x0, y0, h, seg, sample_t, sample_offset, dt_max, rng, end_force,
-    spring_fraction, max_strain, stats, max_fraction_seen, bead_samples, chain_samples,
+def _advance_kernel(
+    seg, rates, sample_t, start_piece, skip_draw, draw, bead_pos, bead_d, bead_mu, chain_pos,
+    chain_start, q0, persistence, zeta, d_extra, chain_mu, kT, e, x0, y0, h, dt_max, rng,
+    end_force, spring_fraction, max_strain, stats, max_fraction_seen, bead_samples,
+    chain_samples, stop,
 ):  # fmt: skip
-    """Advance beads and chains through constant-voltage segments ``seg`` (m, 4) =
-    (start, end, v1, v2), split at the increasing ``sample_t``; at sample time j the positions
-    are copied into blur sample ``sample_offset + j``. Each piece takes ⌈length/dt_max⌉ equal
-    steps — the same pieces, steps and random draws as one integration call per piece."""
+    """Advance beads and chains through constant-voltage segments ``seg`` (m, 4) = (start,
+    end, v1, v2), split into pieces at the increasing ``sample_t``; at sample time j the
+    positions are copied into blur sample j. Each piece of positive length takes
+    ⌈length/dt_max⌉ equal steps.
+
+    With ``draw``, every piece of positive length first draws its inlet arrival counts,
+    ``rng.poisson(rates[seg, inlet] · length)`` for inlet 0 then 1 (the draws of
+    ``Inlets.draw_arrivals``). The kernel stops at the first non-zero count, before drawing
+    that arrival's entry points and before stepping the piece, and returns the piece's index
+    with ``stop`` = (segment, inlet, count, piece start, piece end); the caller draws the rest
+    of the piece's arrivals and calls again from that piece with ``skip_draw``. Pieces before
+    ``start_piece`` are skipped. Returns −1 when all pieces are done."""
     j = 0
     n_samples = sample_t.shape[0]
+    piece = 0
     for i in range(seg.shape[0]):
         s = seg[i, 0]
         t1 = seg[i, 1]
         v1 = seg[i, 2]
         v2 = seg[i, 3]
-        while j < n_samples and sample_t[j] <= t1:
-            tm = sample_t[j]
-            if tm > s:
-                n = _n_steps(s, tm, dt_max)
-                _step_piece(
-                    bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta,
-                    d_extra, chain_mu, kT, e, x0, y0, h, v1, v2, (tm - s) / n, n, rng,
-                    end_force, spring_fraction, max_strain, stats, max_fraction_seen,
-                )
-                s = tm
-            _take_sample(sample_offset + j, bead_pos, chain_pos, bead_samples, chain_samples)
-            j += 1
-        if t1 > s:
-            n = _n_steps(s, t1, dt_max)
-            _step_piece(
-                bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence, zeta,
-                d_extra, chain_mu, kT, e, x0, y0, h, v1, v2, (t1 - s) / n, n, rng, end_force,
-                spring_fraction, max_strain, stats, max_fraction_seen,
-            )
+        while True:
+            if j < n_samples and sample_t[j] <= t1:
+                pe = sample_t[j] if sample_t[j] > s else s
+                sample = j
+                j += 1
+            elif t1 > s:
+                pe = t1
+                sample = -1
+            else:
+                break
+            if piece >= start_piece:
+                if draw and pe > s and not (skip_draw and piece == start_piece):
+                    for inlet in range(2):
+                        k = rng.poisson(rates[i, inlet] * (pe - s))
+                        if k > 0:
+                            stop[0] = i
+                            stop[1] = inlet
+                            stop[2] = k
+                            stop[3] = s
+                            stop[4] = pe
+                            return piece
+                if pe > s:
+                    n = _n_steps(s, pe, dt_max)
+                    _step_piece(
+                        bead_pos, bead_d, bead_mu, chain_pos, chain_start, q0, persistence,
+                        zeta, d_extra, chain_mu, kT, e, x0, y0, h, v1, v2, (pe - s) / n, n, rng,
+                        end_force, spring_fraction, max_strain, stats, max_fraction_seen,
+                    )
+                if sample >= 0:
+                    _take_sample(sample, bead_pos, chain_pos, bead_samples, chain_samples)
+            s = pe
+            piece += 1
+    return -1
 
 
 @njit(cache=True)
@@ -205,6 +231,60 @@ def _bead_outputs(bead_samples, ox, oy, pixel_um, half_w, half_h, roi_x0, roi_y0
             ph_out[kk * nb + b] = photons[b]
             tx[b] += x / k
             ty[b] += y / k
+
+
+@njit(cache=True)
+def _chain_emitters_px(chain_samples, chain_start, photons, spacing, ox, oy, pixel_um, half_w,
+                       half_h, roi_x0, roi_y0, counts):  # fmt: skip
+    """Emitters of the chains of every blur sample (``optics.emitters_from_chains`` of each
+    sample, concatenated in sample order) in ROI px; ``counts[k]`` = emitters of sample k.
+    Returns (xy, photons), or empty arrays with counts[0] = −1 for a non-finite position."""
+    k = chain_samples.shape[0]
+    total = 0
+    for kk in range(k):
+        for b in range(chain_samples.shape[1]):
+            if not (math.isfinite(chain_samples[kk, b, 0])
+                    and math.isfinite(chain_samples[kk, b, 1])):
+                counts[0] = -1
+                return np.empty((0, 2)), np.empty(0)
+        counts[kk] = optics._count_emitters(chain_samples[kk], chain_start, spacing)
+        total += counts[kk]
+    xy = np.empty((total, 2))
+    ph = np.empty(total)
+    e0 = 0
+    for kk in range(k):
+        e1 = e0 + counts[kk]
+        optics._fill_emitters(chain_samples[kk], chain_start, photons, spacing, xy[e0:e1],
+                              ph[e0:e1])
+        e0 = e1
+    for i in range(total):
+        xy[i, 0] = ((xy[i, 0] - ox) / pixel_um + half_w) - roi_x0
+        xy[i, 1] = ((xy[i, 1] - oy) / pixel_um + half_h) - roi_y0
+    return xy, ph
+
+
+@njit(cache=True)
+def _interleave(bead_xy, bead_ph, nb, chain_xy, chain_ph, counts):
+    """Per blur sample: its nb bead emitters, then its chain emitters."""
+    k = counts.shape[0]
+    m = bead_xy.shape[0] + chain_xy.shape[0]
+    xy = np.empty((m, 2))
+    ph = np.empty(m)
+    o = 0
+    c = 0
+    for kk in range(k):
+        for b in range(kk * nb, (kk + 1) * nb):
+            xy[o, 0] = bead_xy[b, 0]
+            xy[o, 1] = bead_xy[b, 1]
+            ph[o] = bead_ph[b]
+            o += 1
+        for e in range(c, c + counts[kk]):
+            xy[o, 0] = chain_xy[e, 0]
+            xy[o, 1] = chain_xy[e, 1]
+            ph[o] = chain_ph[e]
+            o += 1
+        c += counts[kk]
+    return xy, ph
 
 
 class SimulatedMicroscope:
@@ -290,6 +370,10 @@ class SimulatedMicroscope:
         self._packed = _Packed()
         self._dirty = True
         self._far_checked: tuple | None = None
+        self._inflow_mu = abs(settings.object.mobility_um2_per_V_s)
+        self._rates_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._stop = np.zeros(5)
+        self._expected: np.ndarray | None = None
         self.world_t_s = self.clock.now()
         # camera state
         self.exposure_s = settings.timing.exposure_s
@@ -563,69 +647,97 @@ class SimulatedMicroscope:
         self._dirty = False
 
     # ------------------------------------------------------------------ dynamics
-    @staticmethod
-    def _pieces(segs, sample_times) -> list[tuple[float, float, float, float, int]]:
-        """Constant-voltage pieces (start, end, v1, v2, sample) of segments split at the
-        (increasing) sample_times; ``sample`` is the index of the blur sample taken at the end
-        of the piece, or −1 (the same split as ``_step_pieces_kernel``)."""
-        out = []
-        j = 0
-        n_samples = len(sample_times)
-        for s, e, v1, v2 in segs:
-            while j < n_samples and sample_times[j] <= e:
-                tm = sample_times[j]
-                if tm > s:
-                    out.append((s, tm, v1, v2, j))
-                    s = tm
-                else:  # a sample at the start of the piece: nothing to integrate
-                    out.append((s, s, v1, v2, j))
-                j += 1
-            if e > s:
-                out.append((s, e, v1, v2, -1))
-        return out
+    def _inlet_rates(self, v1: float, v2: float) -> tuple[np.ndarray, np.ndarray]:
+        """``Inlets.rates_per_s`` at (v1, v2) for the sample's mobility, cached per voltage
+        pair (the same few pairs recur frame after frame)."""
+        key = (v1, v2)
+        hit = self._rates_cache.get(key)
+        if hit is None:
+            if len(self._rates_cache) > 4096:
+                self._rates_cache.clear()
+            hit = self.inlets.rates_per_s(v1, v2, self._inflow_mu, self.density_per_um3)
+            self._rates_cache[key] = hit
+        return hit
 
-    def _step_segments(self, seg, sample_t, sample_offset, bead_samples, chain_samples) -> None:
-        """Advance the packed world through segments ``seg`` (m, 4) in one kernel call."""
-        p = self._packed
-        q0, persistence, zeta, d_extra, chain_mu = p.chain_params
-        _step_pieces_kernel(
-            p.bead_pos, p.bead_d, p.bead_mu, p.chain_pos, p.chain_start, q0, persistence,
-            zeta, d_extra, chain_mu, self._kT, self.field.e, self._fx0, self._fy0, self._fh,
-            seg, sample_t, sample_offset, self.settings.timing.dt_s, self.rng, p.end_force,
-            _SPRING_FRACTION, _MAX_STRAIN, self._chain_stats, self._chain_max_fraction,
-            bead_samples, chain_samples,
-        )  # fmt: skip
+    def _inlet_points(self, inlet: int, k: int, speed: np.ndarray) -> np.ndarray:
+        """Entry points of k arrivals through one inlet: the draws ``Inlets.draw_arrivals``
+        makes after a non-zero count (kept in step with physics/sample.py)."""
+        x = self.inlets.x_um
+        ys = (-self.inlets.y_spawn_um, self.inlets.y_spawn_um)[inlet]
+        p = speed[inlet] / speed[inlet].sum()
+        dx = x[1] - x[0]
+        xs = self.rng.choice(x, size=k, p=p) + self.rng.uniform(-dx / 2, dx / 2, size=k)
+        return np.column_stack([xs, np.full(k, ys)])
 
-    def _integrate(self, t1: float, freeze: bool = False, sample_times=(),
+    def _run_segments(self, segs, sample_t, freeze, bead_samples, chain_samples) -> None:
+        """Advance the world through voltage segments ``segs`` [(start, end, v1, v2), ...],
+        with blur samples at ``sample_t`` (increasing), in as few kernel calls as possible:
+        one, plus one per piece in which objects arrive. Random draws, steps and arrivals are
+        those of drawing arrivals and integrating piece by piece (arrivals first)."""
+        draw = self._draws_arrivals()
+        seg = np.array(segs, dtype=np.float64)
+        if draw:
+            rates = np.array([self._inlet_rates(v1, v2)[0] for _, _, v1, v2 in segs],
+                             dtype=np.float64)
+        else:
+            rates = _NO_RATES
+        stop = self._stop
+        start = 0
+        skip = False
+        dt_max = self.settings.timing.dt_s
+        while True:
+            self._pack()
+            p = self._packed
+            q0, persistence, zeta, d_extra, chain_mu = p.chain_params
+            piece = _advance_kernel(
+                seg, rates, sample_t, start, skip, draw, p.bead_pos, p.bead_d, p.bead_mu,
+                p.chain_pos, p.chain_start, q0, persistence, zeta, d_extra, chain_mu, self._kT,
+                self.field.e, self._fx0, self._fy0, self._fh, dt_max, self.rng, p.end_force,
+                _SPRING_FRACTION, _MAX_STRAIN, self._chain_stats, self._chain_max_fraction,
+                bead_samples, chain_samples, stop,
+            )  # fmt: skip
+            if piece < 0:
+                return
+            # arrivals in this piece: the rest of its draws, then (outside an exposure) the
+            # new objects join before the piece is integrated
+            i, inlet, k = int(stop[0]), int(stop[1]), int(stop[2])
+            ps, pe = float(stop[3]), float(stop[4])
+            self.world_t_s = ps
+            _, _, v1, v2 = segs[i]
+            r, speed = self._inlet_rates(v1, v2)
+            pts = [self._inlet_points(inlet, k, speed)]
+            for other in range(inlet + 1, 2):
+                k2 = self.rng.poisson(r[other] * (pe - ps))
+                if k2:
+                    pts.append(self._inlet_points(other, k2, speed))
+            self._pending_arrivals.extend(np.concatenate(pts) if len(pts) > 1 else pts[0])
+            self._arrivals(0.0, 0.0, 0.0, freeze)
+            start = piece
+            skip = True
+
+    def _integrate(self, t1: float, freeze: bool = False, sample_times=None,
                    bead_samples=None, chain_samples=None, segs=None) -> None:
         """Advance the world from world_t_s to t1 under the scheduled voltages.
 
         With ``freeze`` (inside an exposure) no object enters or leaves, so the samples of one
-        exposure all describe the same set of objects; positions at ``sample_times`` are
-        written to ``bead_samples``/``chain_samples`` (K, n, 2). ``segs``: the schedule's
-        segments from world time to t1, if already known."""
+        exposure all describe the same set of objects; positions at ``sample_times`` (float64
+        array) are written to ``bead_samples``/``chain_samples`` (K, n, 2). ``segs``: the
+        schedule's segments from world time to t1, if already known."""
         if segs is None:
-            segs = self.voltages.segments(self.world_t_s, t1) if t1 > self.world_t_s else []
-        if bead_samples is None:
-            bead_samples = chain_samples = _NO_SAMPLES
-        if segs and (self._draws_arrivals() or self._pending_arrivals):
-            # arrivals are drawn piece by piece, interleaved with the dynamics
-            for s, e, v1, v2, j in self._pieces(segs, sample_times):
-                self._arrivals(e - s, v1, v2, freeze)
-                self._pack()
-                self._step_segments(
-                    np.array([[s, e, v1, v2]]), np.array([e] if j >= 0 else []), max(j, 0),
-                    bead_samples, chain_samples,
-                )
-                self.world_t_s = e
-        elif segs:
-            self._pack()
-            self._step_segments(np.array(segs, dtype=np.float64),
-                                np.asarray(sample_times, dtype=np.float64), 0, bead_samples,
-                                chain_samples)
+            if t1 > self.world_t_s:
+                segs = self.voltages.segments(self.world_t_s, t1)
+                self.voltages.forget_before(self.world_t_s)
+            else:
+                segs = ()
+        if segs:
+            if bead_samples is None:
+                bead_samples = chain_samples = _NO_SAMPLES
+            self._run_segments(segs, _NO_TIMES if sample_times is None else sample_times,
+                               freeze, bead_samples, chain_samples)
         self.world_t_s = t1  # (as before: may step back by rounding when t1 ≈ world time)
         if not freeze:
-            self._arrivals(0.0, 0.0, 0.0, False)
+            if self._pending_arrivals:
+                self._arrivals(0.0, 0.0, 0.0, False)
             self._remove_far()
 
     def _draws_arrivals(self) -> bool:
@@ -697,16 +809,24 @@ class SimulatedMicroscope:
         self.frames_delivered += 1
         return SimFrame(image, self._frame_base + n, t_start, t_end, t_avail, self.roi, truth)
 
+    def _expected_buffer(self, h: int, w: int) -> np.ndarray:
+        """A zeroed float64 (h, w) image for the expected photons, kept between frames (the
+        caller re-zeroes the rows it rendered)."""
+        buf = self._expected
+        if buf is None or buf.shape != (h, w):
+            buf = self._expected = np.zeros((h, w))
+        return buf
+
     def _expose(self, t_start: float, t_end: float) -> tuple[np.ndarray, FrameTruth]:
         k = self.settings.timing.blur_samples
         # midpoints of np.linspace(t_start, t_end, k + 1), computed the same way
         step = (t_end - t_start) / k
         edges = [i * step + t_start for i in range(k)] + [t_end]
-        mids = [0.5 * (edges[i] + edges[i + 1]) for i in range(k)]
+        mids = np.array([0.5 * (edges[i] + edges[i + 1]) for i in range(k)])
         self._integrate(t_start)
-        # the exposure's voltage segments, read before integrating through them (segments()
-        # forgets the history it passes); their time average is VoltageSchedule.mean's
+        # the exposure's voltage segments; their time average is VoltageSchedule.mean's
         segs = self.voltages.segments(t_start, t_end)
+        self.voltages.forget_before(t_start)
         if segs:
             total = sum(e - s for s, e, _, _ in segs)
             v1m = sum((e - s) * a for s, e, a, _ in segs) / total
@@ -723,10 +843,14 @@ class SimulatedMicroscope:
                         chain_samples=chain_samples, segs=segs)
         x0, y0, w, h = self.roi
         exp_s = t_end - t_start
-        bleach_rate = self.settings.device.optics.photobleach_rate_per_s
+        optics_cfg = self.settings.device.optics
+        bleach_rate = optics_cfg.photobleach_rate_per_s
         objects = self.objects
-        illuminated = [objects[i].illuminated_s for i in p.bead_idx + p.chain_idx]
-        bright = p.photons_per_s * np.exp(-bleach_rate * np.array(illuminated))
+        if bleach_rate == 0.0:
+            bright = p.photons_per_s  # exp(−0·t) = 1 exactly
+        else:
+            illuminated = [objects[i].illuminated_s for i in p.bead_idx + p.chain_idx]
+            bright = p.photons_per_s * np.exp(-bleach_rate * np.array(illuminated))
         # emitters in ROI pixel coordinates, sample by sample (beads, then chain emitters)
         cam = self.settings.device.camera
         ox, oy = cam.view_offset_um
@@ -741,49 +865,31 @@ class SimulatedMicroscope:
                           float(x0), float(y0), bright[:nb] * exp_s / k, bead_xy, bead_ph,
                           tx, ty)  # fmt: skip
         if nc:
-            chain_ph = bright[nb:] * exp_s / k
-            spacing = 0.4 * self.pixel_um
-            if nb:
-                parts = [
-                    optics.emitters_from_chains(chain_samples[kk], p.chain_start, chain_ph,
-                                                spacing_um=spacing)
-                    for kk in range(k)
-                ]
-                cxy = np.concatenate([c for c, _ in parts])
-            else:  # all samples in one call: the samples' chains follow one another
-                n_all = p.chain_pos.shape[0]
-                starts = (p.chain_start[:-1][None, :] + n_all * np.arange(k)[:, None]).ravel()
-                starts = np.append(starts, k * n_all)
-                cxy, cph = optics.emitters_from_chains(
-                    chain_samples.reshape(k * n_all, 2), starts, np.tile(chain_ph, k),
-                    spacing_um=spacing,
-                )
-            cpx = np.empty_like(cxy)
-            cpx[:, 0] = (cxy[:, 0] - ox) / self.pixel_um + half_w
-            cpx[:, 0] -= x0
-            cpx[:, 1] = (cxy[:, 1] - oy) / self.pixel_um + half_h
-            cpx[:, 1] -= y0
+            counts = np.zeros(k, dtype=np.int64)
+            cpx, cph = _chain_emitters_px(
+                chain_samples, p.chain_start, bright[nb:] * exp_s / k, 0.4 * self.pixel_um,
+                float(ox), float(oy), self.pixel_um, float(half_w), float(half_h), float(x0),
+                float(y0), counts,
+            )  # fmt: skip
+            if counts[0] < 0:
+                raise ValueError("emitters_from_chains: bead_xy_um contains non-finite values")
         if nb and nc:
-            xy_parts, ph_parts = [], []
-            e0 = 0
-            for kk in range(k):
-                m = parts[kk][0].shape[0]
-                xy_parts += [bead_xy[kk * nb : (kk + 1) * nb], cpx[e0 : e0 + m]]
-                ph_parts += [bead_ph[kk * nb : (kk + 1) * nb], parts[kk][1]]
-                e0 += m
-            exy = np.concatenate(xy_parts)
-            eph = np.concatenate(ph_parts)
+            exy, eph = _interleave(bead_xy, bead_ph, nb, cpx, cph, counts)
         elif nb:
             exy, eph = bead_xy, bead_ph
         elif nc:
             exy, eph = cpx, cph
         else:
             exy, eph = np.zeros((0, 2)), np.zeros(0)
-        sigma_px = self.settings.device.optics.psf_sigma_um / self.pixel_um
-        expected = optics.render_expected(exy[None], eph, (h, w), sigma_px)
-        bg = self.settings.device.optics.background_photons_per_px_per_s * exp_s
-        image = camera.expose(expected, self.sensor, exp_s, self.rng,
-                              background_photons_per_px=bg, roi_origin=(x0, y0))
+        sigma_px = optics_cfg.psf_sigma_um / self.pixel_um
+        expected = self._expected_buffer(h, w)
+        lo, hi = optics.render_expected_into(exy[None], eph, expected, sigma_px)
+        bg = optics_cfg.background_photons_per_px_per_s * exp_s
+        try:
+            image = camera.expose(expected, self.sensor, exp_s, self.rng,
+                                  background_photons_per_px=bg, roi_origin=(x0, y0))
+        finally:
+            expected[lo:hi] = 0.0  # the buffer is all zeros again
         for o in objects.values():
             o.illuminated_s += exp_s
         self._arrivals(0.0, 0.0, 0.0, False)

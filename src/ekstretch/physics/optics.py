@@ -247,6 +247,10 @@ def _profile_table(psf_sigma_px: float) -> np.ndarray:
 
 @njit(cache=True)
 def _splat(xy, photons, table, n_phases, half_width, img):
+    """Add the samples' PSF windows to img; returns the range [row_lo, row_hi) of the rows
+    written (0, 0 if none)."""
+    row_lo = img.shape[0]
+    row_hi = 0
     n_samples = xy.shape[0]
     m = xy.shape[1]
     ny, nx = img.shape
@@ -284,12 +288,33 @@ def _splat(xy, photons, table, n_phases, half_width, img):
             b1 = min(n, ny - iy)
             span = a1 - a0
             pxs = px[a0:a1]
+            if iy + b0 < row_lo:
+                row_lo = iy + b0
+            if iy + b1 > row_hi:
+                row_hi = iy + b1
             for b in range(b0, b1):
                 v = py[b]
                 start = (iy + b) * nx + ix + a0
                 row = flat[start : start + span]
                 for a in range(span):
                     row[a] += v * pxs[a]
+    if row_hi <= row_lo:
+        return 0, 0
+    return row_lo, row_hi
+
+
+@njit(cache=True)
+def _splat_finite(xy, photons, table, n_phases, half_width, img):
+    """:func:`_splat` if every position and photon count is finite, else (−1, −1) and nothing
+    is rendered."""
+    for k in range(xy.shape[0]):
+        for e in range(xy.shape[1]):
+            if not (math.isfinite(xy[k, e, 0]) and math.isfinite(xy[k, e, 1])):
+                return -1, -1
+    for e in range(photons.shape[0]):
+        if not math.isfinite(photons[e]):
+            return -1, -1
+    return _splat(xy, photons, table, n_phases, half_width, img)
 
 
 def render_expected(
@@ -351,3 +376,19 @@ def render_expected(
     table = _profile_table(sigma)
     _splat(xy, ph, table, _PROFILE_PHASES, _profile_half_width(sigma), img)
     return img
+
+
+def render_expected_into(
+    xy_px_samples: np.ndarray, photons: np.ndarray, img: np.ndarray, psf_sigma_px: float
+) -> tuple[int, int]:
+    """:func:`render_expected` adding into ``img`` without its argument checks, for callers
+    that pass float64 C-contiguous ``xy_px_samples`` (K ≥ 1, m, 2), ``photons`` (m,) and
+    ``img`` (ny, nx) (the simulated microscope, once per frame). Non-finite positions or
+    photons still raise ValueError (nothing is rendered then). Returns the range
+    [row_lo, row_hi) of the rows written, so that a reused image can be re-zeroed cheaply."""
+    sigma = float(psf_sigma_px)
+    lo, hi = _splat_finite(xy_px_samples, photons, _profile_table(sigma), _PROFILE_PHASES,
+                           _profile_half_width(sigma), img)
+    if lo < 0:
+        raise ValueError("render_expected: non-finite emitter positions or photons")
+    return lo, hi
