@@ -260,7 +260,7 @@ def test_report_sweep(tmp_path: Path) -> None:
 
 
 def test_report_stretch_and_sort(tmp_path: Path) -> None:
-    extra = {1: {"sort_class": "long"}, 2: {"sort_class": "short"}}
+    extra = {1: {"class": "long", "side": "right"}, 2: {"class": "short", "side": "left"}}
     ds = load_dataset(write_stretch_run(tmp_path / "st", [0.5, 1.0], extra_columns=extra))
     text = build_report(ds, analyze(ds, progress=False))
     check_html(text, {"summary", "stretch", "sort"},

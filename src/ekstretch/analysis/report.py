@@ -10,7 +10,7 @@ external references and opens offline in any browser. Sections by dataset kind:
 * stretch — the first ten molecules in series, all aligned trajectories, the extension-time
   histogram, example dumbbell/folded trajectories and snapshots from their videos (Fig. 5);
   a sorting section (Fig. 6: per-molecule x and extension) when ``molecules.parquet`` has a
-  ``sort_class`` column.
+  ``class`` (sort protocol) or ``sort_class`` column.
 
 Every report starts with a summary table of the numbers of
 :meth:`ekstretch.analysis.summary.TrapSummary.to_dict` (and the sweep / stretch equivalents).
@@ -45,7 +45,11 @@ from ekstretch.analysis.summary import (
     TrapSummary,
 )
 
-__all__ = ["build_report", "pick_examples", "render_html"]
+__all__ = ["SORT_COLUMNS", "build_report", "pick_examples", "render_html"]
+
+SORT_COLUMNS = ("class", "sort_class")
+"""Columns of molecules.parquet whose presence marks a sorting run (the sort protocol writes
+``class`` and ``side``)."""
 
 _STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;
@@ -227,12 +231,13 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
             f"{100 * s.conformation_fraction:g} % of the final extension): "
             f"{_fmt(d['conformation_counts'])}.</p>")
     sections = [("stretch", "Stretching (Fig. 5)", text + "".join(figs))]
-    if "sort_class" in ds.molecules.columns:
-        sections.append(("sort", "Sorting (Fig. 6)", _sort_inner(ds)))
+    sort_col = next((c for c in SORT_COLUMNS if c in ds.molecules.columns), None)
+    if sort_col is not None:
+        sections.append(("sort", "Sorting (Fig. 6)", _sort_inner(ds, sort_col)))
     return sections
 
 
-def _sort_inner(ds: StretchDataset) -> str:
+def _sort_inner(ds: StretchDataset, sort_col: str) -> str:
     mols = []
     for _, row in ds.molecules.iterrows():
         mid = int(row["molecule_id"])
@@ -241,7 +246,8 @@ def _sort_inner(ds: StretchDataset) -> str:
         except ValueError:
             continue
         tr = m.trajectory.sort_values("t_s")
-        mols.append((f"#{mid} {row['sort_class']}", tr["t_s"].to_numpy(float),
+        side = f" → {row['side']}" if isinstance(row.get("side"), str) and row["side"] else ""
+        mols.append((f"#{mid} {row[sort_col]}{side}", tr["t_s"].to_numpy(float),
                      tr["x_um"].to_numpy(float), tr["extension_um"].to_numpy(float)))
     return _png_figure(figures.sort_trajectories(mols), "Per-molecule position along x (top) "
                        "and extension (bottom) through the sorting sequence.", "fig-sort")
