@@ -1,9 +1,11 @@
 """Search a (large) frame for objects to trap, nearest to the stagnation point first.
 
-Not the hot path: runs once per capture attempt on the full search frame. Steps:
+Runs on every search frame (600×600 px) and on the stretch protocol's perturbation checks, so
+the labelling and per-region sums are one numba pass over the frame. Steps:
 
 1. bright = ``frame > threshold`` (NaN/±inf never bright; threshold automatic when None);
-2. label the bright connected regions (8-connected by default, ``scipy.ndimage.label``);
+2. label the bright connected regions (8-connected by default; regions numbered in raster
+   order of their first pixel, as ``scipy.ndimage.label`` numbers them);
 3. drop regions with fewer than ``min_pixels`` pixels (hot pixels, noise);
 4. per region: background-subtracted intensity centroid (weights ``max(v - b, 0)``), total
    intensity ``sum(v - b)`` (ADU), pixel count, bounding box;
@@ -17,10 +19,11 @@ Not the hot path: runs once per capture attempt on the full search frame. Steps:
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from numba import njit
 
 from ekstretch.tracking.cluster import check_frame, check_start
 from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, estimate_background, resolve_threshold
@@ -98,31 +101,11 @@ def find_candidates(
     if not math.isfinite(bg):
         raise ValueError(f"background must be finite (ADU), got {background!r}")
 
-    values = frame.astype(np.float64, copy=False)
-    bright = np.isfinite(values) & (values > thr)
-    structure = ndimage.generate_binary_structure(2, connectivity)
-    labels, n = ndimage.label(bright, structure=structure)
-    if n == 0:
-        return []
-    sel = labels > 0
-    lab = labels[sel]
-    rows, cols = np.nonzero(sel)
-    v = values[sel] - bg
-    w = np.maximum(v, 0.0)
-    nbin = n + 1
-    count = np.bincount(lab, minlength=nbin)
-    total = np.bincount(lab, weights=v, minlength=nbin)
-    sw = np.bincount(lab, weights=w, minlength=nbin)
-    swx = np.bincount(lab, weights=w * cols, minlength=nbin)
-    swy = np.bincount(lab, weights=w * rows, minlength=nbin)
-    sx = np.bincount(lab, weights=cols.astype(np.float64), minlength=nbin)
-    sy = np.bincount(lab, weights=rows.astype(np.float64), minlength=nbin)
-    slices = ndimage.find_objects(labels)
-
+    count, total, sw, swx, swy, sx, sy, box = _label_regions(
+        frame, float(thr), float(bg), connectivity == 2, int(min_pixels), *_workspace(frame.size)
+    )
     out: list[Candidate] = []
-    for k in range(1, nbin):
-        if count[k] < min_pixels:
-            continue
+    for k in range(count.shape[0]):
         if sw[k] > 0:
             cx, cy = swx[k] / sw[k], swy[k] / sw[k]
         else:
@@ -131,7 +114,7 @@ def find_candidates(
         y_um = (cy - ys) * pixel_um
         if exclude_band_um is not None and abs(y_um) < exclude_band_um:
             continue
-        sl_r, sl_c = slices[k - 1]
+        r0, r1, c0, c1 = box[k]
         out.append(
             Candidate(
                 x_um=float(x_um),
@@ -141,12 +124,119 @@ def find_candidates(
                 distance_um=float(math.hypot(x_um, y_um)),
                 intensity=float(total[k]),
                 n_pixels=int(count[k]),
-                bbox=(sl_c.start, sl_r.start, sl_c.stop - sl_c.start, sl_r.stop - sl_r.start),
+                bbox=(int(c0), int(r0), int(c1 - c0), int(r1 - r0)),
                 passed_intensity=bool(total[k] >= min_intensity),
             )
         )
     out.sort(key=lambda c: (c.distance_um, -c.intensity))
     return out
+
+
+@njit(cache=True, nogil=True)
+def _label_regions(  # pragma: no cover - numba
+    frame, thr, bg, diagonal, min_pixels, seen, stack, pix, region
+):
+    """Bright regions (value > thr, finite) of ``frame`` with at least ``min_pixels`` pixels,
+    in raster order of their first pixel: pixel count, Σ(v − bg), and with w = max(v − bg, 0)
+    Σw, Σw·col, Σw·row, Σcol, Σrow, and the bounding box (row0, row1, col0, col1) as
+    half-open ranges. Sums run over each region's pixels in raster order (as
+    ``np.bincount`` over ``ndimage.label`` output does), so they are bit-identical.
+
+    Workspace (at least frame.size entries each, see :func:`_workspace`): ``seen`` (uint8,
+    all zero on entry and on return), ``stack``, ``pix`` (flat index of every bright pixel)
+    and ``region`` (its region), int64."""
+    ny, nx = frame.shape
+    seen = seen[: ny * nx].reshape((ny, nx))
+    m = 0
+    n = 0
+    for r in range(ny):
+        for c in range(nx):
+            if seen[r, c]:
+                continue
+            v = np.float64(frame[r, c])
+            if not (math.isfinite(v) and v > thr):
+                continue
+            # a new region: flood-fill it (all its pixels come later in raster order)
+            n += 1
+            seen[r, c] = 1
+            stack[0] = r * nx + c
+            top = 1
+            while top > 0:
+                top -= 1
+                q = stack[top]
+                pix[m] = q
+                region[m] = n - 1
+                m += 1
+                qr = q // nx
+                qc = q - qr * nx
+                for dr in range(-1, 2):
+                    rr = qr + dr
+                    if rr < 0 or rr >= ny:
+                        continue
+                    for dc in range(-1, 2):
+                        if (dr == 0 and dc == 0) or (not diagonal and dr != 0 and dc != 0):
+                            continue
+                        cc = qc + dc
+                        if cc < 0 or cc >= nx or seen[rr, cc]:
+                            continue
+                        w = np.float64(frame[rr, cc])
+                        if not (math.isfinite(w) and w > thr):
+                            continue
+                        seen[rr, cc] = 1
+                        stack[top] = rr * nx + cc
+                        top += 1
+    for i in range(m):  # leave the workspace clean
+        q = pix[i]
+        seen[q // nx, q % nx] = 0
+    # per-region sums over the bright pixels in raster order
+    order = np.argsort(pix[:m])
+    count = np.zeros(n, dtype=np.int64)
+    acc = np.zeros((n, 6))  # total, sw, swx, swy, sx, sy
+    box = np.empty((n, 4), dtype=np.int64)
+    for i in range(m):
+        q = pix[order[i]]
+        r = q // nx
+        c = q - r * nx
+        k = region[order[i]]
+        v = np.float64(frame[r, c]) - bg
+        wv = max(v, 0.0)
+        if count[k] == 0:
+            box[k, 0] = r
+            box[k, 1] = r + 1
+            box[k, 2] = c
+            box[k, 3] = c + 1
+        else:
+            box[k, 1] = max(box[k, 1], r + 1)
+            box[k, 2] = min(box[k, 2], c)
+            box[k, 3] = max(box[k, 3], c + 1)
+        count[k] += 1
+        acc[k, 0] += v
+        acc[k, 1] += wv
+        acc[k, 2] += wv * c
+        acc[k, 3] += wv * r
+        acc[k, 4] += np.float64(c)
+        acc[k, 5] += np.float64(r)
+    keep = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        keep[k] = count[k] >= min_pixels
+    idx = np.nonzero(keep)[0]
+    a = acc[idx]
+    return (count[idx], a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy(), a[:, 3].copy(),
+            a[:, 4].copy(), a[:, 5].copy(), box[idx])
+
+
+_local = threading.local()
+
+
+def _workspace(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-thread scratch arrays of :func:`_label_regions` for frames of up to ``size`` px
+    (kept between calls: allocating and zeroing them cost more than the labelling)."""
+    ws = getattr(_local, "ws", None)
+    if ws is None or ws[0].shape[0] < size:
+        ws = (np.zeros(size, dtype=np.uint8), np.empty(size, dtype=np.int64),
+              np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64))
+        _local.ws = ws
+    return ws
 
 
 def best_candidate(candidates: list[Candidate]) -> Candidate | None:
