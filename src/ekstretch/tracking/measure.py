@@ -46,8 +46,10 @@ from ekstretch.tracking.threshold import _background_below
 __all__ = ["Measurement", "measure_cluster", "track_frame"]
 
 # layout of the kernel result vector
-_N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG = range(14)
-_NRES = 14
+_N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG, _XL, _XR = range(16)
+_NRES = 16
+#: the level of each end of the x profile is its maximum over this many outermost columns, px
+END_WINDOW_PX = 6
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +60,11 @@ class Measurement:
         found: False when the cluster is empty (no object); float fields are then NaN.
         x_um, y_um: intensity centroid relative to the stagnation point, µm.
         x_px, y_px: intensity centroid in the frame's pixel coordinates (col, row), px.
-        extension_x_um, extension_y_um: projected extension along x and y, µm.
+        extension_x_um: projected extension along x, µm: the distance between the two ends
+            of the cluster's x profile, each where the profile falls to half of its level at
+            that end (sub-pixel; free of the PSF tails above threshold, see
+            ``_half_level_ends``).
+        extension_y_um: projected extent along y (rows spanned × pixel), µm.
         intensity: background-subtracted total intensity of the cluster, ADU.
         n_pixels: number of cluster pixels.
         bbox: bounding box ``(x0, y0, w, h)`` in frame pixels; (0, 0, 0, 0) when not found.
@@ -68,6 +74,7 @@ class Measurement:
         background: background level subtracted, ADU.
         threshold: brightness threshold used, ADU.
         touches_edge: True if the cluster touches the frame border.
+        extent_x_um: columns spanned by the cluster × pixel, µm (includes the PSF tails).
     """
 
     found: bool
@@ -88,6 +95,7 @@ class Measurement:
     background: float
     threshold: float
     touches_edge: bool
+    extent_x_um: float = math.nan
 
     @classmethod
     def empty(cls, background: float = math.nan, threshold: float = math.nan) -> Measurement:
@@ -222,6 +230,57 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     res[_LMIN] = qmax - qmin + 1.0
     res[_SMAJ] = math.sqrt(max(tr + disc, 0.0))
     res[_SMIN] = math.sqrt(max(tr - disc, 0.0))
+    _half_level_ends(frame, idx, n, bg, cmin, cmax, res)
+
+
+@njit(cache=True, nogil=True)
+def _half_level_ends(frame, idx, n, bg, cmin, cmax, res):  # pragma: no cover - numba
+    """Sub-pixel x of the cluster's two ends: where its x profile (background-subtracted
+    intensity summed over the cluster's rows) falls to half of the level at that end.
+
+    For a uniformly dyed line blurred by the PSF the half level sits exactly at the end, so
+    the extension is not inflated by the PSF tails above threshold; a crossing outside the
+    cluster falls back to the cluster's pixel edge.
+    """
+    nx = frame.shape[1]
+    m = int(cmax - cmin) + 1
+    prof = np.zeros(m)
+    for k in range(n):
+        p = idx[k]
+        r = p // nx
+        c = p - r * nx
+        v = frame[r, c] - bg
+        if v > 0.0:
+            prof[c - int(cmin)] += v
+    w = min(END_WINDOW_PX, m)
+    lev = 0.0
+    for i in range(w):
+        lev = max(lev, prof[i])
+    half = 0.5 * lev
+    xl = -0.5
+    for i in range(m):
+        if prof[i] >= half:
+            if i > 0 and prof[i] > prof[i - 1]:
+                xl = (i - 1) + (half - prof[i - 1]) / (prof[i] - prof[i - 1])
+            elif i > 0:
+                xl = i - 0.5
+            break
+    lev = 0.0
+    for i in range(m - w, m):
+        lev = max(lev, prof[i])
+    half = 0.5 * lev
+    xr = m - 0.5
+    for i in range(m - 1, -1, -1):
+        if prof[i] >= half:
+            if i < m - 1 and prof[i] > prof[i + 1]:
+                xr = (i + 1) - (half - prof[i + 1]) / (prof[i] - prof[i + 1])
+            elif i < m - 1:
+                xr = i + 0.5
+            break
+    # ends relative to the first column, so the extension does not depend on where the
+    # cluster sits in the frame (to the last bit)
+    res[_XL] = max(xl, -0.5)
+    res[_XR] = min(xr, m - 0.5)
 
 
 @njit(cache=True, nogil=True)
@@ -264,7 +323,7 @@ def _to_measurement(
     pixel_um: float,
     threshold: float,
 ) -> Measurement:
-    n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg = res.tolist()
+    n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg, xl, xr = res.tolist()
     if n == 0:
         return Measurement.empty(bg, threshold)
     xs, ys = stagnation_xy
@@ -276,7 +335,7 @@ def _to_measurement(
         (cy - ys) * pixel_um,
         cx,
         cy,
-        (c1 - c0 + 1) * pixel_um,
+        (xr - xl) * pixel_um,
         (r1 - r0 + 1) * pixel_um,
         intensity,
         int(n),
@@ -289,6 +348,7 @@ def _to_measurement(
         bg,
         threshold,
         r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
+        (c1 - c0 + 1) * pixel_um,
     )
 
 

@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 
+from ekstretch.tracking.measure import END_WINDOW_PX
+
 __all__ = ["reference_cluster", "reference_track_frame"]
 
 
@@ -136,10 +138,34 @@ def reference_track_frame(
         cx = sum(c for _, c in pixels) / len(pixels)
         cy = sum(r for r, _ in pixels) / len(pixels)
     xs, ys = stagnation_px
+    # ends of the x profile at half of each end's level (see measure._half_level_ends)
+    m = int(cmax - cmin) + 1
+    prof = [0.0] * m
+    for r, c in pixels:
+        v = values[r][c] - background
+        if v > 0:
+            prof[c - int(cmin)] += v
+    window = min(END_WINDOW_PX, m)
+    half = 0.5 * max(prof[:window])
+    xl = -0.5
+    for i in range(m):
+        if prof[i] >= half:
+            if i > 0:
+                xl = (i - 1) + (half - prof[i - 1]) / (prof[i] - prof[i - 1]) \
+                    if prof[i] > prof[i - 1] else i - 0.5
+            break
+    half = 0.5 * max(prof[m - window:])
+    xr = m - 0.5
+    for i in range(m - 1, -1, -1):
+        if prof[i] >= half:
+            if i < m - 1:
+                xr = (i + 1) - (half - prof[i + 1]) / (prof[i] - prof[i + 1]) \
+                    if prof[i] > prof[i + 1] else i + 0.5
+            break
     return {
         "x_um": (cx - xs) * pixel_um,
         "y_um": (cy - ys) * pixel_um,
-        "extension_x_um": (cmax - cmin + 1) * pixel_um,
+        "extension_x_um": (min(xr, m - 0.5) - max(xl, -0.5)) * pixel_um,
         "extension_y_um": (rmax - rmin + 1) * pixel_um,
         "intensity": total,
         "n_pixels": len(pixels),
