@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from ekstretch import __version__
+from ekstretch.commands.analyze import analyze, report
 from ekstretch.commands.bench import bench
 from ekstretch.commands.calibrate import calibrate
 from ekstretch.commands.config_show import config
@@ -14,6 +15,7 @@ from ekstretch.commands.stretch import stretch
 from ekstretch.commands.sweep import sweep
 from ekstretch.commands.track import track
 from ekstretch.commands.trap import trap
+from ekstretch.commands.tune import tune
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -32,6 +34,9 @@ main.add_command(track)
 main.add_command(bench)
 main.add_command(calibrate)
 main.add_command(hardware)
+main.add_command(tune)
+main.add_command(analyze)
+main.add_command(report)
 
 if __name__ == "__main__":  # pragma: no cover
     main()

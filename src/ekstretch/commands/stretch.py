@@ -92,7 +92,7 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
     """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
     dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
-    from ekstretch.control.controllers import make_controller
+    from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.dashboard.session import dashboard_session
     from ekstretch.data.dataset import DatasetError, RunDataset
     from ekstretch.protocols.stretch import (
@@ -162,7 +162,8 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
     done_before = len(ds.molecules)
     remaining = max(total_s - start_s, 0.0)
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
-                           s.device.electronics.v_max_V)
+                           s.device.electronics.v_max_V,
+                           **controller_params(s.control.controller, s, cal))
     wall0 = time.perf_counter()
     dash_fields: dict = {}
     try:
