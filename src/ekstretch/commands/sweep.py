@@ -58,8 +58,10 @@ def parse_gains(text: str) -> list[float]:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware, backend,
           calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
-    """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain: the trap
-    summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories."""
+    """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain and timing:
+    the trap summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories.
+
+    Without --timing the sweep runs the paper's `frame` timing and then `asap` beside it."""
     from ekstretch.analysis.spectra import ringing_frequency_hz
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.protocols.trap import TrapParams, run_trap
@@ -67,7 +69,8 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware
     gain_list = parse_gains(gains)
     base = build_settings(preset, config_path, seed)
     ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
-    ov.update({"control.stretch_voltage_V": voltage, "control.timing": timing,
+    timings = [timing] if timing else ["frame", "asap"]
+    ov.update({"control.stretch_voltage_V": voltage, "control.timing": timings[0],
                "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
     out_dir = prepare_out_dir(out)
@@ -79,9 +82,10 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware
     try:
         cal = obtain_calibration(ins, s, calibration_path, as_json)
         cal.to_json(out_dir / "calibration.json")
-        bar = tqdm(gain_list, unit="gain", desc="sweep", disable=as_json, leave=False)
-        for g in bar:
-            bar.set_postfix_str(f"G={g:g} V/µm")
+        plan = [(tm, g) for tm in timings for g in gain_list]
+        bar = tqdm(plan, unit="gain", desc="sweep", disable=as_json, leave=False)
+        for tm, g in bar:
+            bar.set_postfix_str(f"{tm}, G={g:g} V/µm")
             ctrl = make_controller(s.control.controller, g, voltage,
                                    s.device.electronics.v_max_V,
                                    **controller_params(s.control.controller, s, cal))
@@ -91,8 +95,9 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware
                 max_jump_um=s.tracking.jump_um,
                 capture_gain_V_per_um=s.control.gain_V_per_um,
             )
-            run = run_trap(ins, s, cal, params, ctrl, s.control.timing)
-            save_trajectory(run.records, out_dir / "trajectories" / f"gain_{g:g}.parquet")
+            run = run_trap(ins, s, cal, params, ctrl, tm)
+            name = f"gain_{g:g}.parquet" if len(timings) == 1 else f"{tm}_gain_{g:g}.parquet"
+            save_trajectory(run.records, out_dir / "trajectories" / name)
             sm = dict(run.summary)
             hold = run.records["phase"] == "hold"
             x = run.records["x_um"][hold]
@@ -111,21 +116,26 @@ def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware
     df = pd.DataFrame(rows)
     if len(df):
         df.to_parquet(out_dir / "sweep.parquet", index=False)
-    best = df.loc[df["sigma_x_um"].idxmin()] if len(df) and df["sigma_x_um"].notna().any() \
-        else None
     summary = {
         "object": s.object.name, "seed": s.seed, "voltage_V": voltage,
-        "timing": s.control.timing, "frame_time_s": s.timing.frame_s,
-        "gains_V_per_um": gain_list[: len(rows)], "hold_s_per_gain": duration,
-        "best_gain_V_per_um": None if best is None else float(best["gain_V_per_um"]),
-        "best_sigma_x_um": None if best is None else float(best["sigma_x_um"]),
-        "stop_reason": stop_reason, "error": error,
+        "timings": timings, "frame_time_s": s.timing.frame_s,
+        "exposure_s": s.timing.exposure_s, "gains_V_per_um": gain_list,
+        "hold_s_per_gain": duration, "stop_reason": stop_reason, "error": error,
     }
+    for tm in timings:
+        sub = df[df["timing"] == tm] if len(df) else df
+        ok = sub[sub["stop_reason"] == "completed"] if len(sub) else sub
+        best = ok.loc[ok["sigma_x_um"].idxmin()] if len(ok) and ok["sigma_x_um"].notna().any() \
+            else None
+        summary[f"best_gain_V_per_um_{tm}"] = None if best is None else float(
+            best["gain_V_per_um"])
+        summary[f"best_sigma_x_um_{tm}"] = None if best is None else float(best["sigma_x_um"])
     write_json(out_dir / "settings.json", s.model_dump(mode="json"))
-    lines = [f"gain sweep of {s.object.name} at {voltage:g} V ({s.control.timing} timing):",
-             "  G (V/µm)  σx (µm)  σy (µm)  ringing (Hz)  stop"]
+    lines = [f"gain sweep of {s.object.name} at {voltage:g} V "
+             f"({s.timing.frame_s * 1e3:g} ms frames, {s.timing.exposure_s * 1e3:g} ms exposure):",
+             "  timing  G (V/µm)  σx (µm)  σy (µm)  ringing (Hz)  stop"]
     for r in rows:
-        lines.append(f"  {r['gain_V_per_um']:8.2f}  {r['sigma_x_um']:7.3f}  "
+        lines.append(f"  {r['timing']:6s}  {r['gain_V_per_um']:8.2f}  {r['sigma_x_um']:7.3f}  "
                      f"{r['sigma_y_um']:7.3f}  {r['ringing_hz']:12.2f}  {r['stop_reason']}")
     lines.append(f"wrote {out_dir}/sweep.parquet")
     finish(summary, out_dir, as_json, "\n".join(lines))
