@@ -53,6 +53,7 @@ STATIC_FILES = {"index.html": "text/html; charset=utf-8",
                 "style.css": "text/css; charset=utf-8"}
 MAX_BODY = 4096
 MAX_STREAMS = 8
+STREAM_SNDBUF = 64 * 1024
 CSP = ("default-src 'self'; img-src 'self' blob: data:; connect-src 'self'; "
        "style-src 'self'; script-src 'self'; frame-ancestors 'none'")
 
@@ -107,11 +108,12 @@ class DashboardServer:
         stream_period_s: interval between stream messages (5 Hz by default).
         write_timeout_s: a stream client that accepts no data for this long is dropped.
         token: the control token (default: a fresh random one).
+        require_token: whether controls need the token (default: only off loopback).
     """
 
     def __init__(self, hub: LiveHub | None = None, viewer: Any = None, host: str = "127.0.0.1",
                  port: int = 0, stream_period_s: float = 0.2, write_timeout_s: float = 5.0,
-                 token: str | None = None) -> None:
+                 token: str | None = None, require_token: bool | None = None) -> None:
         if (hub is None) == (viewer is None):
             raise ValueError("give exactly one of hub (live) or viewer (view)")
         self.hub = hub
@@ -120,7 +122,8 @@ class DashboardServer:
         self.stream_period_s = stream_period_s
         self.write_timeout_s = write_timeout_s
         self.token = token or secrets.token_urlsafe(16)
-        self.token_required = not is_loopback(host)
+        self.token_required = (not is_loopback(host)) if require_token is None \
+            else bool(require_token)
         self.streams_open = 0
         self.streams_dropped = 0
         self._stats_lock = threading.Lock()
@@ -299,6 +302,9 @@ class _Handler(BaseHTTPRequestHandler):
             self._error(HTTPStatus.SERVICE_UNAVAILABLE, "too many open streams")
             return
         self.close_connection = True
+        # a bounded send buffer (no autotuning to megabytes) and a write timeout: a client
+        # that stops reading is noticed within seconds and dropped
+        self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, STREAM_SNDBUF)
         self.connection.settimeout(d.write_timeout_s)
         try:
             self.send_response(200)

@@ -69,8 +69,9 @@ function histogram(canvas, edges, counts) {
   ctx.fillStyle = "#8c96a3"; ctx.font = "11px sans-serif";
   for (let i = 0; i <= n; i += 10) {
     const us = edges[i];
-    const label = us >= 1000 ? `${(us / 1000).toPrecision(2)} ms` : `${us.toPrecision(2)} µs`;
-    ctx.fillText(label, L + i * bw - 12, H - 4);
+    const label = us >= 1000 ? `${+(us / 1000).toPrecision(2)} ms` : `${Math.round(us)} µs`;
+    const w = ctx.measureText(label).width;
+    ctx.fillText(label, Math.min(Math.max(L + i * bw - w / 2, 0), W - w), H - 4);
   }
   ctx.fillText(String(max), 2, T + 9);
   ctx.strokeStyle = "#2a313b"; ctx.beginPath(); ctx.moveTo(L, T); ctx.lineTo(L, H - B);
@@ -237,12 +238,18 @@ function startLive() {
   $("pause").addEventListener("click", () =>
     control(live.last && live.last.paused ? "resume" : "pause"));
   $("stop").addEventListener("click", () => control("stop"));
-  $("gain-form").addEventListener("submit", (ev) => {
-    ev.preventDefault(); control("gain", Number($("gain").value));
-  });
-  $("voltage-form").addEventListener("submit", (ev) => {
-    ev.preventDefault(); control("voltage", Number($("voltage").value));
-  });
+  // the server validates against the run's limits; here only: a number was typed
+  const submitNumber = (action, input) => (ev) => {
+    ev.preventDefault();
+    const text = $(input).value.trim();
+    if (text === "" || !Number.isFinite(Number(text))) {
+      $("msg").className = "msg err"; $("msg").textContent = `${action}: enter a number`;
+      return;
+    }
+    control(action, Number(text));
+  };
+  $("gain-form").addEventListener("submit", submitNumber("gain", "gain"));
+  $("voltage-form").addEventListener("submit", submitNumber("voltage", "voltage"));
   const es = new EventSource("/api/stream");
   let first = true;
   es.addEventListener("open", () => {

@@ -1,0 +1,203 @@
+"""Fixtures of the dashboard tests: twin trap runs in a thread, a synthetic dataset, and a
+headless Chromium driven by Playwright (skipped with a reason where there is none)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ekstretch.config import load_settings
+from ekstretch.control.controllers import ProportionalController
+from ekstretch.protocols.backend import make_instrument
+from ekstretch.protocols.trap import TrapParams, run_trap
+
+CHROMIUM = os.environ.get("EKSTRETCH_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update",
+                  "--disable-sync"]
+
+
+@dataclass(frozen=True)
+class TruthCalibration:
+    """The twin's true stagnation point and coefficients (no calibration run needed)."""
+
+    stagnation_px: tuple[float, float]
+    strain_rate_per_s_per_V: float
+    drift_um_per_s_per_V: float
+
+
+@dataclass
+class TrapRig:
+    """A twin trap ready to run: settings, instrument, calibration, controller, params."""
+
+    settings: Any
+    instrument: Any
+    calibration: TruthCalibration
+    controller: ProportionalController
+    params: TrapParams
+    result: Any = None
+    error: BaseException | None = None
+    thread: threading.Thread | None = field(default=None, repr=False)
+
+    def run(self, observer: Any = None, progress: Any = None) -> Any:
+        """Run the trap here (blocking)."""
+        return run_trap(self.instrument, self.settings, self.calibration, self.params,
+                        self.controller, "asap", progress, observer=observer)
+
+    def start(self, observer: Any = None) -> TrapRig:
+        """Run the trap in a background thread."""
+
+        def target() -> None:
+            try:
+                self.result = self.run(observer)
+            except BaseException as exc:  # noqa: BLE001 - reported by join()
+                self.error = exc
+
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+        return self
+
+    def join(self, timeout_s: float) -> Any:
+        """Wait for the background run; its TrapRun."""
+        assert self.thread is not None
+        self.thread.join(timeout_s)
+        assert not self.thread.is_alive(), f"the run did not end within {timeout_s} s"
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+
+@pytest.fixture(scope="session")
+def _warm_jit() -> None:
+    """One short twin trap first, so numba's compilation (seconds with a cold cache) does not
+    land in a timed run as a processing overrun."""
+    s = load_settings("bead190", overrides={"seed": 2})
+    ins = make_instrument(s)
+    try:
+        mic = ins.microscope
+        mu = abs(s.object.mobility_um2_per_V_s)
+        c = mic.field_coefficients
+        cal = TruthCalibration(mic.stagnation_px, c.strain_rate_per_V * mu, c.drift_per_V * mu)
+        ctrl = ProportionalController(1.1, 20.0, s.device.electronics.v_max_V)
+        params = TrapParams(vs_V=20.0, hold_s=0.2, roi_px=s.tracking.roi_px,
+                            search_px=s.tracking.search_px, max_jump_um=s.tracking.jump_um)
+        for _ in range(4):  # each overrun-stopped attempt compiles a little more
+            if run_trap(ins, s, cal, params, ctrl, "asap").summary["reached_hold"]:
+                break
+    finally:
+        ins.close()
+
+
+@pytest.fixture
+def trap_rig(_warm_jit):
+    """Factory: (hold_s, gain, vs, preset, seed) → TrapRig on the twin (virtual time)."""
+    made: list[TrapRig] = []
+
+    def make(hold_s: float = 3.0, gain: float = 1.1, vs: float = 20.0,
+             preset: str = "bead190", seed: int = 1) -> TrapRig:
+        s = load_settings(preset, overrides={"seed": seed})
+        ins = make_instrument(s)
+        mic = ins.microscope
+        mu = abs(s.object.mobility_um2_per_V_s)
+        c = mic.field_coefficients
+        cal = TruthCalibration(mic.stagnation_px, c.strain_rate_per_V * mu, c.drift_per_V * mu)
+        ctrl = ProportionalController(gain, vs, s.device.electronics.v_max_V)
+        params = TrapParams(vs_V=vs, hold_s=hold_s, roi_px=s.tracking.roi_px,
+                            search_px=s.tracking.search_px, max_jump_um=s.tracking.jump_um)
+        rig = TrapRig(s, ins, cal, ctrl, params)
+        made.append(rig)
+        return rig
+
+    yield make
+    for rig in made:
+        if rig.thread is not None and rig.thread.is_alive():
+            rig.thread.join(30.0)
+        rig.instrument.close()
+
+
+def make_dataset(root: Path, n_molecules: int = 2, n_frames: int = 12) -> Path:
+    """A small stretch dataset written through RunDataset (synthetic molecules: a bright line
+    that lengthens frame by frame); molecule 2 is flagged 'perturbed'."""
+    from ekstretch.data.dataset import RunDataset
+
+    pixel_um, side = 0.5, 48
+    meta = {"seed": 7, "backend": "sim", "settings": {"object": {"name": "t4"}},
+            "calibration": {"stagnation_px": [100.5, 80.5], "pixel_um": pixel_um},
+            "params": {}, "duration_s": 60.0, "timing": "asap"}
+    ds = RunDataset.create(root, meta)
+    yy, xx = np.mgrid[0:side, 0:side]
+    for mid in range(1, n_molecules + 1):
+        rec = ds.start_molecule(mid, (side, side), pixel_um, 0.05)
+        for k in range(n_frames):
+            half = 2 + k * 1.5  # px
+            cx, cy = side / 2 + 3.0, side / 2 - 2.0
+            img = 100 + 900 * np.exp(-((yy - cy) ** 2) / 2.0) * (np.abs(xx - cx) <= half)
+            x0, y0 = 100 - side // 2, 80 - side // 2
+            rec.add(img.astype(np.uint16), {
+                "t_s": 10.0 * mid + 0.05 * k, "frame": k, "x_um": (x0 + cx - 100.0) * pixel_um,
+                "y_um": (y0 + cy - 80.0) * pixel_um, "extension_um": 2 * half * pixel_um,
+                "intensity": 5e4, "V1": 50.0 + k, "V2": 50.0 - k, "phase": "stretch",
+                "roi_x0": x0, "roi_y0": y0})
+        ds.finish_molecule(rec, {
+            "molecule_id": mid, "t_start_s": 10.0 * mid, "t_end_s": 10.0 * mid + 0.6,
+            "max_extension_um": 2 * (2 + (n_frames - 1) * 1.5) * pixel_um,
+            "extension_time_s": 0.3, "intensity": 5e4, "outcome": "stretched",
+            "flags": "" if mid == 1 else "perturbed", "n_frames": n_frames})
+    ds.write_summary({"molecules": n_molecules, "stop_reason": "duration"})
+    ds.close()
+    return root
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> Path:
+    """A synthetic two-molecule dataset folder."""
+    return make_dataset(tmp_path / "run")
+
+
+@pytest.fixture(scope="session")
+def artifacts_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where screenshots go: $EKSTRETCH_TEST_ARTIFACTS, else pytest's kept tmp folder."""
+    env = os.environ.get("EKSTRETCH_TEST_ARTIFACTS")
+    path = Path(env) if env else tmp_path_factory.getbasetemp() / "dashboard-screenshots"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="session")
+def browser():
+    """Headless Debian Chromium through Playwright (skips when either is missing)."""
+    if not (os.path.exists(CHROMIUM) or shutil.which(CHROMIUM)):
+        if os.environ.get("CI") == "true":  # .ci/run installs it: never skip silently there
+            pytest.fail(f"no Chromium at {CHROMIUM} in CI (.ci/run should have installed it)")
+        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium; CI installs it)")
+    sync_api = pytest.importorskip("playwright.sync_api",
+                                   reason="Playwright not installed (pip install playwright)")
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture
+def page(browser):
+    """A fresh browser context and page (1500×1100 viewport)."""
+    # bypass_csp: Playwright's wait_for_function evaluates strings, which the page's own
+    # Content-Security-Policy (script-src 'self') rightly forbids
+    ctx = browser.new_context(viewport={"width": 1500, "height": 1100}, bypass_csp=True)
+    pg = ctx.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    pg.js_errors = errors  # type: ignore[attr-defined]
+    try:
+        yield pg
+    finally:
+        ctx.close()
