@@ -11,6 +11,7 @@ from ekstretch.commands.calibrate import calibrate
 from ekstretch.commands.config_show import config
 from ekstretch.commands.hardware import hardware
 from ekstretch.commands.simulate import simulate
+from ekstretch.commands.sort import sort
 from ekstretch.commands.stretch import stretch
 from ekstretch.commands.sweep import sweep
 from ekstretch.commands.track import track
@@ -30,6 +31,7 @@ main.add_command(simulate)
 main.add_command(trap)
 main.add_command(sweep)
 main.add_command(stretch)
+main.add_command(sort)
 main.add_command(track)
 main.add_command(bench)
 main.add_command(calibrate)

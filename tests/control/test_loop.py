@@ -182,17 +182,30 @@ def test_voltage_request_beyond_limits_stops_before_writing():
     assert out.last == (0.0, 0.0)
 
 
-def test_processing_overrun_stops():
-    def tracker(frame):
-        import time
+def _slow_tracker(frame):
+    import time
 
-        time.sleep(0.012)  # longer than the 10 ms frame, in wall time
-        return Observation(True, x_um=0.0)
+    time.sleep(0.012)  # longer than the 10 ms frame, in wall time
+    return Observation(True, x_um=0.0)
 
-    loop, cam, out = _loop(tracker=tracker)
+
+def test_processing_overrun_stops_on_a_wall_clock():
+    from ekstretch.clock import WallClock
+
+    clock = WallClock()
+    cam = FakeCamera(clock, frame_s=0.01)
+    out = FakeOutput(clock)
+    loop = FrameLoop(cam, out, clock, LoopSettings(frame_s=0.01), _slow_tracker)
     res = loop.run(constant_policy, max_frames=50)
     assert res.stop_reason == "processing_overrun"
+    assert res.frames == 2 and res.overruns == 3
     assert out.last == (0.0, 0.0)
+
+
+def test_processing_overrun_is_counted_not_fatal_on_a_virtual_clock():
+    loop, cam, out = _loop(tracker=_slow_tracker)
+    res = loop.run(constant_policy, max_frames=5)
+    assert res.stop_reason == "completed" and res.overruns == 5
 
 
 def test_request_stop_from_another_thread():

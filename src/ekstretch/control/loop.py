@@ -10,6 +10,10 @@ machine) for voltages → write them → record one row. Two timing modes:
     the paper's timing: voltages computed from frame n are written one frame period after the
     end of frame n's exposure — exactly one frame of latency.
 
+Processing longer than a frame in ``max_overruns`` consecutive frames stops the loop on a
+wall clock (the corrections would come late); on a virtual clock (the twin waits for the host)
+overruns are only counted in ``LoopResult.overruns``.
+
 On every exit — normal end, exception, Ctrl-C, SIGTERM, camera timeout, processing overrun,
 a voltage request beyond the limits — the outputs go to 0 V and the records so far are kept in
 the result, with ``stop_reason`` saying why.
@@ -117,6 +121,7 @@ class LoopResult:
     error: str | None = None
     frames: int = 0
     dropped_frames: int = 0
+    overruns: int = 0
     overhead_us: list[float] = field(default_factory=list)
 
 
@@ -210,7 +215,10 @@ class FrameLoop:
                 proc_s = w1 - w0
                 if proc_s > st.frame_s:
                     overruns += 1
-                    if overruns >= st.max_overruns:
+                    result.overruns += 1
+                    # on a virtual clock the twin waits for the host: an overrun there is a
+                    # busy machine, not a late correction, so it is counted but not fatal
+                    if not self.virtual and overruns >= st.max_overruns:
                         result.stop_reason = "processing_overrun"
                         result.error = (
                             f"processing took {proc_s * 1e3:.1f} ms > frame "
