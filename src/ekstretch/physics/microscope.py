@@ -103,6 +103,7 @@ class _Packed:
     preset: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     broken: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     photons_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_chain_beads: int = 0
 
 
 # the chain integrator's defaults (step_chains' keyword defaults), used by the fused kernel
@@ -285,6 +286,76 @@ def _interleave(bead_xy, bead_ph, nb, chain_xy, chain_ph, counts):
             o += 1
         c += counts[kk]
     return xy, ph
+
+
+_PAIRWISE_BLOCK = 128  # NumPy's PW_BLOCKSIZE
+
+
+@njit(cache=True)
+def _pairwise_sum(a, n):
+    """Σ a[:n] for n ≤ 128 in NumPy's order (``pairwise_sum`` of its add reduction: 8
+    partial sums), so means match ``ndarray.mean``. (Not recursive: numba's cache cannot
+    reload recursive functions; longer chains take the NumPy path.)"""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[0], a[1], a[2], a[3]
+    r4, r5, r6, r7 = a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _chain_truth(chain_samples, chain_start, nb, tx, ty, text):
+    """Exposure-averaged centre (tx, ty) and x extension of every chain into entries nb…:
+    per sample the mean of its beads (as ``mean(axis=1)``) and max − min of x, then the
+    running sum of value/k in sample order (as ``cumsum(·/k)[-1]``). Chains of at most
+    128 beads."""
+    k = chain_samples.shape[0]
+    nc = chain_start.shape[0] - 1
+    tmp = np.empty(chain_samples.shape[1])
+    for j in range(nc):
+        a = chain_start[j]
+        n = chain_start[j + 1] - a
+        for kk in range(k):
+            lo = chain_samples[kk, a, 0]
+            hi = lo
+            for i in range(n):
+                x = chain_samples[kk, a + i, 0]
+                tmp[i] = x
+                lo = min(lo, x)
+                hi = max(hi, x)
+            mx = _pairwise_sum(tmp, n) / n
+            for i in range(n):
+                tmp[i] = chain_samples[kk, a + i, 1]
+            my = _pairwise_sum(tmp, n) / n
+            if kk == 0:
+                sx = mx / k
+                sy = my / k
+                se = (hi - lo) / k
+            else:
+                sx += mx / k
+                sy += my / k
+                se += (hi - lo) / k
+        tx[nb + j] = sx
+        ty[nb + j] = sy
+        text[nb + j] = se
 
 
 class SimulatedMicroscope:
@@ -620,6 +691,7 @@ class SimulatedMicroscope:
         if chains:
             p.chain_pos = np.ascontiguousarray(np.concatenate([c.pos for c in chains]))
             p.chain_start = np.cumsum([0] + [len(c.pos) for c in chains]).astype(np.int64)
+            p.max_chain_beads = max(len(c.pos) for c in chains)
             ca = dna.chain_arrays([c.chain for c in chains])
             self._chain_arrays = ca
             self._chain_mu = np.array([c.mobility for c in chains], dtype=np.float64)
@@ -896,7 +968,9 @@ class SimulatedMicroscope:
         # truth, exposure-averaged (running sums in sample order)
         sx, sy = self.stagnation_um
         text = np.zeros(nb + nc)
-        if nc:
+        if nc and p.max_chain_beads <= _PAIRWISE_BLOCK:
+            _chain_truth(chain_samples, p.chain_start, nb, tx, ty, text)
+        elif nc:
             mx = np.empty((k, nc))
             my = np.empty((k, nc))
             for j in range(nc):
