@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ekstretch.control.controllers import ControlInput
 from ekstretch.control.loop import Observation
 from ekstretch.hardware.base import Camera, Frame
 from ekstretch.tracking.roi import Roi, RoiPolicy, RoiTracker, TrackStatus
@@ -97,3 +98,14 @@ class Follower:
         usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
         return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
                            status=res.status.value, extra=res)
+
+
+def control_input(
+    frame: Frame, obs: Observation, frame_s: float, timing: str, processing_s: float
+) -> ControlInput:
+    """What the controller sees for this frame, including when its voltages will act:
+    one frame after the exposure (``frame`` timing) or after readout, transfer and
+    processing (``asap``)."""
+    t = frame.t_exposure_end_s
+    delay = frame_s if timing == "frame" else frame.t_available_s - t + processing_s
+    return ControlInput(t, obs.found, obs.x_um, obs.y_um, frame_s, frame.exposure_s, delay)

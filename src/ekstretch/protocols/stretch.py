@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.control.controllers import ControlInput, Controller
+from ekstretch.control.controllers import Controller
 from ekstretch.control.loop import Command, Observation
 from ekstretch.hardware.base import Camera, Frame
-from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.follow import Follower, control_input
 from ekstretch.tracking.roi import TrackStatus
 from ekstretch.tracking.search import find_candidates
 
@@ -230,12 +230,8 @@ class StretchProtocol:
     # ------------------------------------------------------------------ policy
     def _control(self, frame: Frame, obs: Observation, vs: float) -> tuple[float, float]:
         self.controller.vs_V = vs
-        t = frame.t_exposure_end_s
-        delay = (self.frame_s if self.timing == "frame"
-                 else frame.t_available_s - t + self.processing_s)
         return self.controller.update(
-            ControlInput(t, obs.found, obs.x_um, obs.y_um, self.frame_s, frame.exposure_s,
-                         delay))
+            control_input(frame, obs, self.frame_s, self.timing, self.processing_s))
 
     def policy(self, frame: Frame, obs: Observation) -> Command:
         """Voltages and transitions for this frame."""

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.control.controllers import ControlInput, Controller
+from ekstretch.control.controllers import Controller
 from ekstretch.control.loop import Command, Observation
 from ekstretch.hardware.base import Camera, Frame
-from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.follow import Follower, control_input
 from ekstretch.tracking.roi import TrackStatus
 
 SEARCH, CAPTURE, HOLD = "search", "capture", "hold"
@@ -176,9 +176,7 @@ class TrapProtocol:
         t = frame.t_exposure_end_s
         p = self.params
         vs = self.controller.vs_V
-        delay = (self.frame_s if self.timing == "frame"
-                 else frame.t_available_s - t + self.processing_s)
-        inp = ControlInput(t, obs.found, obs.x_um, obs.y_um, self.frame_s, frame.exposure_s, delay)
+        inp = control_input(frame, obs, self.frame_s, self.timing, self.processing_s)
         if self.state == SEARCH:
             if obs.status == "found":
                 self._enter(CAPTURE, t, f"object at x={obs.x_um:.1f} µm, y={obs.y_um:.1f} µm")
