@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.control.controllers import ControlInput
 from ekstretch.control.loop import Command, Observation
 from ekstretch.hardware.base import Frame
+from ekstretch.protocols.follow import control_input
 
 TRACE_FIELDS = ("t_s", "x_um", "y_um", "extension_um", "V1", "V2", "processing_us")
 """Columns of the trace ring, in order."""
@@ -203,11 +203,8 @@ class LiveHub:
         p = self._proto
         if p.state in IDLE_STATES:
             return Command(0.0, 0.0, "paused")
-        t = frame.t_exposure_end_s
-        delay = (p.frame_s if p.timing == "frame"
-                 else frame.t_available_s - t + p.processing_s)
-        v1, v2 = self._ctrl.update(ControlInput(t, obs.found, obs.x_um, obs.y_um, p.frame_s,
-                                                frame.exposure_s, delay))
+        inp = control_input(frame, obs, p.frame_s, p.timing, p.processing_s)
+        v1, v2 = self._ctrl.update(inp)
         return Command(v1, v2, "paused")
 
     def _apply_commands(self, t_s: float) -> None:
