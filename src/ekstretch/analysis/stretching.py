@@ -278,7 +278,7 @@ class ConformationThresholds:
     coiled_max_extension_um: float = 3.0
     coiled_max_fraction_of_contour: float = 0.15
     excess_margin: float = 0.3
-    min_excess_fraction: float = 0.05
+    min_excess_fraction: float = 0.03
     fold_min_width_um: float = 2.5
 
 
