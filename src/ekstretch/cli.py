@@ -17,6 +17,7 @@ from ekstretch.commands.sweep import sweep
 from ekstretch.commands.track import track
 from ekstretch.commands.trap import trap
 from ekstretch.commands.tune import tune
+from ekstretch.commands.view import view
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -39,6 +40,7 @@ main.add_command(hardware)
 main.add_command(tune)
 main.add_command(analyze)
 main.add_command(report)
+main.add_command(view)
 
 if __name__ == "__main__":  # pragma: no cover
     main()

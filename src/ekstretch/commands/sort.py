@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from ekstretch import __version__
 from ekstretch.commands.common import settings_options
 from ekstretch.commands.experiment import (
+    dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
@@ -170,16 +171,18 @@ def _classifier_from_meta(meta: dict[str, Any]) -> Any:
 @click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True),
               default=None, help="Continue an interrupted sort run in this folder.")
 @experiment_options
+@dashboard_options
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (a new run).")
 def sort(preset, config_path, seed, mixture, duration, classifier, threshold, long_side,
          left_um, right_um, move_speed, move_voltage, relax_s, search_voltage, stretch_voltage,
          gain, resume_dir, as_json, hardware, backend, calibration_path, controller,
-         exposure_ms, frame_ms, timing, out) -> None:
+         exposure_ms, frame_ms, timing, dashboard, out) -> None:
     """Capture, stretch, classify (by maximum extension by default), relax, move each molecule
     to the left or right outlet on a moving set-point, release; writes a dataset like
     ``stretch`` plus purity and recovery against the twin's truth in summary.json."""
-    from ekstretch.control.controllers import make_controller
+    from ekstretch.control.controllers import controller_params, make_controller
+    from ekstretch.dashboard.session import dashboard_session
     from ekstretch.data.dataset import DatasetError, RunDataset
     from ekstretch.protocols.classify import (
         ClassifierError,
@@ -291,20 +294,31 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
     done_before = len(ds.molecules)
     remaining = max(total_s - start_s, 0.0)
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
-                           s.device.electronics.v_max_V)
-    bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
-    bar.bar.set_description("sort")
+                           s.device.electronics.v_max_V,
+                           **controller_params(s.control.controller, s, cal))
     wall0 = time.perf_counter()
+    dash_fields: dict = {}
     try:
-        run = run_sort(ins, s, cal, p, sp, clf, ctrl, ds, remaining, side_of_class,
-                       timing_mode, start_s, bar)
+        with dashboard_session(dashboard, f"sort {s.object.name}", ins) as hub:
+            if hub is not None:
+                hub.event_sink = lambda **entry: ds.log("control", **entry)
+            bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
+            bar.bar.set_description("sort")
+            try:
+                run = run_sort(ins, s, cal, p, sp, clf, ctrl, ds, remaining, side_of_class,
+                               timing_mode, start_s, bar, observer=hub)
+            finally:
+                bar.close()
+            if hub is not None:
+                hub.run_finished(run.summary["stop_reason"])
+                dash_fields = hub.summary_fields()
     finally:
-        bar.close()
         ins.close()
     elapsed = start_s + (remaining if run.summary["stop_reason"] == "duration"
                          else ds.elapsed_s - start_s)
     sm = summarize_sort(ds.molecules, elapsed)
     sm.update(run.summary)
+    sm.update(dash_fields)
     thr = getattr(clf, "threshold", None)
     sm.update(classifier=clf.name, threshold=thr, feature=getattr(clf, "feature", None),
               mixture=",".join(f"{k}={v:g}" for k, v in s.sample.mixture.items()),

@@ -443,9 +443,11 @@ def run_sort(
     timing: str = "asap",
     t_offset_s: float = 0.0,
     progress: Callable[[str, float, int], None] | None = None,
+    observer: Any = None,
 ) -> StretchRun:
     """Sort for ``duration_s`` of experiment time into ``dataset`` (a RunDataset); outputs at
-    0 V on every exit. Each decision is logged (``classified`` / ``classify_error`` events with
+    0 V on every exit; ``observer`` is a dashboard hub, as for run_stretch. Each decision is
+    logged (``classified`` / ``classify_error`` events with
     the features); molecules.parquet gets the columns of :meth:`SortProtocol.extra_row`."""
 
     def on_decision(t_s: float, mid: int, rec: SortRecord) -> None:
@@ -460,7 +462,7 @@ def run_sort(
 
     return run_stretch(
         instrument, settings, calibration, params, controller, dataset, duration_s, timing,
-        t_offset_s, progress, protocol_cls=SortProtocol,
+        t_offset_s, progress, observer=observer, protocol_cls=SortProtocol,
         protocol_kwargs={
             "classifier": classifier, "sort": sort,
             "strain_rate_per_s_per_V": float(calibration.strain_rate_per_s_per_V),
