@@ -91,11 +91,6 @@ def test_mean_of_feedback_write_with_opposite_changes_is_exact() -> None:
     assert m2 == pytest.approx(_ramp_integral(0.004, 20.0, 14.0, t0, t1) / 0.01, rel=1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="electronics.py applies the larger channel's half-ramp to both channels: a "
-    "channel with the smaller change steps late (error ΔV_small·(ΔV_big − ΔV_small)/(2·slew))",
-)
 def test_mean_of_unequal_two_channel_change_is_exact() -> None:
     t0, t1 = 0.0, 0.001
     sched = VoltageSchedule()

@@ -2,9 +2,11 @@
 
 A requested electrode voltage is clamped to the amplifier's unipolar range [0, v_max] and
 reaches the electrode with a finite slew rate. Because the slew (60 V/µs) is far faster than
-any frame, the ramp is represented exactly in its time integral: a change from V_a to V_b
-written at time t acts as a step at ``t + |V_b − V_a| / (2·slew)``. The loop's latency is not
-modelled here: a voltage acts from the moment it is written (plus this half ramp).
+any frame, the ramp is represented exactly in its time integral: a change of a channel from
+V_a to V_b written at time t acts as a step of that channel at ``t + |V_b − V_a| / (2·slew)``;
+the two channels ramp independently, so a write that changes them by different amounts
+becomes two successive steps (the smaller change first). The loop's latency is not modelled
+here: a voltage acts from the moment it is written (plus this half ramp).
 """
 
 from __future__ import annotations
@@ -60,16 +62,25 @@ class VoltageSchedule:
         self._last_write_s = t_s
         a1, a2 = self.amplifier.clamp(v1), self.amplifier.clamp(v2)
         p1, p2 = self._v[-1]
-        ramp = max(abs(a1 - p1), abs(a2 - p2)) / (2 * self.amplifier.slew_rate_V_per_us * 1e6)
-        t_eff = t_s + ramp
         if (a1, a2) == (p1, p2):
             return a1, a2
+        d1, d2 = abs(a1 - p1), abs(a2 - p2)
+        if abs(d1 - d2) > 1e-9 * max(d1, d2) and d1 > 0 and d2 > 0:
+            # each channel steps at its own half-ramp time: the smaller change first (changes
+            # equal but for rounding, as in P feedback's ±G·x, stay one step)
+            small = min(d1, d2) / (2 * self.amplifier.slew_rate_V_per_us * 1e6)
+            self._step(t_s + small, (a1, p2) if d1 < d2 else (p1, a2))
+        ramp = max(d1, d2) / (2 * self.amplifier.slew_rate_V_per_us * 1e6)
+        self._step(t_s + ramp, (a1, a2))
+        return a1, a2
+
+    def _step(self, t_eff: float, v: tuple[float, float]) -> None:
+        """Voltages v from t_eff on; a change still pending at or after t_eff is replaced."""
         if t_eff <= self._times[-1]:
-            self._v[-1] = (a1, a2)
+            self._v[-1] = v
         else:
             self._times.append(t_eff)
-            self._v.append((a1, a2))
-        return a1, a2
+            self._v.append(v)
 
     def at(self, t_s: float) -> tuple[float, float]:
         """Electrode voltages in force at time t_s."""
