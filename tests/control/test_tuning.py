@@ -76,16 +76,9 @@ def test_theory_with_exposure_and_delay_matches_simulation():
 
 
 def _truth_calibration(ins, s):
-    from ekstretch.tracking.calibration import Calibration
+    from ekstretch.protocols.calibrate import truth_calibration
 
-    mic = ins.microscope
-    mob = abs(s.object.mobility_um2_per_V_s)
-    return Calibration(
-        stagnation_px=mic.stagnation_px, stagnation_sigma_px=(0.0, 0.0), pixel_um=mic.pixel_um,
-        strain_rate_per_s_per_V=mic.field_coefficients.strain_rate_per_V * mob,
-        drift_um_per_s_per_V=mic.field_coefficients.drift_per_V * mob, voltage_V=50.0,
-        method="truth (test)", n_tracks=0, timestamp="2024-01-01T00:00:00+00:00",
-        software_version="test")
+    return truth_calibration(ins.microscope)
 
 
 def test_tune_proportional_on_twin_finds_the_optimum():

@@ -12,9 +12,6 @@ pytest.importorskip("pymmcore_plus")
 
 from ekstretch.commands.hardware import hardware  # noqa: E402
 from ekstretch.commands.trap import trap  # noqa: E402
-from ekstretch.config import load_settings  # noqa: E402
-from ekstretch.physics.microscope import SimulatedMicroscope  # noqa: E402
-from ekstretch.tracking.calibration import Calibration  # noqa: E402
 
 
 def test_hardware_check_twin() -> None:
@@ -47,16 +44,9 @@ def test_hardware_check_reports_bad_profile(tmp_path: Path) -> None:
 
 def truth_calibration(path: Path, seed: int) -> Path:
     """calibration.json from the twin's true field (tests of the loop, not of calibration)."""
-    s = load_settings("bead190", overrides={"seed": seed})
-    mic = SimulatedMicroscope(s, inflow=False)
-    mu = abs(s.object.mobility_um2_per_V_s)
-    c = mic.field_coefficients
-    Calibration(stagnation_px=mic.stagnation_px, stagnation_sigma_px=(0.0, 0.0),
-                pixel_um=mic.pixel_um, strain_rate_per_s_per_V=c.strain_rate_per_V * mu,
-                drift_um_per_s_per_V=c.drift_per_V * mu, voltage_V=20.0, method="truth",
-                n_tracks=0, timestamp="2026-01-01T00:00:00Z",
-                software_version="test").to_json(path)
-    return path
+    from ekstretch.protocols.calibrate import write_truth_calibration
+
+    return write_truth_calibration(path, "bead190", seed=seed)
 
 
 def test_trap_holds_a_bead_in_real_time_through_pymmcore_plus(tmp_path: Path) -> None:

@@ -6,9 +6,9 @@ import json
 
 import pandas as pd
 from click.testing import CliRunner
-from conftest import write_truth_calibration
 
 from ekstretch.cli import main
+from ekstretch.protocols.calibrate import write_truth_calibration
 
 TRAP_KEYS = {
     "trapped_s", "sigma_x_um", "sigma_y_um", "stiffness_x_nN_per_m", "lost", "escape_s",

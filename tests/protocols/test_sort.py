@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
-from conftest import write_truth_calibration
 
 from ekstretch.commands.sort import sort
 from ekstretch.control.controllers import make_controller
 from ekstretch.data.dataset import RunDataset
+from ekstretch.protocols.calibrate import write_truth_calibration
 from ekstretch.protocols.classify import make_classifier
 from ekstretch.protocols.sort import (
     MOVE,

@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
-from conftest import write_truth_calibration
 
 from ekstretch.commands.stretch import parse_duration, stretch
 from ekstretch.control.controllers import ProportionalController
 from ekstretch.data.dataset import RunDataset
+from ekstretch.protocols.calibrate import write_truth_calibration
 from ekstretch.protocols.stretch import (
     CAPTURE,
     EQUILIBRATE,

@@ -25,6 +25,8 @@ import datetime as _dt
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -386,3 +388,31 @@ def calibrate_twin(settings: Settings, progress: ProgressCallback | None = None)
         return run_calibration(ins.camera, ins.output, ins.clock, cal_settings, progress=progress)
     finally:
         ins.close()
+
+
+def truth_calibration(microscope: Any) -> Calibration:
+    """The twin's exact calibration: its true stagnation point and field coefficients for the
+    configured object's mobility. For simulations that skip the calibration run (tests,
+    benchmarks, teaching); a real instrument is always calibrated by measurement."""
+    mu = abs(microscope.settings.object.mobility_um2_per_V_s)
+    c = microscope.field_coefficients
+    return Calibration(
+        stagnation_px=tuple(microscope.stagnation_px), stagnation_sigma_px=(0.0, 0.0),
+        pixel_um=microscope.pixel_um, strain_rate_per_s_per_V=c.strain_rate_per_V * mu,
+        drift_um_per_s_per_V=c.drift_per_V * mu, voltage_V=0.0, method="truth", n_tracks=0,
+        timestamp=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        software_version=__version__,
+    )
+
+
+def write_truth_calibration(
+    path: str | Path, settings: Settings | str, **overrides: Any
+) -> Path:
+    """Write the twin's exact calibration to ``path`` for ``settings`` (or a preset name plus
+    ``load_settings`` overrides, e.g. ``seed=3``)."""
+    from ekstretch.config import load_settings
+    from ekstretch.physics.microscope import SimulatedMicroscope
+
+    if isinstance(settings, str):
+        settings = load_settings(settings, overrides=overrides)
+    return truth_calibration(SimulatedMicroscope(settings, inflow=False)).to_json(path)
