@@ -731,16 +731,6 @@ class SimulatedMicroscope:
             self._rates_cache[key] = hit
         return hit
 
-    def _inlet_points(self, inlet: int, k: int, speed: np.ndarray) -> np.ndarray:
-        """Entry points of k arrivals through one inlet: the draws ``Inlets.draw_arrivals``
-        makes after a non-zero count (kept in step with physics/sample.py)."""
-        x = self.inlets.x_um
-        ys = (-self.inlets.y_spawn_um, self.inlets.y_spawn_um)[inlet]
-        p = speed[inlet] / speed[inlet].sum()
-        dx = x[1] - x[0]
-        xs = self.rng.choice(x, size=k, p=p) + self.rng.uniform(-dx / 2, dx / 2, size=k)
-        return np.column_stack([xs, np.full(k, ys)])
-
     def _run_segments(self, segs, sample_t, freeze, bead_samples, chain_samples) -> None:
         """Advance the world through voltage segments ``segs`` [(start, end, v1, v2), ...],
         with blur samples at ``sample_t`` (increasing), in as few kernel calls as possible:
@@ -777,11 +767,11 @@ class SimulatedMicroscope:
             self.world_t_s = ps
             _, _, v1, v2 = segs[i]
             r, speed = self._inlet_rates(v1, v2)
-            pts = [self._inlet_points(inlet, k, speed)]
+            pts = [self.inlets.entry_points(self.rng, inlet, k, speed)]
             for other in range(inlet + 1, 2):
                 k2 = self.rng.poisson(r[other] * (pe - ps))
                 if k2:
-                    pts.append(self._inlet_points(other, k2, speed))
+                    pts.append(self.inlets.entry_points(self.rng, other, k2, speed))
             self._pending_arrivals.extend(np.concatenate(pts) if len(pts) > 1 else pts[0])
             self._arrivals(0.0, 0.0, 0.0, freeze)
             start = piece

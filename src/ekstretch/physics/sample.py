@@ -74,12 +74,19 @@ class Inlets:
         """Entry points (k, 2) in device µm of the objects arriving within duration_s."""
         rates, speed = self.rates_per_s(v1, v2, mobility_abs, density_per_um3)
         out = []
-        for inlet, ys in enumerate((-self.y_spawn_um, self.y_spawn_um)):
+        for inlet in range(2):
             k = rng.poisson(rates[inlet] * duration_s)
-            if k == 0:
-                continue
-            p = speed[inlet] / speed[inlet].sum()
-            dx = self.x_um[1] - self.x_um[0]
-            xs = rng.choice(self.x_um, size=k, p=p) + rng.uniform(-dx / 2, dx / 2, size=k)
-            out.append(np.column_stack([xs, np.full(k, ys)]))
+            if k:
+                out.append(self.entry_points(rng, inlet, k, speed))
         return np.concatenate(out) if out else np.zeros((0, 2))
+
+    def entry_points(
+        self, rng: np.random.Generator, inlet: int, k: int, speed: np.ndarray
+    ) -> np.ndarray:
+        """Entry points (k, 2), device µm, of k arrivals through inlet 0 (bottom) or 1 (top),
+        spread across the arm in proportion to the inward speed profile ``speed[inlet]``."""
+        ys = (-self.y_spawn_um, self.y_spawn_um)[inlet]
+        p = speed[inlet] / speed[inlet].sum()
+        dx = self.x_um[1] - self.x_um[0]
+        xs = rng.choice(self.x_um, size=k, p=p) + rng.uniform(-dx / 2, dx / 2, size=k)
+        return np.column_stack([xs, np.full(k, ys)])
