@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import time
 import tomllib
 from dataclasses import asdict
 from pathlib import Path
@@ -19,18 +18,15 @@ from typing import Any, Literal
 import click
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from ekstretch import __version__
 from ekstretch.commands.common import settings_options
 from ekstretch.commands.experiment import (
     dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
-    obtain_calibration,
-    open_instrument,
     timing_overrides,
 )
-from ekstretch.commands.stretch import StretchProgress, parse_duration
+from ekstretch.commands.stretch import parse_duration
 
 DEFAULT_MIXTURE = "lambda:t4=1:1"
 
@@ -181,9 +177,8 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
     """Capture, stretch, classify (by maximum extension by default), relax, move each molecule
     to the left or right outlet on a moving set-point, release; writes a dataset like
     ``stretch`` plus purity and recovery against the twin's truth in summary.json."""
+    from ekstretch.commands.dataset_run import resume_run, run_session, start_run
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.dashboard.session import dashboard_session
-    from ekstretch.data.dataset import DatasetError, RunDataset
     from ekstretch.protocols.classify import (
         ClassifierError,
         UserFunctionClassifier,
@@ -192,37 +187,23 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
         plan_for_mixture,
     )
     from ekstretch.protocols.sort import SortParams, run_sort, sort_stretch_params, summarize_sort
-    from ekstretch.tracking.calibration import Calibration
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
     total_s = parse_duration(duration)
     if resume_dir is not None:
-        from ekstretch.config import Settings
-
-        try:
-            ds = RunDataset.resume(resume_dir)
-        except DatasetError as exc:
-            raise click.UsageError(str(exc)) from None
-        meta = ds.meta
-        if meta.get("protocol") != "sort":
-            ds.close()
-            raise click.UsageError(f"{resume_dir} is not a sort run")
-        s = Settings.model_validate(meta["settings"])
-        s = s.model_copy(update={"seed": s.seed + 1000 * (meta["sessions"] - 1)})
-        cal = Calibration.from_dict(meta["calibration"])
+        run = resume_run(resume_dir, hardware, "sort", None)
+        meta = run.meta
         p = sort_stretch_params(**meta["params"])
         sp = SortParams(**{**meta["sort"], "intensity_bands": tuple(
             tuple(b) for b in meta["sort"]["intensity_bands"])})
         try:
             clf = _classifier_from_meta(meta)
         except ClassifierError as exc:
-            ds.close()
+            run.ds.close()
+            run.instrument.close()
             raise click.UsageError(str(exc)) from None
         side_of_class = meta["side_of_class"]
-        total_s = float(meta["duration_s"])
-        timing_mode = meta["timing"]
-        ins = open_instrument(s, meta.get("backend", "sim"), hardware)
     else:
         cli = {"sample.mixture": mixture, "seed": seed, "control.gain_V_per_um": gain,
                "control.timing": timing, "control.controller": controller}
@@ -246,95 +227,67 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
                         (sc.move_V, "--move-voltage")):
             if v > vmax:
                 raise click.UsageError(f"{name} {v} V exceeds the amplifier limit {vmax} V")
-        timing_mode = s.control.timing
-        ins = open_instrument(s, backend, hardware)
-        try:
-            cal = obtain_calibration(ins, s, calibration_path, as_json)
-            eps = cal.strain_rate_per_s_per_V * sc.stretch_V
-            plan = plan_for_mixture(s.sample.mixture, s, eps, sc.long_side, sc.sides)
-            clf = make_classifier(sc.classifier, plan, sc.threshold)
-        except ClassifierError as exc:
-            ins.close()
-            raise click.UsageError(str(exc)) from None
-        except BaseException:
-            ins.close()
-            raise
-        side_of_class = plan.side_of_class
         from ekstretch.config import settings_for_preset
 
-        bands = []
-        for n in s.sample.mixture:
-            obj = s.object if n == s.object.name else settings_for_preset(n, s)
-            i0 = intact_intensity_adu(obj, s)
-            bands.append(((1 - sc.intensity_tolerance) * i0, (1 + sc.intensity_tolerance) * i0))
-        sp = SortParams(left_um=sc.left_um, right_um=sc.right_um,
-                        move_speed_um_per_s=sc.move_speed_um_per_s, move_V=sc.move_V,
-                        feedforward=sc.feedforward, relax_s=sc.relax_s,
-                        intensity_bands=tuple(bands))
-        p = sort_stretch_params(
-            search_V=sc.search_V, stretch_V=sc.stretch_V, gain_V_per_um=s.control.gain_V_per_um,
-            exclude_band_um=s.tracking.exclude_band_um or None, search_px=s.tracking.search_px,
-            roi_px=s.tracking.roi_px, max_jump_um=s.tracking.jump_um,
-            release_um=max(abs(sc.left_um), sc.right_um) + 15.0,
-        )
-        clf_meta = ({"spec": clf.spec} if isinstance(clf, UserFunctionClassifier)
-                    else asdict(clf))
-        meta = {"software_version": __version__, "protocol": "sort", "seed": s.seed,
-                "backend": backend, "settings": s.model_dump(mode="json"),
-                "calibration": cal.to_dict(), "params": p.__dict__, "sort": asdict(sp),
-                "classifier": clf_meta, "side_of_class": side_of_class,
-                "expected_features": plan.expected, "duration_s": total_s,
-                "timing": timing_mode}
-        try:
-            ds = RunDataset.create(out, meta)
-        except DatasetError as exc:
-            ins.close()
-            raise click.UsageError(str(exc)) from None
-    start_s = ds.elapsed_s
-    done_before = len(ds.molecules)
-    remaining = max(total_s - start_s, 0.0)
+        found: dict[str, Any] = {}
+
+        def describe(cal: Any) -> dict[str, Any]:
+            eps = cal.strain_rate_per_s_per_V * sc.stretch_V
+            try:
+                plan = plan_for_mixture(s.sample.mixture, s, eps, sc.long_side, sc.sides)
+                clf = make_classifier(sc.classifier, plan, sc.threshold)
+            except ClassifierError as exc:
+                raise click.UsageError(str(exc)) from None
+            bands = []
+            for n in s.sample.mixture:
+                obj = s.object if n == s.object.name else settings_for_preset(n, s)
+                i0 = intact_intensity_adu(obj, s)
+                bands.append(((1 - sc.intensity_tolerance) * i0,
+                              (1 + sc.intensity_tolerance) * i0))
+            sp = SortParams(left_um=sc.left_um, right_um=sc.right_um,
+                            move_speed_um_per_s=sc.move_speed_um_per_s, move_V=sc.move_V,
+                            feedforward=sc.feedforward, relax_s=sc.relax_s,
+                            intensity_bands=tuple(bands))
+            p = sort_stretch_params(
+                search_V=sc.search_V, stretch_V=sc.stretch_V,
+                gain_V_per_um=s.control.gain_V_per_um,
+                exclude_band_um=s.tracking.exclude_band_um or None,
+                search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
+                max_jump_um=s.tracking.jump_um,
+                release_um=max(abs(sc.left_um), sc.right_um) + 15.0,
+            )
+            found.update(clf=clf, sp=sp, p=p, side_of_class=plan.side_of_class)
+            clf_meta = ({"spec": clf.spec} if isinstance(clf, UserFunctionClassifier)
+                        else asdict(clf))
+            return {"params": p.__dict__, "sort": asdict(sp), "classifier": clf_meta,
+                    "side_of_class": plan.side_of_class, "expected_features": plan.expected}
+
+        run = start_run(out, s, backend, hardware, calibration_path, as_json, "sort", total_s,
+                        describe)
+        clf, sp, p, side_of_class = (found["clf"], found["sp"], found["p"],
+                                     found["side_of_class"])
+    s, cal, ds = run.settings, run.calibration, run.ds
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
                            s.device.electronics.v_max_V,
                            **controller_params(s.control.controller, s, cal))
-    wall0 = time.perf_counter()
-    dash_fields: dict = {}
-    try:
-        with dashboard_session(dashboard, f"sort {s.object.name}", ins) as hub:
-            if hub is not None:
-                hub.event_sink = lambda **entry: ds.log("control", **entry)
-            bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
-            bar.bar.set_description("sort")
-            try:
-                run = run_sort(ins, s, cal, p, sp, clf, ctrl, ds, remaining, side_of_class,
-                               timing_mode, start_s, bar, observer=hub)
-            finally:
-                bar.close()
-            if hub is not None:
-                hub.run_finished(run.summary["stop_reason"])
-                dash_fields = hub.summary_fields()
-    finally:
-        ins.close()
-    elapsed = start_s + (remaining if run.summary["stop_reason"] == "duration"
-                         else ds.elapsed_s - start_s)
-    sm = summarize_sort(ds.molecules, elapsed)
-    sm.update(run.summary)
-    sm.update(dash_fields)
+
+    def session(remaining_s: float, start_s: float, bar: Any, hub: Any) -> Any:
+        return run_sort(run.instrument, s, cal, p, sp, clf, ctrl, ds, remaining_s,
+                        side_of_class, run.timing, start_s, bar, observer=hub)
+
+    sm = run_session(run, "sort", dashboard, as_json, session, summarize_sort)
     thr = getattr(clf, "threshold", None)
     sm.update(classifier=clf.name, threshold=thr, feature=getattr(clf, "feature", None),
               mixture=",".join(f"{k}={v:g}" for k, v in s.sample.mixture.items()),
-              **{f"side_{k}": v for k, v in side_of_class.items()},
-              object=s.object.name, seed=s.seed, duration_s=total_s,
-              sessions=ds.meta.get("sessions", 1), wall_s=time.perf_counter() - wall0,
-              software_version=__version__)
+              **{f"side_{k}": v for k, v in side_of_class.items()})
     ds.write_summary({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                       for k, v in sm.items()})
-    ds.close()
 
     def pct(v: Any) -> str:
         return f"{v:.0%}" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
     human = (
-        f"{sm['sorted']} molecules sorted in {elapsed / 60:.1f} min "
+        f"{sm['sorted']} molecules sorted in {sm['elapsed_s'] / 60:.1f} min "
         f"({sm['molecules_per_hour']:.0f}/h): {sm['sent_left']} left, {sm['sent_right']} right "
         f"by {clf.name}{f' (threshold {thr:.3g})' if thr is not None else ''}; purity "
         f"{pct(sm['purity'])}, recovery {pct(sm['recovery'])}; move rms error "

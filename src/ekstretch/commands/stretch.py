@@ -3,22 +3,17 @@
 from __future__ import annotations
 
 import json
-import math
 import re
-import time
 
 import click
 from tqdm import tqdm
 
-from ekstretch import __version__
 from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
     dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
-    obtain_calibration,
-    open_instrument,
     timing_overrides,
 )
 
@@ -92,35 +87,21 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
     """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
     dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
+    from ekstretch.commands.dataset_run import resume_run, run_session, start_run
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.dashboard.session import dashboard_session
-    from ekstretch.data.dataset import DatasetError, RunDataset
     from ekstretch.protocols.stretch import (
         StretchParams,
         expected_intensity_adu,
         run_stretch,
         summarize_stretch,
     )
-    from ekstretch.tracking.calibration import Calibration
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
-    total_s = parse_duration(duration or "10min")
     if resume_dir is not None:
-        try:
-            ds = RunDataset.resume(resume_dir)
-        except DatasetError as exc:
-            raise click.UsageError(str(exc)) from None
-        meta = ds.meta
-        from ekstretch.config import Settings
-
-        s = Settings.model_validate(meta["settings"])
-        s = s.model_copy(update={"seed": s.seed + 1000 * (meta["sessions"] - 1)})
-        cal = Calibration.from_dict(meta["calibration"])
-        p = StretchParams(**meta["params"])
-        total_s = float(meta["duration_s"]) if duration is None else total_s
-        timing_mode = meta["timing"]
-        ins = open_instrument(s, meta.get("backend", "sim"), hardware)
+        run = resume_run(resume_dir, hardware, "stretch",
+                         None if duration is None else parse_duration(duration))
+        p = StretchParams(**run.meta["params"])
     else:
         base = build_settings(preset or "t4", config_path, seed)
         ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
@@ -132,7 +113,6 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             if v > s.device.electronics.v_max_V:
                 raise click.UsageError(f"{name} {v} V exceeds the amplifier limit "
                                        f"{s.device.electronics.v_max_V} V")
-        timing_mode = s.control.timing
         contour = s.object.contour_length_um or 5.0
         p = StretchParams(
             search_V=search_voltage, stretch_V=stretch_voltage,
@@ -144,56 +124,20 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
             max_jump_um=s.tracking.jump_um,
         )
-        ins = open_instrument(s, backend, hardware)
-        try:
-            cal = obtain_calibration(ins, s, calibration_path, as_json)
-        except BaseException:
-            ins.close()
-            raise
-        meta = {"software_version": __version__, "seed": s.seed, "backend": backend,
-                "settings": s.model_dump(mode="json"), "calibration": cal.to_dict(),
-                "params": p.__dict__, "duration_s": total_s, "timing": timing_mode}
-        try:
-            ds = RunDataset.create(out, meta)
-        except DatasetError as exc:
-            ins.close()
-            raise click.UsageError(str(exc)) from None
-    start_s = ds.elapsed_s
-    done_before = len(ds.molecules)
-    remaining = max(total_s - start_s, 0.0)
+        run = start_run(out, s, backend, hardware, calibration_path, as_json, "stretch",
+                        parse_duration(duration or "10min"), lambda cal: {"params": p.__dict__})
+    s, cal, ds = run.settings, run.calibration, run.ds
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
                            s.device.electronics.v_max_V,
                            **controller_params(s.control.controller, s, cal))
-    wall0 = time.perf_counter()
-    dash_fields: dict = {}
-    try:
-        with dashboard_session(dashboard, f"stretch {s.object.name}", ins) as hub:
-            if hub is not None:
-                hub.event_sink = lambda **entry: ds.log("control", **entry)
-            bar = StretchProgress(total_s, start_s, done_before, disable=as_json)
-            try:
-                run = run_stretch(ins, s, cal, p, ctrl, ds, remaining, timing_mode, start_s, bar,
-                                  observer=hub)
-            finally:
-                bar.close()
-            if hub is not None:
-                hub.run_finished(run.summary["stop_reason"])
-                dash_fields = hub.summary_fields()
-    finally:
-        ins.close()
-    elapsed = start_s + (remaining if run.summary["stop_reason"] == "duration"
-                         else ds.elapsed_s - start_s)
-    sm = summarize_stretch(ds.molecules, elapsed)
-    sm.update(run.summary)
-    sm.update(dash_fields)
-    sm.update(object=s.object.name, seed=s.seed, duration_s=total_s,
-              sessions=ds.meta.get("sessions", 1), wall_s=time.perf_counter() - wall0,
-              software_version=__version__)
-    ds.write_summary({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                      for k, v in sm.items()})
-    ds.close()
+
+    def session(remaining_s: float, start_s: float, bar, hub):
+        return run_stretch(run.instrument, s, cal, p, ctrl, ds, remaining_s, run.timing,
+                           start_s, bar, observer=hub)
+
+    sm = run_session(run, "stretch", dashboard, as_json, session, summarize_stretch)
     human = (
-        f"{sm['molecules']} molecules stretched in {elapsed / 60:.1f} min "
+        f"{sm['molecules']} molecules stretched in {sm['elapsed_s'] / 60:.1f} min "
         f"({sm['molecules_per_hour']:.0f}/h); intact & unperturbed "
         f"{sm['intact_unperturbed_fraction']:.0%}; median extension time "
         f"{sm['median_extension_time_s']:.2f} s; stop: {sm['stop_reason']}\n"
