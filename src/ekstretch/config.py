@@ -12,7 +12,6 @@ Where each default comes from is documented in ``docs/device.md``. Tags used the
 from __future__ import annotations
 
 import copy
-import math
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -431,9 +430,3 @@ def settings_for_preset(name: str, base: Settings) -> ObjectConfig:
         return ObjectConfig.model_validate(merged)
     except ValidationError as err:  # pragma: no cover - presets are tested
         raise ConfigError(format_validation_error(err)) from None
-
-
-def stokes_einstein_D(radius_um: float, temperature_K: float, viscosity_Pa_s: float) -> float:
-    """Bulk Stokes–Einstein diffusion coefficient, µm²/s."""
-    kt = KT_BOLTZMANN_J_PER_K * temperature_K
-    return kt / (6 * math.pi * viscosity_Pa_s * radius_um * 1e-6) * 1e12
