@@ -61,7 +61,7 @@ def hold(ins: Any, s: Settings, cal: Any, name: str, gain: float, vs: float, tim
                         capture_gain_V_per_um=gain if name == "proportional" else None)
     run = run_trap(ins, s, cal, params, ctrl, timing)
     r = run.records
-    h = r["phase"] == "hold"
+    h = r["state"] == "hold"
     held = run.summary["stop_reason"] == "completed"
     tx = r["true_x_um"][h]
     tx = tx[np.isfinite(tx)]

@@ -1,11 +1,8 @@
-"""Shared plumbing of the dataset protocols (``stretch``, ``sort``): opening a new run or
-resuming one, and running a session of it with progress, dashboard and summary."""
+"""Shared plumbing of the molecule protocols (``stretch``, ``sort``): a new run or a resumed
+one, a session of it on the run engine with progress and dashboard, and its summary."""
 
 from __future__ import annotations
 
-import json
-import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,123 +10,134 @@ from typing import Any
 
 import click
 
-from ekstretch import __version__
 from ekstretch.commands.experiment import obtain_calibration, open_instrument
 
 
 @dataclass
 class OpenRun:
-    """A run folder ready for a session: dataset, settings, calibration and instrument."""
+    """A run folder ready for a session: settings, calibration, instrument and plan."""
 
-    ds: Any
+    root: Path
     settings: Any
     calibration: Any
     instrument: Any
-    meta: dict[str, Any]
-    total_s: float
-    timing: str
+    plan: dict[str, Any]
+    backend: str
+    hardware: Any
+    session: int
+    t_offset_s: float
+    molecules: list[dict[str, Any]]
+    next_molecule_id: int
+    incomplete: list[int]
 
 
 def resume_run(resume_dir: str, hardware: Any, protocol: str,
                duration_s: float | None) -> OpenRun:
-    """Reopen an interrupted run (its stored settings, calibration and plan); the seed moves
-    on with each session so a resumed twin does not replay the first one."""
+    """Reopen an interrupted run (its stored settings, calibration and plan); the seed moves on
+    with each session so a resumed twin does not replay the first one. Refuses a run of
+    another protocol, a folder in use and a run whose planned time is done."""
+    from ekstretch.analysis.run_summary import experiment_time_s
     from ekstretch.config import Settings
-    from ekstretch.data.dataset import DatasetError, RunDataset
+    from ekstretch.data.reader import open_run
+    from ekstretch.data.runfolder import RunFolderError, acquire_lock
     from ekstretch.tracking.calibration import Calibration
 
     try:
-        kind = json.loads((Path(resume_dir) / "run.json").read_text()).get("protocol", "stretch")
-    except (OSError, ValueError):
-        kind = protocol  # RunDataset.resume reports what is wrong with the folder
-    if kind != protocol:
-        raise click.UsageError(f"{resume_dir} is a {kind} run, not a {protocol} run")
-    try:
-        ds = RunDataset.resume(resume_dir)
-    except DatasetError as exc:
+        acquire_lock(resume_dir)
+        old = open_run(resume_dir, frames=False)
+        if old.run_kind != protocol:
+            raise click.UsageError(f"{resume_dir} is a {old.run_kind} run, not a {protocol} run")
+        s = Settings.model_validate(old.meta["settings"])
+        cal = Calibration.from_dict(old.meta["calibration"])
+    except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
-    meta = ds.meta
-    s = Settings.model_validate(meta["settings"])
-    s = s.model_copy(update={"seed": s.seed + 1000 * (meta["sessions"] - 1)})
-    cal = Calibration.from_dict(meta["calibration"])
-    total = float(meta["duration_s"]) if duration_s is None else duration_s
-    try:
-        ins = open_instrument(s, meta.get("backend", "sim"), hardware)
-    except BaseException:
-        ds.close()
-        raise
-    return OpenRun(ds, s, cal, ins, meta, total, meta["timing"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise click.UsageError(f"{resume_dir}/run.json cannot be resumed: {exc}") from None
+    plan = dict(old.meta["plan"])
+    if duration_s is not None:
+        plan["duration_s"] = duration_s
+    done_s = experiment_time_s(old)
+    if done_s >= float(plan["duration_s"]) - 1e-9:
+        raise click.UsageError(
+            f"{resume_dir}: the run is complete ({done_s:.0f} s of {plan['duration_s']:.0f} s "
+            "planned); nothing to resume (give a longer --duration to extend it)")
+    session = int(old.meta.get("sessions", 1)) + 1
+    s = s.model_copy(update={"seed": s.seed + 1000 * (session - 1)})
+    mols = old.molecules.to_dict("records") if len(old.molecules) else []
+    known = {int(r["molecule_id"]) for r in mols}
+    folders = sorted(int(f.name.split("_")[1]) for f in (old.root / "molecules").glob("mol_*"))
+    incomplete = [m for m in folders if m not in known]
+    ins = open_instrument(s, old.meta.get("backend", "sim"), hardware)
+    return OpenRun(old.root, s, cal, ins, plan, old.meta.get("backend", "sim"), hardware,
+                   session, done_s, mols, max(known | set(folders), default=0) + 1, incomplete)
 
 
 def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_path: str | None,
-              quiet: bool, protocol: str, total_s: float,
-              describe: Callable[[Any], dict[str, Any]]) -> OpenRun:
-    """Open the instrument, calibrate (or load --calibration) and create the run folder.
+              quiet: bool, force: bool, plan: dict[str, Any]) -> OpenRun:
+    """Lock the new folder, open the instrument and calibrate (or load --calibration). The
+    instrument is closed (outputs at 0 V) if anything here fails."""
+    from ekstretch.data.runfolder import RunFolderError, prepare_new
 
-    ``describe(calibration)`` returns the protocol's own metadata (its parameters, …) stored in
-    run.json beside the settings and calibration, so ``--resume`` can rebuild the run. The
-    instrument is closed (outputs at 0 V) if anything here fails.
-    """
-    from ekstretch.data.dataset import DatasetError, RunDataset
-
+    try:
+        root = prepare_new(out, force)
+    except RunFolderError as exc:
+        raise click.UsageError(str(exc)) from None
     ins = open_instrument(settings, backend, hardware)
     try:
         cal = obtain_calibration(ins, settings, calibration_path, quiet)
-        meta = {"software_version": __version__, "protocol": protocol, "seed": settings.seed,
-                "backend": backend, "settings": settings.model_dump(mode="json"),
-                "calibration": cal.to_dict(), "duration_s": total_s,
-                "timing": settings.control.timing, **describe(cal)}
-        try:
-            ds = RunDataset.create(out, meta)
-        except DatasetError as exc:
-            raise click.UsageError(str(exc)) from None
     except BaseException:
         ins.close()
         raise
-    return OpenRun(ds, settings, cal, ins, meta, total_s, settings.control.timing)
+    return OpenRun(root, settings, cal, ins, plan, backend, hardware, 1, 0.0, [], 1, [])
 
 
-def run_session(run: OpenRun, name: str, dashboard: Any, as_json: bool,
-                session: Callable[[float, float, Any, Any], Any],
-                summarize: Callable[[Any, float], dict[str, Any]]) -> dict[str, Any]:
-    """Run the rest of the planned duration and write summary.json.
+def run_session(run: OpenRun, kind: str, dashboard: Any, as_json: bool, controller: Any,
+                machine: Callable[[OpenRun], Any]) -> dict[str, Any]:
+    """Run the rest of the planned time on the engine; returns the summary (also written).
 
-    ``session(remaining_s, start_s, progress, observer)`` runs the protocol and returns its
-    StretchRun; ``summarize(molecules, elapsed_s)`` gives the run-level numbers. Returns the
-    summary (also written to the run folder).
-    """
+    ``machine(run)`` builds the protocol for this session."""
+    from ekstretch.analysis.run_summary import summarize_run
     from ekstretch.commands.stretch import StretchProgress
     from ekstretch.dashboard.session import dashboard_session
+    from ekstretch.data.writer import molecule_table, write_parquet_atomic
+    from ekstretch.engine import documents
+    from ekstretch.engine.run import ExperimentRun, start_document
 
-    ds, s, ins = run.ds, run.settings, run.instrument
-    start_s = ds.elapsed_s
-    remaining = max(run.total_s - start_s, 0.0)
-    wall0 = time.perf_counter()
-    dash_fields: dict[str, Any] = {}
+    s, ins = run.settings, run.instrument
+    total = float(run.plan["duration_s"])
+    remaining = max(total - run.t_offset_s, 0.0)
     try:
-        with dashboard_session(dashboard, f"{name} {s.object.name}", ins) as hub:
-            if hub is not None:
-                hub.event_sink = lambda **entry: ds.log("control", **entry)
-            bar = StretchProgress(run.total_s, start_s, len(ds.molecules), disable=as_json)
-            bar.bar.set_description(name)
-            try:
-                result = session(remaining, start_s, bar, hub)
-            finally:
-                bar.close()
-            if hub is not None:
-                hub.run_finished(result.summary["stop_reason"])
-                dash_fields = hub.summary_fields()
+        with dashboard_session(dashboard, f"{kind} {s.object.name}", ins) as hub:
+            bar = StretchProgress(total, run.t_offset_s, len(run.molecules), disable=as_json)
+            bar.bar.set_description(kind)
+            sinks = [bar] + ([hub] if hub is not None else [])
+            doc = start_document(kind, s, run.calibration, run.backend, run.hardware, run.plan,
+                                 run.session)
+            ctx = (ExperimentRun.resume(run.root, doc, ins, controller, s, run.molecules,
+                                        run.t_offset_s, sinks) if run.session > 1 else
+                   ExperimentRun.new(run.root, kind, s, run.calibration, ins, controller,
+                                     run.plan, run.backend, run.hardware, sinks, force=True))
+            with ctx as er:
+                if hub is not None:
+                    hub.bind(er.engine)
+                for mid in run.incomplete:  # recorded when the last session died
+                    er.engine.emit(documents.make(
+                        "molecule_end", run.t_offset_s, molecule_id=mid,
+                        row={"molecule_id": mid, "outcome": "incomplete",
+                             "flags": "incomplete", "n_frames": 0}), final=True)
+                m = machine(run)
+                t0 = ins.clock.now()
+                er.run(m, until_s=t0 + remaining)
     finally:
         ins.close()
-    elapsed = start_s + (remaining if result.summary["stop_reason"] == "duration"
-                         else ds.elapsed_s - start_s)
-    sm = summarize(ds.molecules, elapsed)
-    sm.update(result.summary)
-    sm.update(dash_fields)
-    sm.update(object=s.object.name, seed=s.seed, duration_s=run.total_s,
-              sessions=ds.meta.get("sessions", 1), wall_s=time.perf_counter() - wall0,
-              software_version=__version__)
-    ds.write_summary({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                      for k, v in sm.items()})
-    ds.close()
-    return sm
+    # flags depend on the run-wide median intensity: re-evaluate them over the whole run
+    from ekstretch.data.reader import open_run
+
+    data = open_run(run.root, frames=False)
+    rows = data.molecules.to_dict("records") if len(data.molecules) else []
+    if rows:
+        flags = m.flag_rows(rows)
+        for r in rows:
+            r["flags"] = flags.get(int(r["molecule_id"]), r.get("flags", ""))
+        write_parquet_atomic(molecule_table(rows), run.root / "molecules.parquet")
+    return summarize_run(run.root)

@@ -11,8 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
-import pandas as pd
 from tqdm import tqdm
 
 from ekstretch import __version__
@@ -22,9 +20,12 @@ from ekstretch.config import Settings
 
 def experiment_options(f: Callable) -> Callable:
     """--timing, --frame-ms, --exposure-ms, --controller, --calibration, --backend,
-    --hardware, --json."""
+    --hardware, --force, --json."""
     opts = [
         click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON."),
+        click.option("--force", is_flag=True,
+                     help="Write into a non-empty --out folder, replacing its run files "
+                          "(other files, e.g. a calibration.json, are kept)."),
         click.option("--hardware", type=str, default=None, callback=_load_hardware_profile,
                      metavar="PROFILE",
                      help="Hardware profile for --backend micromanager: a TOML file or a "
@@ -169,7 +170,11 @@ def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
 
 
 class HoldProgress:
-    """A tqdm bar over the hold time, showing the protocol state."""
+    """A tqdm bar over the hold time showing the protocol state (a lossy sink: it reads frame
+    documents on its own thread)."""
+
+    name = "progress"
+    critical = False
 
     def __init__(self, hold_s: float, disable: bool, desc: str = "trap") -> None:
         self.bar = tqdm(total=round(hold_s, 1), unit="s", desc=desc, disable=disable,
@@ -179,11 +184,19 @@ class HoldProgress:
         self._t_hold: float | None = None
         self._n = 0.0
 
-    def __call__(self, state: str, t_s: float) -> None:
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Follow the frames' state and time."""
+        if doc["doc"] == "event" and doc.get("name") == "segment_start":
+            self._t_hold, self._n = None, 0.0
+            self.bar.reset()
+            return
+        if doc["doc"] != "frame":
+            return
+        state, t_s = doc["state"], doc["t_s"]
         if state != self._state:
             self._state = state
             self.bar.set_postfix_str(state)
-            if state == "hold":
+            if state == "hold" and self._t_hold is None:
                 self._t_hold = t_s
         if self._t_hold is not None:
             n = min(t_s - self._t_hold, self.bar.total)
@@ -192,28 +205,25 @@ class HoldProgress:
                 self._n = n
 
     def close(self) -> None:
+        """Close the bar."""
         self.bar.close()
-
-
-def save_trajectory(records: dict[str, np.ndarray], path: Path) -> None:
-    """Per-frame records → Parquet (written to a temp name, then renamed)."""
-    df = pd.DataFrame(records)
-    tmp = path.with_name(path.name + ".partial")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
 
 
 def finish(summary: dict[str, Any], out_dir: Path, as_json: bool, human: str) -> None:
     """Write summary.json, print, and exit non-zero when the run failed."""
-    summary = {k: _clean(v) for k, v in summary.items()}
+    from ekstretch.engine.documents import json_safe
+
+    summary = json_safe(summary)
     summary.setdefault("software_version", __version__)
     write_json(out_dir / "summary.json", summary)
     if as_json:
-        click.echo(json.dumps(summary, indent=2, sort_keys=True))
+        click.echo(json.dumps(summary, indent=2, sort_keys=True, allow_nan=False))
     else:
         click.echo(human)
+    from ekstretch.engine.engine import FAILURE_REASONS
+
     reason = summary.get("stop_reason")
-    if reason in ("error", "camera_timeout", "voltage_limit", "processing_overrun"):
+    if reason in FAILURE_REASONS or reason == "killed":
         click.echo(f"error: run stopped ({reason}): {summary.get('error')}; outputs at 0 V; "
                    f"data so far kept in {out_dir}", err=True)
         raise SystemExit(1)
@@ -223,9 +233,40 @@ def finish(summary: dict[str, Any], out_dir: Path, as_json: bool, human: str) ->
         raise SystemExit(130 if reason == "interrupted" else 143)
 
 
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    return v
+_DURATION_UNITS = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
+_DURATION_RE = r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)"
+
+
+def parse_duration(text: str) -> float:
+    """'4h', '30min', '90s', '1h30m' or a bare number of seconds → seconds (> 0, finite)."""
+    import re
+
+    t = str(text).strip().lower()
+    try:
+        total = float(t)
+    except ValueError:
+        parts = re.findall(_DURATION_RE, t)
+        if not parts or re.sub(_DURATION_RE, "", t).strip():
+            raise click.BadParameter(
+                f"{text!r}: use e.g. 30s, 5min, 4h, 1h30m, or a number of seconds") from None
+        total = sum(float(v) * _DURATION_UNITS[u] for v, u in parts)
+    if not math.isfinite(total) or total <= 0:
+        raise click.BadParameter(f"{text!r}: the duration must be a finite time > 0")
+    if total > 7 * 24 * 3600:
+        raise click.BadParameter(f"{text!r}: longer than a week; split the run")
+    return total
+
+
+class DurationType(click.ParamType):
+    """``--duration``: 30s, 5min, 4h, 1h30m, or a bare number (seconds)."""
+
+    name = "DURATION"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> float:
+        """Seconds."""
+        if isinstance(value, (int, float)):
+            value = str(value)
+        return parse_duration(value)
+
+
+DURATION = DurationType()

@@ -8,7 +8,6 @@ options override them.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import tomllib
 from dataclasses import asdict
@@ -20,13 +19,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ekstretch.commands.common import settings_options
 from ekstretch.commands.experiment import (
+    DURATION,
     dashboard_options,
     experiment_options,
     finish,
     fit_time_step,
     timing_overrides,
 )
-from ekstretch.commands.stretch import parse_duration
 
 DEFAULT_MIXTURE = "lambda:t4=1:1"
 
@@ -140,8 +139,9 @@ def _classifier_from_meta(meta: dict[str, Any]) -> Any:
 @click.option("--mixture", callback=_mixture_option, default=None,
               help="Presets and abundances of the sample, e.g. lambda:t4=1:1 (default: "
                    "sample.mixture of --config, else lambda:t4=1:1).")
-@click.option("--duration", default="10min", show_default=True,
-              help="Experiment time, e.g. 30min, 1h, 90s.")
+@click.option("--duration", type=DURATION, default=None,
+              help="Experiment time: 30s, 30min, 4h, … (a bare number is seconds; default "
+                   "10min; with --resume: the run's planned total, or a new total).")
 @click.option("--classifier", default=None,
               help="extension (default) | intensity | shape | MODULE:FUNCTION | "
                    "FILE.py:FUNCTION (called with the features dict, returns 'left'/'right').")
@@ -172,7 +172,7 @@ def _classifier_from_meta(meta: dict[str, Any]) -> Any:
               help="Output folder (a new run).")
 def sort(preset, config_path, seed, mixture, duration, classifier, threshold, long_side,
          left_um, right_um, move_speed, move_voltage, relax_s, search_voltage, stretch_voltage,
-         gain, resume_dir, as_json, hardware, backend, calibration_path, controller,
+         gain, resume_dir, as_json, force, hardware, backend, calibration_path, controller,
          exposure_ms, frame_ms, timing, dashboard, out) -> None:
     """Capture, stretch, classify (by maximum extension by default), relax, move each molecule
     to the left or right outlet on a moving set-point, release; writes a dataset like
@@ -186,21 +186,19 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
         make_classifier,
         plan_for_mixture,
     )
-    from ekstretch.protocols.sort import SortParams, run_sort, sort_stretch_params, summarize_sort
+    from ekstretch.protocols.sort import SortParams, SortProtocol, sort_stretch_params
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
-    total_s = parse_duration(duration)
     if resume_dir is not None:
-        run = resume_run(resume_dir, hardware, "sort", None)
-        meta = run.meta
+        run = resume_run(resume_dir, hardware, "sort", duration)
+        meta = run.plan
         p = sort_stretch_params(**meta["params"])
         sp = SortParams(**{**meta["sort"], "intensity_bands": tuple(
             tuple(b) for b in meta["sort"]["intensity_bands"])})
         try:
             clf = _classifier_from_meta(meta)
         except ClassifierError as exc:
-            run.ds.close()
             run.instrument.close()
             raise click.UsageError(str(exc)) from None
         side_of_class = meta["side_of_class"]
@@ -229,72 +227,73 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
                 raise click.UsageError(f"{name} {v} V exceeds the amplifier limit {vmax} V")
         from ekstretch.config import settings_for_preset
 
-        found: dict[str, Any] = {}
-
-        def describe(cal: Any) -> dict[str, Any]:
-            eps = cal.strain_rate_per_s_per_V * sc.stretch_V
-            try:
-                plan = plan_for_mixture(s.sample.mixture, s, eps, sc.long_side, sc.sides)
-                clf = make_classifier(sc.classifier, plan, sc.threshold)
-            except ClassifierError as exc:
-                raise click.UsageError(str(exc)) from None
-            bands = []
-            for n in s.sample.mixture:
-                obj = s.object if n == s.object.name else settings_for_preset(n, s)
-                i0 = intact_intensity_adu(obj, s)
-                bands.append(((1 - sc.intensity_tolerance) * i0,
-                              (1 + sc.intensity_tolerance) * i0))
-            sp = SortParams(left_um=sc.left_um, right_um=sc.right_um,
-                            move_speed_um_per_s=sc.move_speed_um_per_s, move_V=sc.move_V,
-                            feedforward=sc.feedforward, relax_s=sc.relax_s,
-                            intensity_bands=tuple(bands))
-            p = sort_stretch_params(
-                search_V=sc.search_V, stretch_V=sc.stretch_V,
-                gain_V_per_um=s.control.gain_V_per_um,
-                exclude_band_um=s.tracking.exclude_band_um or None,
-                search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
-                max_jump_um=s.tracking.jump_um,
-                release_um=max(abs(sc.left_um), sc.right_um) + 15.0,
-            )
-            found.update(clf=clf, sp=sp, p=p, side_of_class=plan.side_of_class)
-            clf_meta = ({"spec": clf.spec} if isinstance(clf, UserFunctionClassifier)
-                        else asdict(clf))
-            return {"params": p.__dict__, "sort": asdict(sp), "classifier": clf_meta,
-                    "side_of_class": plan.side_of_class, "expected_features": plan.expected}
-
-        run = start_run(out, s, backend, hardware, calibration_path, as_json, "sort", total_s,
-                        describe)
-        clf, sp, p, side_of_class = (found["clf"], found["sp"], found["p"],
-                                     found["side_of_class"])
-    s, cal, ds = run.settings, run.calibration, run.ds
+        total_s = duration or 600.0
+        run = start_run(out, s, backend, hardware, calibration_path, as_json, force, {})
+        cal = run.calibration
+        eps = cal.strain_rate_per_s_per_V * sc.stretch_V
+        try:
+            plan = plan_for_mixture(s.sample.mixture, s, eps, sc.long_side, sc.sides)
+            clf = make_classifier(sc.classifier, plan, sc.threshold)
+        except ClassifierError as exc:
+            run.instrument.close()
+            raise click.UsageError(str(exc)) from None
+        bands = []
+        for n in s.sample.mixture:
+            obj = s.object if n == s.object.name else settings_for_preset(n, s)
+            i0 = intact_intensity_adu(obj, s)
+            bands.append(((1 - sc.intensity_tolerance) * i0, (1 + sc.intensity_tolerance) * i0))
+        sp = SortParams(left_um=sc.left_um, right_um=sc.right_um,
+                        move_speed_um_per_s=sc.move_speed_um_per_s, move_V=sc.move_V,
+                        feedforward=sc.feedforward, relax_s=sc.relax_s,
+                        intensity_bands=tuple(bands))
+        p = sort_stretch_params(
+            search_V=sc.search_V, stretch_V=sc.stretch_V, gain_V_per_um=s.control.gain_V_per_um,
+            exclude_band_um=s.tracking.exclude_band_um or None, search_px=s.tracking.search_px,
+            roi_px=s.tracking.roi_px, max_jump_um=s.tracking.jump_um,
+            release_um=max(abs(sc.left_um), sc.right_um) + 15.0,
+        )
+        side_of_class = plan.side_of_class
+        clf_meta = ({"spec": clf.spec} if isinstance(clf, UserFunctionClassifier)
+                    else asdict(clf))
+        run.plan = {"params": p.__dict__, "sort": asdict(sp), "classifier": clf_meta,
+                    "side_of_class": plan.side_of_class, "expected_features": plan.expected,
+                    "duration_s": total_s, "search_V": p.search_V, "stretch_V": p.stretch_V,
+                    "gain_V_per_um": p.gain_V_per_um, "equilibrate_s": p.equilibrate_s,
+                    "mixture": dict(s.sample.mixture)}
+    s, cal = run.settings, run.calibration
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
                            s.device.electronics.v_max_V,
                            **controller_params(s.control.controller, s, cal))
 
-    def session(remaining_s: float, start_s: float, bar: Any, hub: Any) -> Any:
-        return run_sort(run.instrument, s, cal, p, sp, clf, ctrl, ds, remaining_s,
-                        side_of_class, run.timing, start_s, bar, observer=hub)
+    def machine(r: Any) -> SortProtocol:
+        t = s.tracking
+        return SortProtocol(
+            r.instrument.camera.sensor_shape, tuple(cal.stagnation_px),
+            r.instrument.camera.pixel_um, p, s.timing.frame_s, s.device.electronics.v_max_V,
+            t.threshold_adu, t.neighborhood, t.min_density, r.next_molecule_id, r.t_offset_s,
+            classifier=clf, sort=sp, strain_rate_per_s_per_V=float(cal.strain_rate_per_s_per_V),
+            drift_um_per_s_per_V=float(cal.drift_um_per_s_per_V), side_of_class=side_of_class)
 
-    sm = run_session(run, "sort", dashboard, as_json, session, summarize_sort)
+    sm = run_session(run, "sort", dashboard, as_json, ctrl, machine)
     thr = getattr(clf, "threshold", None)
     sm.update(classifier=clf.name, threshold=thr, feature=getattr(clf, "feature", None),
               mixture=",".join(f"{k}={v:g}" for k, v in s.sample.mixture.items()),
               **{f"side_{k}": v for k, v in side_of_class.items()})
-    ds.write_summary({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                      for k, v in sm.items()})
 
     def pct(v: Any) -> str:
         return f"{v:.0%}" if isinstance(v, float) and math.isfinite(v) else "n/a"
 
+    def num(v: Any, fmt: str) -> str:
+        return format(v, fmt) if isinstance(v, (int, float)) and math.isfinite(v) else "n/a"
+
     human = (
         f"{sm['sorted']} molecules sorted in {sm['elapsed_s'] / 60:.1f} min "
-        f"({sm['molecules_per_hour']:.0f}/h): {sm['sent_left']} left, {sm['sent_right']} right "
-        f"by {clf.name}{f' (threshold {thr:.3g})' if thr is not None else ''}; purity "
+        f"({num(sm['molecules_per_hour'], '.0f')}/h): {sm['sent_left']} left, "
+        f"{sm['sent_right']} right by {clf.name}"
+        f"{f' (threshold {thr:.3g})' if thr is not None else ''}; purity "
         f"{pct(sm['purity'])}, recovery {pct(sm['recovery'])}; move rms error "
-        f"{sm['move_rms_error_um_median']:.2f} µm (median); unsorted {sm['unsorted']}, "
+        f"{num(sm['move_rms_error_um_median'], '.2f')} µm (median); unsorted {sm['unsorted']}, "
         f"lost {sm['lost']}; stop: {sm['stop_reason']}\n"
-        f"wrote {ds.root}/ (molecules.parquet, molecules/, events.jsonl, summary.json)"
+        f"wrote {run.root}/ (molecules.parquet, molecules/, events.jsonl, summary.json)"
     )
-    if as_json:
-        human = json.dumps(sm, indent=2, sort_keys=True, default=str)
-    finish(sm, ds.root, False, human)
+    finish(sm, run.root, as_json, human)

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
-import re
-
 import click
 from tqdm import tqdm
 
 from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
+    DURATION,
     dashboard_options,
     experiment_options,
     finish,
@@ -18,25 +16,11 @@ from ekstretch.commands.experiment import (
 )
 
 
-def parse_duration(text: str) -> float:
-    """'4h', '30min', '90s', '1h30m' or plain seconds → seconds."""
-    t = text.strip().lower()
-    try:
-        return float(t)
-    except ValueError:
-        pass
-    units = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
-    parts = re.findall(r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)", t)
-    if not parts or re.sub(r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)", "", t).strip():
-        raise click.BadParameter(f"{text!r}: use e.g. 4h, 30min, 90s, 1h30m or seconds")
-    total = sum(float(v) * units[u] for v, u in parts)
-    if total <= 0:
-        raise click.BadParameter(f"{text!r}: the duration must be > 0")
-    return total
-
-
 class StretchProgress:
-    """Progress over experiment time with molecules so far, rate and state."""
+    """Progress over experiment time with molecules so far, rate and state (a lossy sink)."""
+
+    name = "progress"
+    critical = False
 
     def __init__(self, total_s: float, start_s: float, n0: int, disable: bool) -> None:
         self.bar = tqdm(total=round(total_s), initial=round(start_s), unit="s", desc="stretch",
@@ -46,8 +30,16 @@ class StretchProgress:
         self.start_s = start_s
         self.n0 = n0
         self._last = start_s
+        self._n = 0
 
-    def __call__(self, state: str, t_s: float, n: int) -> None:
+    def __call__(self, doc: dict) -> None:
+        """Follow the frames' time and the finished molecules."""
+        if doc["doc"] == "molecule_end":
+            self._n += 1
+            return
+        if doc["doc"] != "frame":
+            return
+        state, t_s, n = doc["state"], doc["t_s"], self._n
         if t_s - self._last >= 5.0:
             self.bar.update(t_s - self._last)
             self._last = t_s
@@ -60,9 +52,9 @@ class StretchProgress:
 
 @click.command()
 @settings_options
-@click.option("--duration", default=None,
-              help="Experiment time, e.g. 4h, 30min, 90s (default 10min; with --resume: the "
-                   "run's planned total, or a new total).")
+@click.option("--duration", type=DURATION, default=None,
+              help="Experiment time: 30s, 30min, 4h, … (a bare number is seconds; default "
+                   "10min; with --resume: the run's planned total, or a new total).")
 @click.option("--search-voltage", type=click.FloatRange(min=0), default=20.0,
               show_default=True, help="Vs while searching and capturing, V.")
 @click.option("--stretch-voltage", type=click.FloatRange(min=0), default=50.0,
@@ -83,25 +75,21 @@ class StretchProgress:
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (a new run).")
 def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage, gain,
-            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, hardware, backend,
-            calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
+            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, force, hardware,
+            backend, calibration_path, controller, exposure_ms, frame_ms, timing, out,
+            dashboard) -> None:
     """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
-    dataset (run.json, events.jsonl, molecules.parquet, one video + trajectory per molecule)."""
+    dataset (run.json, events.jsonl, frames/, molecules.parquet, one video + trajectory per
+    molecule) and summary.json."""
     from ekstretch.commands.dataset_run import resume_run, run_session, start_run
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.protocols.stretch import (
-        StretchParams,
-        expected_intensity_adu,
-        run_stretch,
-        summarize_stretch,
-    )
+    from ekstretch.protocols.stretch import StretchParams, StretchProtocol, expected_intensity_adu
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new run) or --resume DIR")
     if resume_dir is not None:
-        run = resume_run(resume_dir, hardware, "stretch",
-                         None if duration is None else parse_duration(duration))
-        p = StretchParams(**run.meta["params"])
+        run = resume_run(resume_dir, hardware, "stretch", duration)
+        p = StretchParams(**run.plan["params"])
     else:
         base = build_settings(preset or "t4", config_path, seed)
         ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
@@ -124,25 +112,32 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
             max_jump_um=s.tracking.jump_um,
         )
-        run = start_run(out, s, backend, hardware, calibration_path, as_json, "stretch",
-                        parse_duration(duration or "10min"), lambda cal: {"params": p.__dict__})
-    s, cal, ds = run.settings, run.calibration, run.ds
+        plan = {"params": p.__dict__, "duration_s": duration or 600.0,
+                "search_V": p.search_V, "stretch_V": p.stretch_V,
+                "gain_V_per_um": p.gain_V_per_um, "equilibrate_s": p.equilibrate_s}
+        run = start_run(out, s, backend, hardware, calibration_path, as_json, force, plan)
+    s, cal = run.settings, run.calibration
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,
                            s.device.electronics.v_max_V,
                            **controller_params(s.control.controller, s, cal))
 
-    def session(remaining_s: float, start_s: float, bar, hub):
-        return run_stretch(run.instrument, s, cal, p, ctrl, ds, remaining_s, run.timing,
-                           start_s, bar, observer=hub)
+    def machine(r) -> StretchProtocol:
+        t = s.tracking
+        return StretchProtocol(
+            r.instrument.camera.sensor_shape, tuple(cal.stagnation_px),
+            r.instrument.camera.pixel_um, p, s.timing.frame_s, s.device.electronics.v_max_V,
+            t.threshold_adu, t.neighborhood, t.min_density, r.next_molecule_id, r.t_offset_s)
 
-    sm = run_session(run, "stretch", dashboard, as_json, session, summarize_stretch)
+    sm = run_session(run, "stretch", dashboard, as_json, ctrl, machine)
+
+    def num(v, fmt: str) -> str:
+        return "n/a" if v is None else format(v, fmt)
+
     human = (
         f"{sm['molecules']} molecules stretched in {sm['elapsed_s'] / 60:.1f} min "
-        f"({sm['molecules_per_hour']:.0f}/h); intact & unperturbed "
-        f"{sm['intact_unperturbed_fraction']:.0%}; median extension time "
-        f"{sm['median_extension_time_s']:.2f} s; stop: {sm['stop_reason']}\n"
-        f"wrote {ds.root}/ (molecules.parquet, molecules/, events.jsonl, summary.json)"
+        f"({num(sm['molecules_per_hour'], '.0f')}/h); intact & unperturbed "
+        f"{num(sm['intact_unperturbed_fraction'], '.0%')}; median extension time "
+        f"{num(sm['median_extension_time_s'], '.2f')} s; stop: {sm['stop_reason']}\n"
+        f"wrote {run.root}/ (molecules.parquet, molecules/, frames/, events.jsonl, summary.json)"
     )
-    if as_json:
-        human = json.dumps(sm, indent=2, sort_keys=True, default=str)
-    finish(sm, ds.root, False, human)
+    finish(sm, run.root, as_json, human)

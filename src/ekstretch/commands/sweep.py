@@ -5,23 +5,16 @@ from __future__ import annotations
 import math
 
 import click
-import numpy as np
-import pandas as pd
 from tqdm import tqdm
 
-from ekstretch.commands.common import (
-    build_settings,
-    prepare_out_dir,
-    settings_options,
-    write_json,
-)
+from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
+    DURATION,
     experiment_options,
     finish,
     fit_time_step,
     obtain_calibration,
     open_instrument,
-    save_trajectory,
     timing_overrides,
 )
 
@@ -52,90 +45,119 @@ def parse_gains(text: str) -> list[float]:
               help="Stretching voltage Vs, V.")
 @click.option("--gains", default="1:11:1", show_default=True,
               help="Gains in V/µm: start:stop:step or a comma list.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=60.0,
-              show_default=True, help="Hold time per gain, s.")
+@click.option("--duration", type=DURATION, default="60s", show_default=True,
+              help="Hold time per gain: 30s, 2min, … (a bare number is seconds).")
+@click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True),
+              default=None, help="Continue an interrupted sweep with its next gain.")
 @experiment_options
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-def sweep(preset, config_path, seed, voltage, gains, duration, as_json, hardware, backend,
-          calibration_path, controller, exposure_ms, frame_ms, timing, out) -> None:
-    """Trap and hold at each gain in turn; writes sweep.parquet (one row per gain and timing:
-    the trap summary keys plus gain_V_per_um and ringing_hz) and per-gain trajectories.
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Output folder.")
+def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_json, force,
+          hardware, backend, calibration_path, controller, exposure_ms, frame_ms, timing,
+          out) -> None:
+    """Trap and hold at each gain in turn (one segment of the run per gain and timing); writes
+    the run's dataset and sweep.parquet (one row per gain and timing: the trap summary keys plus
+    gain_V_per_um and ringing_hz).
 
     Without --timing the sweep runs the paper's `frame` timing and then `asap` beside it."""
-    from ekstretch.analysis.spectra import ringing_frequency_hz
+    from ekstretch.analysis.run_summary import summarize_run, sweep_rows
+    from ekstretch.commands.trap import trap_machine, trap_params
+    from ekstretch.config import Settings
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.protocols.trap import TrapParams, run_trap
+    from ekstretch.data.reader import open_run
+    from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new
+    from ekstretch.data.writer import write_parquet_atomic
+    from ekstretch.engine.run import ExperimentRun, start_document
+    from ekstretch.tracking.calibration import Calibration
 
-    gain_list = parse_gains(gains)
-    base = build_settings(preset, config_path, seed)
-    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
-    timings = [timing] if timing else ["frame", "asap"]
-    ov.update({"control.stretch_voltage_V": voltage, "control.timing": timings[0],
-               "control.controller": controller})
-    s = build_settings(preset, config_path, seed, **ov)
-    out_dir = prepare_out_dir(out)
-    (out_dir / "trajectories").mkdir(exist_ok=True)
-    ins = open_instrument(s, backend, hardware)
-    rows = []
-    stop_reason = "completed"
-    error = None
+    if (out is None) == (resume_dir is None):
+        raise click.UsageError("give either --out DIR (a new sweep) or --resume DIR")
+    done: set[int] = set()
     try:
-        cal = obtain_calibration(ins, s, calibration_path, as_json)
-        cal.to_json(out_dir / "calibration.json")
-        plan = [(tm, g) for tm in timings for g in gain_list]
-        bar = tqdm(plan, unit="gain", desc="sweep", disable=as_json, leave=False)
-        for tm, g in bar:
-            bar.set_postfix_str(f"{tm}, G={g:g} V/µm")
-            ctrl = make_controller(s.control.controller, g, voltage,
-                                   s.device.electronics.v_max_V,
-                                   **controller_params(s.control.controller, s, cal))
-            params = TrapParams(
-                vs_V=voltage, hold_s=duration, search_px=s.tracking.search_px,
-                roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,
-                max_jump_um=s.tracking.jump_um,
-                capture_gain_V_per_um=s.control.gain_V_per_um,
-            )
-            run = run_trap(ins, s, cal, params, ctrl, tm)
-            name = f"gain_{g:g}.parquet" if len(timings) == 1 else f"{tm}_gain_{g:g}.parquet"
-            save_trajectory(run.records, out_dir / "trajectories" / name)
-            sm = dict(run.summary)
-            hold = run.records["phase"] == "hold"
-            x = run.records["x_um"][hold]
-            x = x[np.isfinite(x)]
-            sm["ringing_hz"] = (ringing_frequency_hz(x, s.timing.frame_s)
-                                if x.size >= 256 else math.nan)
-            sm["gain_V_per_um"] = g
-            rows.append(sm)
-            if sm["stop_reason"] in ("error", "camera_timeout", "voltage_limit",
-                                     "processing_overrun", "interrupted", "terminated"):
-                stop_reason, error = sm["stop_reason"], sm["error"]
-                break
-        bar.close()
+        if resume_dir is not None:
+            acquire_lock(resume_dir)
+            old = open_run(resume_dir, frames=False)
+            if old.run_kind != "sweep":
+                raise click.UsageError(f"{resume_dir} is a {old.run_kind} run, not a sweep")
+            plan = old.meta["plan"]
+            s = Settings.model_validate(old.meta["settings"])
+            done = {d["data"]["segment"] for d in old.of_kind("event", "segment_end")
+                    if d["data"].get("stop_reason") in ("completed", "escaped", "lost",
+                                                        "no_object")}
+            if len(done) == len(plan["segments"]):
+                raise click.UsageError(f"{resume_dir}: every gain of this sweep is done; "
+                                       "nothing to resume")
+            out_dir = old.root
+            sessions = int(old.meta.get("sessions", 1)) + 1
+        else:
+            gain_list = parse_gains(gains)
+            base = build_settings(preset, config_path, seed)
+            ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
+            timings = [timing] if timing else ["frame", "asap"]
+            ov.update({"control.stretch_voltage_V": voltage, "control.timing": timings[0],
+                       "control.controller": controller})
+            s = build_settings(preset, config_path, seed, **ov)
+            out_dir = prepare_new(out, force)
+            plan = {"voltage_V": voltage, "timings": timings, "gains_V_per_um": gain_list,
+                    "hold_s": duration, "controller": s.control.controller,
+                    "segments": [[tm, g] for tm in timings for g in gain_list]}
+            sessions = 1
+    except RunFolderError as exc:
+        raise click.UsageError(str(exc)) from None
+    ins = open_instrument(s, backend if resume_dir is None else old.meta.get("backend", "sim"),
+                          hardware)
+    try:
+        if resume_dir is not None:
+            cal = Calibration.from_dict(old.meta["calibration"])
+        else:
+            cal = obtain_calibration(ins, s, calibration_path, as_json)
+        ctrl = make_controller(s.control.controller, plan["gains_V_per_um"][0],
+                               plan["voltage_V"], s.device.electronics.v_max_V,
+                               **controller_params(s.control.controller, s, cal))
+        if resume_dir is None:
+            run_ctx = ExperimentRun.new(out_dir, "sweep", s, cal, ins, ctrl, plan, backend,
+                                        hardware, force=True)
+        else:
+            doc = start_document("sweep", s, cal, old.meta.get("backend", "sim"), hardware,
+                                 plan, sessions)
+            run_ctx = ExperimentRun.resume(out_dir, doc, ins, ctrl, s, [], 0.0)
+        with run_ctx as run:
+            todo = [(i, tm, g) for i, (tm, g) in enumerate(plan["segments"]) if i not in done]
+            bar = tqdm(todo, unit="gain", desc="sweep", disable=as_json, leave=False)
+            for seg, tm, g in bar:
+                bar.set_postfix_str(f"{tm}, G={g:g} V/µm")
+                run.engine.settings = _with_timing(run.engine.settings, tm)
+                hold_gain = g if s.control.controller == "proportional" else None
+                params = trap_params(s, plan["voltage_V"], plan["hold_s"],
+                                     capture_gain=s.control.gain_V_per_um)
+                run.event("segment_start", segment=seg, timing=tm, gain_V_per_um=g)
+                res = run.run(trap_machine(ins, s, cal, params, hold_gain), segment=seg)
+                run.event("segment_end", segment=seg, stop_reason=res.stop_reason,
+                          error=res.error)
+                if res.failed or res.stop_reason in ("interrupted", "terminated",
+                                                     "stopped by user"):
+                    break
+            bar.close()
     finally:
         ins.close()
-    df = pd.DataFrame(rows)
+    df = sweep_rows(open_run(out_dir))
     if len(df):
-        df.to_parquet(out_dir / "sweep.parquet", index=False)
-    summary = {
-        "object": s.object.name, "seed": s.seed, "voltage_V": voltage,
-        "timings": timings, "frame_time_s": s.timing.frame_s,
-        "exposure_s": s.timing.exposure_s, "gains_V_per_um": gain_list,
-        "hold_s_per_gain": duration, "stop_reason": stop_reason, "error": error,
-    }
-    for tm in timings:
-        sub = df[df["timing"] == tm] if len(df) else df
-        ok = sub[sub["stop_reason"] == "completed"] if len(sub) else sub
-        best = ok.loc[ok["sigma_x_um"].idxmin()] if len(ok) and ok["sigma_x_um"].notna().any() \
-            else None
-        summary[f"best_gain_V_per_um_{tm}"] = None if best is None else float(
-            best["gain_V_per_um"])
-        summary[f"best_sigma_x_um_{tm}"] = None if best is None else float(best["sigma_x_um"])
-    write_json(out_dir / "settings.json", s.model_dump(mode="json"))
-    lines = [f"gain sweep of {s.object.name} at {voltage:g} V "
+        write_parquet_atomic(df, out_dir / "sweep.parquet")
+    summary = summarize_run(out_dir)
+    lines = [f"gain sweep of {s.object.name} at {plan['voltage_V']:g} V "
              f"({s.timing.frame_s * 1e3:g} ms frames, {s.timing.exposure_s * 1e3:g} ms exposure):",
              "  timing  G (V/µm)  σx (µm)  σy (µm)  ringing (Hz)  stop"]
-    for r in rows:
-        lines.append(f"  {r['timing']:6s}  {r['gain_V_per_um']:8.2f}  {r['sigma_x_um']:7.3f}  "
-                     f"{r['sigma_y_um']:7.3f}  {r['ringing_hz']:12.2f}  {r['stop_reason']}")
+    for r in df.to_dict("records"):
+        lines.append(f"  {r['timing']:6s}  {r['gain_V_per_um']:8.2f}  {_n(r['sigma_x_um'])}  "
+                     f"{_n(r['sigma_y_um'])}  {_n(r['ringing_hz'], 12)}  {r['stop_reason']}")
     lines.append(f"wrote {out_dir}/sweep.parquet")
     finish(summary, out_dir, as_json, "\n".join(lines))
+
+
+def _n(v, width: int = 7) -> str:
+    return f"{'—':>{width}s}" if v is None or v != v else f"{v:{width}.3f}"
+
+
+def _with_timing(es, timing: str):
+    from dataclasses import replace
+
+    return replace(es, timing=timing)

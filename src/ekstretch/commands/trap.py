@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
-
 import click
 
-from ekstretch.commands.common import (
-    build_settings,
-    prepare_out_dir,
-    settings_options,
-    write_json,
-)
+from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
+    DURATION,
     HoldProgress,
     dashboard_options,
     experiment_options,
@@ -20,9 +14,29 @@ from ekstretch.commands.experiment import (
     fit_time_step,
     obtain_calibration,
     open_instrument,
-    save_trajectory,
     timing_overrides,
 )
+
+
+def trap_machine(instrument, settings, calibration, params, gain):
+    """The trap protocol for an instrument and a calibration."""
+    from ekstretch.protocols.trap import TrapProtocol
+
+    t = settings.tracking
+    return TrapProtocol(instrument.camera.sensor_shape, tuple(calibration.stagnation_px),
+                        instrument.camera.pixel_um, params, settings.timing.frame_s, gain,
+                        settings.device.electronics.v_max_V, t.threshold_adu, t.neighborhood,
+                        t.min_density)
+
+
+def trap_params(settings, vs_V: float, hold_s: float, capture_gain=None):
+    """TrapParams from the settings."""
+    from ekstretch.protocols.trap import TrapParams
+
+    t = settings.tracking
+    return TrapParams(vs_V=vs_V, hold_s=hold_s, search_px=t.search_px, roi_px=t.roi_px,
+                      min_intensity=t.min_intensity, max_jump_um=t.jump_um,
+                      capture_gain_V_per_um=capture_gain)
 
 
 @click.command()
@@ -31,66 +45,68 @@ from ekstretch.commands.experiment import (
               help="Stretching voltage Vs = (V1+V2)/2, V (default: settings, 20 V).")
 @click.option("--gain", type=click.FloatRange(min=0), default=None,
               help="Proportional gain, V/µm (default: preset). 0 shows the escape.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=60.0,
-              show_default=True, help="Hold time once trapped, s.")
+@click.option("--duration", type=DURATION, default="60s", show_default=True,
+              help="Hold time once trapped: 30s, 5min, … (a bare number is seconds).")
 @experiment_options
 @dashboard_options
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
-def trap(preset, config_path, seed, voltage, gain, duration, as_json, hardware, backend,
+def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, hardware, backend,
          calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
-    """Trap one object at the stagnation point and hold it; writes summary.json and
-    trajectory.parquet (one row per frame) into --out."""
+    """Trap one object at the stagnation point and hold it; writes the run's dataset (run.json,
+    events.jsonl, frames/) and summary.json into --out."""
+    from ekstretch.analysis.run_summary import summarize_run
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
     from ekstretch.dashboard.session import dashboard_session
-    from ekstretch.protocols.trap import TrapParams, run_trap
+    from ekstretch.data.runfolder import RunFolderError, prepare_new
+    from ekstretch.engine.run import ExperimentRun
 
     base = build_settings(preset, config_path, seed)
     ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
     ov.update({"control.stretch_voltage_V": voltage, "control.gain_V_per_um": gain,
                "control.timing": timing, "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
-    out_dir = prepare_out_dir(out)
+    try:
+        out_dir = prepare_new(out, force)
+    except RunFolderError as exc:
+        raise click.UsageError(str(exc)) from None
     ins = open_instrument(s, backend, hardware)
     try:
         cal = obtain_calibration(ins, s, calibration_path, as_json)
-        cal.to_json(out_dir / "calibration.json")
         tuned = None if gain is not None else tuned_gain_V_per_um(
             cal, s, s.control.stretch_voltage_V, s.control.timing)
-        ctrl = make_controller(s.control.controller, tuned or s.control.gain_V_per_um,
-                               s.control.stretch_voltage_V, s.device.electronics.v_max_V,
+        g = tuned or s.control.gain_V_per_um
+        ctrl = make_controller(s.control.controller, g, s.control.stretch_voltage_V,
+                               s.device.electronics.v_max_V,
                                **controller_params(s.control.controller, s, cal))
-        params = TrapParams(
-            vs_V=s.control.stretch_voltage_V, hold_s=duration, search_px=s.tracking.search_px,
-            roi_px=s.tracking.roi_px, min_intensity=s.tracking.min_intensity,
-            max_jump_um=s.tracking.jump_um,
-        )
-        controls: list[dict] = []
+        hold_gain = g if s.control.controller == "proportional" else None
+        params = trap_params(s, s.control.stretch_voltage_V, duration)
+        plan = {"voltage_V": s.control.stretch_voltage_V, "gain_V_per_um": hold_gain,
+                "hold_s": duration, "timing": s.control.timing,
+                "controller": s.control.controller}
         with dashboard_session(dashboard, f"trap {s.object.name}", ins) as hub:
-            bar = HoldProgress(duration, disable=as_json)
-            try:
-                run = run_trap(ins, s, cal, params, ctrl, s.control.timing, bar, observer=hub)
-            finally:
-                bar.close()
-            if hub is not None:
-                hub.run_finished(run.summary["stop_reason"])
-                run.summary.update(hub.summary_fields())
-                controls = hub.actions
+            sinks = [HoldProgress(duration, disable=as_json)] + ([hub] if hub else [])
+            with ExperimentRun.new(out_dir, "trap", s, cal, ins, ctrl, plan, backend, hardware,
+                                   sinks, force=True) as run:
+                if hub is not None:
+                    hub.bind(run.engine)
+                machine = trap_machine(ins, s, cal, params, hold_gain)
+                res = run.run(machine)
+                run.event("segment_end", segment=0, stop_reason=res.stop_reason,
+                          error=res.error)
     finally:
         ins.close()
-    save_trajectory(run.records, out_dir / "trajectory.parquet")
-    write_json(out_dir / "events.json", {"events": [asdict(e) for e in run.events],
-                                         "controls": controls})
-    sm = run.summary
-    sm.update(object=s.object.name, seed=s.seed, backend=backend,
-              diffusion_configured_um2_per_s=s.object.diffusion_um2_per_s)
-    write_json(out_dir / "settings.json", s.model_dump(mode="json"))
+    sm = summarize_run(out_dir)
     human = (
         f"{s.object.name}: {sm['stop_reason']} after {sm['trapped_s']:.1f} s held at "
-        f"Vs={sm['voltage_V']:g} V, G={sm['gain_V_per_um']:g} V/µm ({sm['timing']} timing, "
+        f"Vs={sm['voltage_V']:g} V, G={_g(sm['gain_V_per_um'])} V/µm ({sm['timing']} timing, "
         f"{sm['frame_time_s'] * 1e3:.0f} ms frames)\n"
-        f"σx = {sm['sigma_x_um']:.3f} µm, σy = {sm['sigma_y_um']:.3f} µm, "
-        f"k = {sm['stiffness_x_nN_per_m']:.2f} nN/m, escape: {sm['escape_s']:.3g} s\n"
-        f"wrote {out_dir}/summary.json, trajectory.parquet"
+        f"σx = {_g(sm['sigma_x_um'])} µm, σy = {_g(sm['sigma_y_um'])} µm, "
+        f"k = {_g(sm['stiffness_x_nN_per_m'])} nN/m\n"
+        f"wrote {out_dir}/ (run.json, events.jsonl, frames/, summary.json)"
     )
     finish(sm, out_dir, as_json, human)
+
+
+def _g(v) -> str:
+    return "—" if v is None else f"{v:.3g}"

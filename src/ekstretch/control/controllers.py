@@ -53,16 +53,20 @@ class ControlInput:
 
 
 class Controller(Protocol):
-    """A feedback law: one update per frame, returns (V1, V2) in V."""
+    """A feedback law: one update per frame, returns (V1, V2) in V.
 
-    vs_V: float
-    setpoint_um: float
+    ``target`` (a :class:`~ekstretch.engine.commands.Feedback`: Vs, set-point, optional gain)
+    is an input of each call; the run engine calls ``update`` exactly once per frame in which
+    the protocol asks for feedback, and ``reset`` when feedback resumes after open-loop frames.
+    """
+
+    v_max_V: float
 
     def reset(self) -> None:
-        """Forget internal state (new object)."""
+        """Forget internal state (new object, or voltages it did not choose were applied)."""
         ...
 
-    def update(self, inp: ControlInput) -> tuple[float, float]:
+    def update(self, inp: ControlInput, target: Any = None) -> tuple[float, float]:
         """Voltages for this frame's measurement."""
         ...
 
@@ -89,13 +93,17 @@ class ProportionalController:
     def reset(self) -> None:
         """Stateless: nothing to forget."""
 
-    def update(self, inp: ControlInput) -> tuple[float, float]:
-        """V1, V2 for the measured x."""
+    def update(self, inp: ControlInput, target: Any = None) -> tuple[float, float]:
+        """V1, V2 for the measured x; ``target`` (a Feedback) gives Vs, the set-point and
+        optionally the gain for this frame (default: the constructor's)."""
+        vs, sp, g = self.vs_V, self.setpoint_um, self.gain_V_per_um
+        if target is not None:
+            vs, sp = target.vs_V, target.setpoint_um
+            if target.gain_V_per_um is not None:
+                g = target.gain_V_per_um
         if not inp.found or not np.isfinite(inp.x_um):
-            return self.vs_V, self.vs_V
-        return proportional_voltages(
-            inp.x_um, self.setpoint_um, self.vs_V, self.gain_V_per_um, self.v_max_V
-        )
+            return min(max(vs, 0.0), self.v_max_V), min(max(vs, 0.0), self.v_max_V)
+        return proportional_voltages(inp.x_um, sp, vs, g, self.v_max_V)
 
 
 CONTROLLERS: dict[str, type] = {

@@ -223,7 +223,6 @@ class PredictiveController:
         self._initialised = False
         self._misses = 0
         self._schedule: list[tuple[float, float, float]] = [(-math.inf, self.vs_V, self.vs_V)]
-        self._last: tuple[float, bool, float, tuple[float, float]] | None = None
         self.innovations.clear()
 
     @property
@@ -400,15 +399,16 @@ class PredictiveController:
         self._initialised = True
 
     # ------------------------------------------------------------------ protocol
-    def update(self, inp: ControlInput) -> tuple[float, float]:
-        """V1, V2 (V) for this frame; the filter advances to the end of its exposure."""
+    def update(self, inp: ControlInput, target: Any = None) -> tuple[float, float]:
+        """V1, V2 (V) for this frame; the filter advances to the end of its exposure.
+
+        ``target`` (a :class:`~ekstretch.engine.commands.Feedback`) gives this frame's Vs and
+        set-point; called exactly once per frame by the run engine."""
+        if target is not None:
+            self.vs_V = float(target.vs_V)
+            self.setpoint_um = float(target.setpoint_um)
         found = bool(inp.found and math.isfinite(inp.x_um))
-        if self._last is not None and self._last[0] == inp.t_s and self._last[1] == found \
-                and (not found or self._last[2] == inp.x_um):
-            return self._last[3]  # the same frame asked twice (protocol state change)
-        out = self._update(inp, found)
-        self._last = (inp.t_s, found, inp.x_um, out)
-        return out
+        return self._update(inp, found)
 
     def _update(self, inp: ControlInput, found: bool) -> tuple[float, float]:
         vs = self.vs_V

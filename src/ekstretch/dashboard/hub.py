@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.control.loop import Command, Observation
+from ekstretch.engine.commands import Command, Observation
+from ekstretch.engine.engine import control_input
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import control_input
 
 TRACE_FIELDS = ("t_s", "x_um", "y_um", "extension_um", "V1", "V2", "processing_us")
 """Columns of the trace ring, in order."""

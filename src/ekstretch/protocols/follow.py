@@ -2,7 +2,9 @@
 
 Shared by every protocol (trap, stretch, sort): ``observe(frame, searching)`` either searches
 the full search frame for the candidate nearest the stagnation point (then moves the camera ROI
-onto it) or tracks it in the ROI (re-centring the ROI as it moves). Positions are µm relative to
+onto it) or tracks it in the ROI (re-centring the ROI as it moves). The ROI moves are requests
+(:meth:`Follower.take_roi`) that the protocol passes to the run engine in its command; the
+engine applies them after the frame's voltages are written. Positions are µm relative to
 the calibrated stagnation point in sensor coordinates, whatever the ROI.
 """
 
@@ -11,9 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ekstretch.control.controllers import ControlInput
-from ekstretch.control.loop import Observation
-from ekstretch.hardware.base import Camera, Frame
+from ekstretch.engine.commands import Observation
+from ekstretch.hardware.base import Frame
 from ekstretch.tracking.roi import Roi, RoiPolicy, RoiTracker, TrackStatus
 from ekstretch.tracking.search import Candidate, find_candidates
 
@@ -23,7 +24,7 @@ class Follower:
     """Search, then follow, one object.
 
     Args:
-        camera: the camera whose ROI is moved.
+        sensor_shape: (height, width) of the camera's sensor, px.
         stagnation_px: calibrated stagnation point, sensor px (col, row), in the continuous
             convention of the camera model and the calibration (pixel (i, j) covers
             [i, i+1) × [j, j+1)). The tracker works in index coordinates (pixel centres at
@@ -37,7 +38,7 @@ class Follower:
         min_intensity: search screen on total intensity, ADU.
     """
 
-    camera: Camera
+    sensor_shape: tuple[int, int]
     stagnation_px: tuple[float, float]
     pixel_um: float
     search_px: int = 600
@@ -52,7 +53,8 @@ class Follower:
 
     def __post_init__(self) -> None:
         self.stagnation_index_px = (self.stagnation_px[0] - 0.5, self.stagnation_px[1] - 0.5)
-        h, w = self.camera.sensor_shape
+        h, w = self.sensor_shape
+        self.roi_request: tuple[int, int, int, int] | None = None
         search = RoiPolicy((h, w), (min(self.search_px, w), min(self.search_px, h)))
         self.roi_policy = RoiPolicy((h, w), (min(self.roi_px, w), min(self.roi_px, h)))
         self.tracker = RoiTracker(
@@ -64,7 +66,12 @@ class Follower:
     def to_search(self) -> None:
         """Forget the object and show the search frame."""
         self.tracker.reset()
-        self.camera.set_roi(*self.search_roi.as_tuple())
+        self.roi_request = self.search_roi.as_tuple()
+
+    def take_roi(self) -> tuple[int, int, int, int] | None:
+        """The ROI move requested since the last call (None: stay)."""
+        r, self.roi_request = self.roi_request, None
+        return r
 
     def observe(self, frame: Frame, searching: bool) -> Observation:
         """Search (status 'found'/'searching') or track (status of the tracker) this frame.
@@ -88,24 +95,13 @@ class Follower:
             c = passed[0]
             self.tracker.reset((c.x_um, c.y_um))
             roi = self.roi_policy.centred_on(c.x_px + x0, c.y_px + y0)
-            self.camera.set_roi(*roi.as_tuple())
+            self.roi_request = roi.as_tuple()
             return Observation(True, c.x_um, c.y_um, math.nan, c.intensity, status="found",
-                               extra=c)
+                               measurement=c)
         res = self.tracker.update(frame.image, (x0, y0))
         m = res.measurement
         if res.next_roi is not None and res.next_roi != Roi(x0, y0, w, h):
-            self.camera.set_roi(*res.next_roi.as_tuple())
+            self.roi_request = res.next_roi.as_tuple()
         usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
         return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
-                           status=res.status.value, extra=res)
-
-
-def control_input(
-    frame: Frame, obs: Observation, frame_s: float, timing: str, processing_s: float
-) -> ControlInput:
-    """What the controller sees for this frame, including when its voltages will act:
-    one frame after the exposure (``frame`` timing) or after readout, transfer and
-    processing (``asap``)."""
-    t = frame.t_exposure_end_s
-    delay = frame_s if timing == "frame" else frame.t_available_s - t + processing_s
-    return ControlInput(t, obs.found, obs.x_um, obs.y_um, frame_s, frame.exposure_s, delay)
+                           status=res.status.value, measurement=res)

@@ -40,15 +40,17 @@ released there), ``unsorted`` (the classifier failed; released from the centre),
 
 from __future__ import annotations
 
+import enum
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ekstretch.control.loop import Command, Observation
+from ekstretch.engine import documents
+from ekstretch.engine.commands import Command, Observation
 from ekstretch.hardware.base import Frame
 from ekstretch.protocols.classify import (
     ClassificationError,
@@ -56,17 +58,33 @@ from ekstretch.protocols.classify import (
     Decision,
 )
 from ekstretch.protocols.stretch import (
-    STATES,
+    CAPTURE,
+    EQUILIBRATE,
+    RELEASE,
+    SCREEN,
+    SEARCH,
     STRETCH,
     MoleculeState,
     StretchParams,
     StretchProtocol,
-    StretchRun,
-    run_stretch,
 )
 
-RELAX, MOVE = "relax", "move"
-SORT_STATES = (*STATES[:-1], RELAX, MOVE, STATES[-1])
+
+class SortState(enum.StrEnum):
+    """States of the sort protocol: the stretch protocol's, then relax and move."""
+
+    SEARCH = "search"
+    SCREEN = "screen"
+    CAPTURE = "capture"
+    EQUILIBRATE = "equilibrate"
+    STRETCH = "stretch"
+    RELAX = "relax"
+    MOVE = "move"
+    RELEASE = "release"
+
+
+RELAX, MOVE = SortState.RELAX, SortState.MOVE
+SORT_STATES = tuple(SortState)
 """All states: the stretch protocol's (search … stretch), relax, move, then release."""
 SORTED, UNSORTED, MOVE_TIMEOUT, LOST = "sorted", "unsorted", "move_timeout", "lost"
 
@@ -165,37 +183,68 @@ class SortRecord:
     t_move_end_s: float = math.nan
 
 
-@dataclass
 class SortProtocol(StretchProtocol):
     """The stretch protocol plus classify, relax, move (see the module docstring).
 
-    Extra attributes (after those of :class:`StretchProtocol`):
+    Extra arguments (after those of :class:`StretchProtocol`):
         classifier: decides each molecule's side.
         sort: :class:`SortParams`.
         strain_rate_per_s_per_V, drift_um_per_s_per_V: calibration, for the feed-forward.
         side_of_class: preset → side (the ground truth side, twin only; optional).
-        on_decision: ``on_decision(t_s, molecule_id, record)`` after each classification
-            (success or failure).
+
+    Each classification goes out as an ``event`` document (``classified`` or
+    ``classify_error``) with the features.
     """
 
-    classifier: Classifier | None = None
-    sort: SortParams = field(default_factory=SortParams)
-    strain_rate_per_s_per_V: float = math.nan
-    drift_um_per_s_per_V: float = math.nan
-    side_of_class: dict[str, str] = field(default_factory=dict)
-    on_decision: Callable[[float, int, SortRecord], None] | None = None
-    rec: SortRecord | None = None
-    _last_cmd: Command | None = None
-    _true_preset: dict[int, str] = field(default_factory=dict)
+    State = SortState  # type: ignore[assignment]
+    TRANSITIONS = {
+        SortState(SEARCH): frozenset({SortState(SCREEN)}),
+        SortState(SCREEN): frozenset({SortState(CAPTURE), SortState(RELEASE),
+                                      SortState(SEARCH)}),
+        SortState(CAPTURE): frozenset({SortState(EQUILIBRATE), SortState(RELEASE),
+                                       SortState(SEARCH)}),
+        SortState(EQUILIBRATE): frozenset({SortState(STRETCH), SortState(SEARCH)}),
+        SortState(STRETCH): frozenset({RELAX, SortState(RELEASE), SortState(SEARCH)}),
+        RELAX: frozenset({MOVE, SortState(SEARCH)}),
+        MOVE: frozenset({SortState(RELEASE), SortState(SEARCH)}),
+        SortState(RELEASE): frozenset({SortState(SEARCH)}),
+    }
+    initial = SortState(SEARCH)
+    IDLE_STATES = frozenset({SortState(SEARCH), SortState(RELEASE)})
 
-    def __post_init__(self) -> None:
-        if self.classifier is None:
+    def __init__(self, *args: Any, classifier: Classifier | None = None,
+                 sort: SortParams | None = None, strain_rate_per_s_per_V: float = math.nan,
+                 drift_um_per_s_per_V: float = math.nan,
+                 side_of_class: Mapping[str, str] | None = None, **kwargs: Any) -> None:
+        if classifier is None:
             raise ValueError("SortProtocol needs a classifier")
+        self.classifier = classifier
+        self.sort = sort or SortParams()
+        self.strain_rate_per_s_per_V = strain_rate_per_s_per_V
+        self.drift_um_per_s_per_V = drift_um_per_s_per_V
+        self.side_of_class = dict(side_of_class or {})
         if self.sort.feedforward and not (
                 self.drift_um_per_s_per_V > 0 and math.isfinite(self.strain_rate_per_s_per_V)):
             raise ValueError("feed-forward needs the calibration's drift_um_per_s_per_V (> 0) "
                              "and strain_rate_per_s_per_V")
-        super().__post_init__()
+        self.rec: SortRecord | None = None
+        self._true_preset: dict[int, str] = {}
+        super().__init__(*args, **kwargs)
+
+    def flag_rows(self, rows: list[dict[str, Any]]) -> dict[int, str]:
+        """Quality flags (see :func:`sort_flags`)."""
+        return sort_flags(rows, min_sightings=self.params.perturb_min_sightings)
+
+    def hold(self, frame: Frame, obs: Observation) -> Command:
+        """Paused: hold the molecule where it is (the move's current set-point)."""
+        if self.state == MOVE and self.rec is not None and self.rec.ramp is not None:
+            self._recorded_now = False
+            sp = self.rec.ramp.setpoint_um(frame.t_exposure_end_s - 0.5 * frame.exposure_s)
+            return self._feedback(self.sort.move_V, sp, 0.0)
+        if self.state == RELAX:
+            self._recorded_now = False
+            return self._feedback(0.0, 0.0, 0.0)
+        return super().hold(frame, obs)
 
     # ------------------------------------------------------------------ screen
     def _screen(self, level: float) -> tuple[bool, str]:
@@ -210,19 +259,18 @@ class SortProtocol(StretchProtocol):
         return False, f"intensity {level:.0f} in no class band {shown} (broken or aggregate)"
 
     # ------------------------------------------------------------------ recording
-    def _record(self, frame: Frame, obs: Observation, cmd: Command) -> None:
+    def _record(self, frame: Frame, obs: Observation) -> None:
         m = self.molecule
         if self.rec is None or self.rec.molecule_id != m.molecule_id:
             self.rec = SortRecord(m.molecule_id)
             self._true_preset.clear()
         if self.state == STRETCH:
-            meas = getattr(obs.extra, "measurement", None)
+            meas = getattr(obs.measurement, "measurement", None)
             ok = obs.found and meas is not None
             self.rec.ext_y.append(meas.extension_y_um if ok else math.nan)
             self.rec.aspect.append(meas.length_major_um / meas.length_minor_um
                                    if ok and meas.length_minor_um > 0 else math.nan)
-        self._last_cmd = cmd
-        super()._record(frame, obs, cmd)
+        super()._record(frame, obs)
 
     def _truth(self, frame: Frame, obs: Observation, m: MoleculeState) -> None:
         super()._truth(frame, obs, m)
@@ -252,18 +300,21 @@ class SortProtocol(StretchProtocol):
             "mean_extension_um": float(ok.mean()) if ok.size else math.nan,
             "extension_y_um": med(rec.ext_y[-k:]),
             "aspect_ratio": med(rec.aspect[-k:]),
-            "intensity": float(np.mean(m.screen_intensity)) if m.screen_intensity else math.nan,
+            "intensity_adu": float(np.mean(m.screen_intensity)) if m.screen_intensity
+            else math.nan,
             "stretched_intensity": med(inten),
             "stretch_s": float(m.t[n - 1] - m.t_stretch_s) if n else 0.0,
             "n_frames": float(np.isfinite(ext).sum()),
         }
 
-    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str) -> Command:
+    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str,
+                      cmd: Command) -> Command:
         if t - self.molecule.t_stretch_s < self.sort.min_stretch_s:
-            return self._last_cmd  # keep stretching: too early to decide
+            return cmd  # keep stretching: too early to decide
         return self._classify(frame, obs, t, reason)
 
-    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float) -> Command:
+    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float,
+                            cmd: Command) -> Command:
         return self._classify(frame, obs, t, f"stretch time limit "
                               f"{self.params.stretch_timeout_s:g} s")
 
@@ -278,32 +329,31 @@ class SortProtocol(StretchProtocol):
             rec.error = str(exc)
         except Exception as exc:  # noqa: BLE001 - a classifier bug must not stop the run
             rec.error = f"classifier {self.classifier.name} raised {type(exc).__name__}: {exc}"
-        if self.on_decision is not None:
-            self.on_decision(t + self.t_offset_s, m.molecule_id, rec)
+        c = self.classifier
         if rec.decision is None:
+            self.emit(documents.make("event", t + self.t_offset_s, name="classify_error",
+                                     data={"molecule_id": m.molecule_id, "classifier": c.name,
+                                           "error": rec.error, "features": rec.features}))
             self._end_recording(UNSORTED, t)
             self._start_release(obs, t, f"{why}; unsorted: {rec.error}")
-            return self._release_command(self.params)
+            return self._release_command()
         d = rec.decision
-        self._enter(RELAX, t, f"{why}; classified {d.label} → {d.side} ({d.reason}); "
-                    f"field off to relax {self.sort.relax_s:g} s")
-        return self._feedback(frame, obs, 0.0, 0.0, 0.0, RELAX)
+        self.emit(documents.make("event", t + self.t_offset_s, name="classified",
+                                 data={"molecule_id": m.molecule_id, "classifier": c.name,
+                                       "label": d.label, "side": d.side, "reason": d.reason,
+                                       "features_used": list(c.uses),
+                                       "features": rec.features}))
+        self.go(RELAX, t, f"{why}; classified {d.label} → {d.side} ({d.reason}); "
+                f"field off to relax {self.sort.relax_s:g} s")
+        return self._feedback(0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ relax and move
-    def _feedback(self, frame: Frame, obs: Observation, vs: float, setpoint_um: float,
-                  velocity_um_per_s: float, phase: str) -> Command:
-        """Feedback about ``setpoint_um`` at Vs = ``vs`` (V), plus the feed-forward that moves
-        the set-point at ``velocity_um_per_s`` against the field's ε̇·x (V, µm, µm/s)."""
-        self.controller.setpoint_um = setpoint_um
-        v1, v2 = self._control(frame, obs, vs)
-        if self.sort.feedforward and (velocity_um_per_s or setpoint_um):
-            eps = self.strain_rate_per_s_per_V * vs
-            d = (eps * setpoint_um - velocity_um_per_s) / self.drift_um_per_s_per_V
-            v1, v2 = v1 + d, v2 - d
-            lift = max(0.0, -min(v1, v2))  # unipolar amplifier: raise the common mode
-            vmax = self.controller.v_max_V  # type: ignore[attr-defined]
-            v1, v2 = min(v1 + lift, vmax), min(v2 + lift, vmax)
-        return Command(v1, v2, phase)
+    def _feedback(self, vs: float, setpoint_um: float, velocity_um_per_s: float) -> Command:
+        """Feedback about ``setpoint_um`` at Vs = ``vs`` (V), plus (with ``feedforward``) the
+        open-loop drive that moves the set-point at ``velocity_um_per_s`` against ε̇·x."""
+        ff = ((self.strain_rate_per_s_per_V * vs, self.drift_um_per_s_per_V)
+              if self.sort.feedforward else None)
+        return self._fb(vs, setpoint_um, velocity_um_per_s, ff)
 
     def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
         if self.state not in (RELAX, MOVE):
@@ -315,13 +365,12 @@ class SortProtocol(StretchProtocol):
             if dt_state >= s.relax_s:
                 target = s.left_um if side == "left" else s.right_um
                 rec.ramp = Ramp(0.0, target, s.move_speed_um_per_s, t)
-                self._enter(MOVE, t, f"relaxed {s.relax_s:g} s; moving {side} to x = "
+                self.go(MOVE, t, f"relaxed {s.relax_s:g} s; moving {side} to x = "
                             f"{target:+.0f} µm at {s.move_speed_um_per_s:g} µm/s "
                             f"(Vs {s.move_V:g} V)")
                 return self._move(frame, obs, t, 0.0)
-            cmd = self._feedback(frame, obs, 0.0, 0.0, 0.0, RELAX)
-            self._record(frame, obs, cmd)
-            return cmd
+            self._record(frame, obs)
+            return self._feedback(0.0, 0.0, 0.0)
         return self._move(frame, obs, t, dt_state)
 
     def _move(self, frame: Frame, obs: Observation, t: float, dt_state: float) -> Command:
@@ -329,8 +378,8 @@ class SortProtocol(StretchProtocol):
         ramp = rec.ramp
         t_meas = t - 0.5 * frame.exposure_s  # the position is the exposure's average
         sp = ramp.setpoint_um(t_meas)
-        cmd = self._feedback(frame, obs, s.move_V, sp, ramp.velocity_um_per_s(t_meas), MOVE)
-        self._record(frame, obs, cmd)
+        self._record(frame, obs)
+        cmd = self._feedback(s.move_V, sp, ramp.velocity_um_per_s(t_meas))
         if obs.found and np.isfinite(obs.x_um):
             rec.move_err.append(obs.x_um - sp)
             rec.move_t.append(t)
@@ -341,22 +390,18 @@ class SortProtocol(StretchProtocol):
             self._end_recording(SORTED, t)
             self._release_to(obs, t, side, f"arrived at x = {obs.x_um:+.1f} µm "
                              f"(move rms error {_rms(rec.move_err):.2f} µm); releasing {side}")
-            return self._release_command(self.params)
+            return self._release_command()
         if dt_state > ramp.duration_s + s.move_settle_s:
             rec.t_move_end_s = t
             self._end_recording(MOVE_TIMEOUT, t)
             self._release_to(obs, t, side, f"move timeout at x = {obs.x_um:+.1f} µm "
                              f"(target {ramp.target_um:+.0f} µm); releasing {side}")
-            return self._release_command(self.params)
+            return self._release_command()
         return cmd
 
     def _release_to(self, obs: Observation, t: float, side: str, reason: str) -> None:
         self._start_release(obs, t, reason)
         self._push_sign = 1.0 if side == "right" else -1.0
-
-    def _enter(self, state: str, t_s: float, reason: str) -> None:
-        self.controller.setpoint_um = 0.0  # every state but MOVE holds x = 0
-        super()._enter(state, t_s, reason)
 
     # ------------------------------------------------------------------ dataset row
     def extra_row(self, m: MoleculeState) -> dict[str, Any]:
@@ -410,14 +455,14 @@ def sort_flags(rows: list[dict[str, Any]], broken_fraction: float = 0.9,
     'incomplete'."""
     ref: dict[str, float] = {}
     for cls in {str(r.get("class", "")) for r in rows}:
-        levels = [r["intensity"] for r in rows if r.get("class", "") == cls
-                  and r.get("outcome") == SORTED and np.isfinite(r.get("intensity", np.nan))]
+        levels = [r["intensity_adu"] for r in rows if r.get("class", "") == cls
+                  and r.get("outcome") == SORTED and np.isfinite(r.get("intensity_adu", np.nan))]
         if levels:
             ref[cls] = float(np.median(levels))
     out = {}
     for r in rows:
         f = []
-        lvl = r.get("intensity", np.nan)
+        lvl = r.get("intensity_adu", np.nan)
         c = str(r.get("class", ""))
         if c in ref and np.isfinite(lvl) and lvl < broken_fraction * ref[c]:
             f.append("broken")
@@ -427,50 +472,6 @@ def sort_flags(rows: list[dict[str, Any]], broken_fraction: float = 0.9,
             f.append(str(r["outcome"]))
         out[int(r["molecule_id"])] = ",".join(f)
     return out
-
-
-def run_sort(
-    instrument: Any,
-    settings: Any,
-    calibration: Any,
-    params: StretchParams,
-    sort: SortParams,
-    classifier: Classifier,
-    controller: Any,
-    dataset: Any,
-    duration_s: float,
-    side_of_class: Mapping[str, str] | None = None,
-    timing: str = "asap",
-    t_offset_s: float = 0.0,
-    progress: Callable[[str, float, int], None] | None = None,
-    observer: Any = None,
-) -> StretchRun:
-    """Sort for ``duration_s`` of experiment time into ``dataset`` (a RunDataset); outputs at
-    0 V on every exit; ``observer`` is a dashboard hub, as for run_stretch. Each decision is
-    logged (``classified`` / ``classify_error`` events with
-    the features); molecules.parquet gets the columns of :meth:`SortProtocol.extra_row`."""
-
-    def on_decision(t_s: float, mid: int, rec: SortRecord) -> None:
-        d = rec.decision
-        if d is None:
-            dataset.log("classify_error", t_s=t_s, molecule_id=mid, classifier=classifier.name,
-                        error=rec.error, features=rec.features)
-        else:
-            dataset.log("classified", t_s=t_s, molecule_id=mid, classifier=classifier.name,
-                        label=d.label, side=d.side, reason=d.reason,
-                        features_used=list(classifier.uses), features=rec.features)
-
-    return run_stretch(
-        instrument, settings, calibration, params, controller, dataset, duration_s, timing,
-        t_offset_s, progress, observer=observer, protocol_cls=SortProtocol,
-        protocol_kwargs={
-            "classifier": classifier, "sort": sort,
-            "strain_rate_per_s_per_V": float(calibration.strain_rate_per_s_per_V),
-            "drift_um_per_s_per_V": float(calibration.drift_um_per_s_per_V),
-            "side_of_class": dict(side_of_class or {}), "on_decision": on_decision,
-        },
-        flags=lambda rows: sort_flags(rows, min_sightings=params.perturb_min_sightings),
-    )
 
 
 def summarize_sort(molecules: Any, elapsed_s: float) -> dict[str, Any]:

@@ -1,8 +1,9 @@
 """High-throughput stretching: search → screen → capture → equilibrate → stretch → release.
 
 The paper's automated protocol (section "High-throughput stretching", Supplementary Fig. S1)
-as an explicit state machine driving the frame loop. Every transition is logged with its
-reason, and every wait has a timeout that recovers to SEARCH::
+as a declared state machine (:class:`~ekstretch.engine.machine.Machine`) on the run engine.
+Every transition is a ``transition`` document with its reason, and every wait has a timeout
+that recovers to SEARCH::
 
             ┌──────────────────────────────────────────────────────────────────┐
             ▼                                                                  │
@@ -29,25 +30,36 @@ leaves along the x axis — the band the search ignores.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ekstretch.control.controllers import Controller
-from ekstretch.control.loop import Command, Observation
-from ekstretch.hardware.base import Camera, Frame
-from ekstretch.protocols.follow import Follower, control_input
+from ekstretch.engine import documents
+from ekstretch.engine.commands import Command, Feedback, Observation
+from ekstretch.engine.machine import ControlError, Machine
+from ekstretch.hardware.base import Frame
+from ekstretch.protocols.follow import Follower
 from ekstretch.tracking.roi import TrackStatus
 from ekstretch.tracking.search import find_candidates
 
-SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH, RELEASE = (
-    "search", "screen", "capture", "equilibrate", "stretch", "release",
-)
-STATES = (SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH, RELEASE)
+
+class StretchState(enum.StrEnum):
+    """States of the stretch protocol."""
+
+    SEARCH = "search"
+    SCREEN = "screen"
+    CAPTURE = "capture"
+    EQUILIBRATE = "equilibrate"
+    STRETCH = "stretch"
+    RELEASE = "release"
+
+
+SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH, RELEASE = tuple(StretchState)
+STATES = tuple(StretchState)
 
 
 @dataclass(frozen=True)
@@ -120,76 +132,155 @@ class MoleculeState:
     true_perturbed: bool = False
 
 
-@dataclass
-class StretchProtocol:
-    """Tracker and policy for the frame loop; calls ``on_molecule`` hooks for the dataset.
+class StretchProtocol(Machine):
+    """The automated stretching protocol (see the module docstring).
 
-    Hooks (all optional): ``on_event(t_s, state, reason)``, ``on_record_start(mol, frame)``,
-    ``on_record_frame(mol, frame, obs, cmd)``, ``on_record_end(mol, outcome, t_s)``.
+    Args:
+        sensor_shape: (height, width) of the camera sensor, px.
+        stagnation_px: calibrated stagnation point, sensor px (col, row).
+        pixel_um: sample-plane pixel size, µm.
+        params: protocol parameters.
+        frame_s: frame period, s.
+        v_max_V: amplifier limit, V.
+        threshold, neighborhood, min_density: tracking parameters.
+        first_molecule_id: id of the first molecule (ids continue across sessions).
+        t_offset_s: experiment time of earlier sessions, s (added to molecule times).
+
+    Each recorded molecule goes out as a ``molecule_start`` and a ``molecule_end`` document
+    (``row``: its molecules-table row); the frames it is recorded in carry ``recording``.
     """
 
-    camera: Camera
-    stagnation_px: tuple[float, float]
-    pixel_um: float
-    controller: Controller
-    params: StretchParams
-    frame_s: float
-    threshold: float | None = None
-    neighborhood: int = 5
-    min_density: int = 6
-    timing: str = "asap"
-    processing_s: float = 0.0
-    first_molecule_id: int = 1
-    t_offset_s: float = 0.0
-    on_event: Callable[[float, str, str], None] | None = None
-    on_record_start: Callable[[MoleculeState, Frame], None] | None = None
-    on_record_frame: Callable[[MoleculeState, Frame, Observation, Command], None] | None = None
-    on_record_end: Callable[[MoleculeState, str, float], None] | None = None
-    state: str = SEARCH
-    molecule: MoleculeState | None = None
-    screened_out: int = 0
-    _t_state: float = math.nan
-    _misses: int = 0
-    _frame_in_state: int = 0
-    _push_sign: float = 1.0
+    State = StretchState
+    TRANSITIONS = {
+        SEARCH: frozenset({SCREEN}),
+        SCREEN: frozenset({CAPTURE, RELEASE, SEARCH}),
+        CAPTURE: frozenset({EQUILIBRATE, RELEASE, SEARCH}),
+        EQUILIBRATE: frozenset({STRETCH, SEARCH}),
+        STRETCH: frozenset({RELEASE, SEARCH}),
+        RELEASE: frozenset({SEARCH}),
+    }
+    initial = SEARCH
+    IDLE_STATES = frozenset({SEARCH, RELEASE})
 
-    def __post_init__(self) -> None:
-        p = self.params
+    def __init__(self, sensor_shape: tuple[int, int], stagnation_px: tuple[float, float],
+                 pixel_um: float, params: StretchParams, frame_s: float, v_max_V: float,
+                 threshold: float | None = None, neighborhood: int = 5, min_density: int = 6,
+                 first_molecule_id: int = 1, t_offset_s: float = 0.0) -> None:
+        super().__init__()
+        self.params = p = params
+        self.pixel_um, self.frame_s, self.v_max_V = pixel_um, frame_s, v_max_V
+        self.threshold = threshold
+        self.t_offset_s = t_offset_s
         self.follower = Follower(
-            self.camera, self.stagnation_px, self.pixel_um, p.search_px, p.roi_px,
-            self.threshold, self.neighborhood, self.min_density, p.max_jump_um,
-            p.exclude_band_um, 0.0,
+            sensor_shape, stagnation_px, pixel_um, p.search_px, p.roi_px, threshold,
+            neighborhood, min_density, p.max_jump_um, p.exclude_band_um, 0.0,
         )
-        n = max(2, round(p.history_s / self.frame_s))
+        n = max(2, round(p.history_s / frame_s))
         self._pos_hist: deque[tuple[float, float]] = deque(maxlen=n)
         self._ext_hist: deque[float] = deque(maxlen=n)
-        self._next_id = self.first_molecule_id
+        self._next_id = first_molecule_id
+        self.molecule: MoleculeState | None = None
+        self.screened_out = 0
+        self.rows: list[dict[str, Any]] = []
+        self.recording = False
+        self._recorded_now = False
+        self._misses = 0
+        self._frame_in_state = 0
+        self._push_sign = 1.0
         self.follower.to_search()
 
+    def initial_roi(self) -> tuple[int, int, int, int] | None:
+        """The search frame."""
+        return self.follower.take_roi()
+
     # ------------------------------------------------------------------ transitions
-    def _enter(self, state: str, t_s: float, reason: str) -> None:
-        self.state = state
-        self._t_state = t_s
+    def on_enter(self, state: StretchState, t_s: float) -> None:
+        """Reset the counters; search forgets the molecule."""
         self._misses = 0
         self._frame_in_state = 0
         self._pos_hist.clear()
         self._ext_hist.clear()
         if state == SEARCH:
             self.follower.to_search()
-            self.controller.reset()
             self.molecule = None
-        if self.on_event is not None:
-            self.on_event(t_s + self.t_offset_s, state, reason)
-
-    def shift_timers(self, dt_s: float) -> None:
-        """Leave ``dt_s`` out of the state timers (timeouts, equilibration), e.g. after a pause
-        (live control)."""
-        self._t_state += dt_s
+            self.molecule_id = -1
 
     def _end_recording(self, outcome: str, t_s: float) -> None:
         m = self.molecule
-        if m is not None and not math.isnan(m.t_stretch_s) and self.on_record_end is not None:
-            self.on_record_end(m, outcome, t_s + self.t_offset_s)
+        if m is None or math.isnan(m.t_stretch_s) or not self.recording:
+            return
+        self.recording = False
+        row = self.molecule_row(m, outcome, t_s + self.t_offset_s)
+        self.rows.append(row)
+        self.emit(documents.make("molecule_end", t_s + self.t_offset_s,
+                                 molecule_id=m.molecule_id, row=row))
+
+    def molecule_row(self, m: MoleculeState, outcome: str, t_end_s: float) -> dict[str, Any]:
+        """The molecules-table row of a finished molecule."""
+        from ekstretch.analysis.stretching import extension_time_s
+
+        t = np.asarray(m.t) - m.t_stretch_s
+        ext = np.asarray(m.extension, dtype=float)
+        ok = np.isfinite(ext)
+        row: dict[str, Any] = {
+            "molecule_id": m.molecule_id,
+            "t_start_s": m.t_stretch_s + self.t_offset_s,
+            "t_end_s": t_end_s,
+            "max_extension_um": float(np.max(ext[ok])) if ok.any() else math.nan,
+            "extension_time_s": (extension_time_s(t[ok], ext[ok]) if ok.sum() > 3
+                                 else math.nan),
+            "intensity_adu": float(np.mean(m.screen_intensity)) if m.screen_intensity
+            else math.nan,
+            "outcome": outcome,
+            "flags": "",
+            "n_frames": len(m.t),
+            "others_seen": m.others_seen,
+        }
+        if m.true_ids:
+            ids, counts = np.unique(m.true_ids, return_counts=True)
+            row.update(true_object_id=int(ids[np.argmax(counts)]),
+                       true_broken=bool(m.true_broken), true_perturbed=bool(m.true_perturbed),
+                       true_switched=bool(len(ids) > 1))
+        row.update(self.extra_row(m))
+        row["flags"] = self.flag_rows(self.rows + [row])[m.molecule_id]
+        return row
+
+    def flag_rows(self, rows: list[dict[str, Any]]) -> dict[int, str]:
+        """Quality flags of molecules-table rows (see :func:`molecule_flags`)."""
+        return molecule_flags(rows, min_sightings=self.params.perturb_min_sightings)
+
+    def shift_timers(self, dt_s: float) -> None:
+        """Leave a pause out of the timeouts and the equilibration."""
+        super().shift_timers(dt_s)
+
+    # ------------------------------------------------------------------ live control
+    def apply_control(self, action: str, value: float) -> str:
+        """``gain`` (V/µm) or ``voltage`` (the stretching voltage, V) from the next frame."""
+        from dataclasses import replace
+
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ControlError(f"{action} must be a number, got {value!r}") from None
+        if not math.isfinite(v):
+            raise ControlError(f"{action} must be finite, got {value!r}")
+        if action == "gain":
+            if not 0 <= v <= 100.0:
+                raise ControlError(f"gain {v:g} V/µm is outside [0, 100] V/µm")
+            self.params = replace(self.params, gain_V_per_um=v)
+            return f"gain {v:g} V/µm"
+        if action == "voltage":
+            if not 0 <= v <= self.v_max_V:
+                raise ControlError(f"voltage {v:g} V is outside [0, {self.v_max_V:g}] V "
+                                   "(the amplifier limit)")
+            self.params = replace(self.params, stretch_V=v)
+            return f"stretch voltage {v:g} V"
+        raise ControlError(f"unknown control {action!r} (gain, voltage)")
+
+    def limits(self) -> dict[str, Any]:
+        """Limits of the live controls."""
+        return {"v_max_V": self.v_max_V, "gain_max_V_per_um": 100.0, "has_gain": True,
+                "voltage_name": "stretch_V"}
 
     # ------------------------------------------------------------------ extension points
     # (the defaults are the stretch protocol; the sort protocol overrides them)
@@ -200,17 +291,19 @@ class StretchProtocol:
             return True, f"intensity {level:.0f} ≥ {p.min_intensity:.0f}"
         return False, f"intensity {level:.0f} < {p.min_intensity:.0f}"
 
-    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str) -> Command:
+    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str,
+                      cmd: Command) -> Command:
         """Fully stretched: end the recording and release."""
         self._end_recording("stretched", t)
         self._start_release(obs, t, reason)
-        return self._release_command(self.params)
+        return self._release_command()
 
-    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float) -> Command:
+    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float,
+                            cmd: Command) -> Command:
         """Stretch timeout: end the recording and release."""
         self._end_recording("timeout", t)
         self._start_release(obs, t, "stretch timeout")
-        return self._release_command(self.params)
+        return self._release_command()
 
     def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
         """Command for states a subclass adds (after loss handling); None: not one of them."""
@@ -220,62 +313,76 @@ class StretchProtocol:
         """Extra molecules.parquet columns for a finished molecule (none here)."""
         return {}
 
-    # ------------------------------------------------------------------ tracker
-    def track(self, frame: Frame) -> Observation:
+    # ------------------------------------------------------------------ commands
+    def _fb(self, vs: float, setpoint_um: float = 0.0, velocity_um_per_s: float = 0.0,
+            feedforward: tuple[float, float] | None = None) -> Command:
+        fb = Feedback(vs, setpoint_um, self.params.gain_V_per_um, velocity_um_per_s,
+                      feedforward)
+        return Command(feedback=fb, roi=self.follower.take_roi(), record=self._rec_cols())
+
+    def _v(self, v1: float, v2: float) -> Command:
+        return Command(voltages=(v1, v2), roi=self.follower.take_roi(),
+                       record=self._rec_cols())
+
+    def _rec_cols(self) -> dict[str, Any]:
+        return {"recording": True} if self._recorded_now else {}
+
+    # ------------------------------------------------------------------ per frame
+    def observe(self, frame: Frame) -> Observation:
         """Search in SEARCH, follow the molecule otherwise."""
-        if math.isnan(self._t_state):
-            self._enter(SEARCH, frame.t_exposure_end_s, "start")
         return self.follower.observe(frame, self.state == SEARCH)
 
-    # ------------------------------------------------------------------ policy
-    def _control(self, frame: Frame, obs: Observation, vs: float) -> tuple[float, float]:
-        self.controller.vs_V = vs
-        return self.controller.update(
-            control_input(frame, obs, self.frame_s, self.timing, self.processing_s))
+    def hold(self, frame: Frame, obs: Observation) -> Command:
+        """Paused: keep the feedback on the held molecule (no recording, no transitions)."""
+        self._recorded_now = False
+        vs = {SCREEN: self.params.search_V, CAPTURE: self.params.search_V,
+              EQUILIBRATE: 0.0, STRETCH: self.params.stretch_V}.get(self.state, 0.0)
+        return self._fb(vs)
 
-    def policy(self, frame: Frame, obs: Observation) -> Command:
+    def decide(self, frame: Frame, obs: Observation) -> Command:
         """Voltages and transitions for this frame."""
+        self._recorded_now = False
         t = frame.t_exposure_end_s
         p = self.params
         self._frame_in_state += 1
-        dt_state = t - self._t_state
+        dt_state = t - self.t_state_s
         if self.state == SEARCH:
             if obs.status == "found":
                 self.molecule = MoleculeState(self._next_id, t)
-                self._enter(SCREEN, t, f"candidate at x={obs.x_um:.1f}, y={obs.y_um:.1f} µm")
-                return Command(*self._control(frame, obs, p.search_V), SCREEN)
-            return Command(p.search_V, p.search_V, SEARCH)
+                self.go(SCREEN, t, f"candidate at x={obs.x_um:.1f}, y={obs.y_um:.1f} µm")
+                return self._fb(p.search_V)
+            return self._v(p.search_V, p.search_V)
 
         # tracking states: count losses
         self._misses = 0 if obs.status == TrackStatus.OK.value else self._misses + 1
         if self._misses >= p.lost_frames:
             if self.state == RELEASE:
-                self._enter(SEARCH, t, "released molecule out of view")
+                self.go(SEARCH, t, "released molecule out of view")
             else:
                 self._end_recording("lost", t)
-                self._enter(SEARCH, t, f"lost in {self.state} ({obs.status})")
-            return Command(p.search_V, p.search_V, SEARCH)
+                self.go(SEARCH, t, f"lost in {self.state} ({obs.status})")
+            return self._v(p.search_V, p.search_V)
         m = self.molecule
         other = self._policy_other(frame, obs, dt_state)
         if other is not None:
             return other
 
         if self.state == SCREEN:
-            if obs.status == TrackStatus.OK.value and np.isfinite(obs.intensity):
-                m.screen_intensity.append(obs.intensity)
+            if obs.status == TrackStatus.OK.value and np.isfinite(obs.intensity_adu):
+                m.screen_intensity.append(obs.intensity_adu)
             if len(m.screen_intensity) >= p.screen_frames:
                 level = float(np.mean(m.screen_intensity))
                 accepted, why = self._screen(level)
                 if accepted:
-                    self._enter(CAPTURE, t, f"intact: {why}")
+                    self.go(CAPTURE, t, f"intact: {why}")
                 else:
                     self.screened_out += 1
                     self._start_release(obs, t, f"screened out: {why}")
-                    return self._release_command(p)
+                    return self._release_command()
             elif dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "screen timeout")
-                return self._release_command(p)
-            return Command(*self._control(frame, obs, p.search_V), self.state)
+                return self._release_command()
+            return self._fb(p.search_V)
 
         if self.state == CAPTURE:
             if obs.found:
@@ -283,30 +390,31 @@ class StretchProtocol:
             if len(self._pos_hist) == self._pos_hist.maxlen:
                 rx, ry = np.sqrt(np.mean(np.square(self._pos_hist), axis=0))
                 if rx < p.trapped_rms_um and ry < p.trapped_rms_y_um:
-                    self._enter(EQUILIBRATE, t, f"trapped: running RMS x {rx:.2f}, y {ry:.2f} "
-                                "µm; field off")
-                    return Command(*self._control(frame, obs, 0.0), EQUILIBRATE)
+                    self.go(EQUILIBRATE, t, f"trapped: running RMS x {rx:.2f}, y {ry:.2f} "
+                            "µm; field off")
+                    return self._fb(0.0)
             if dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "capture timeout")
-                return self._release_command(p)
-            return Command(*self._control(frame, obs, p.search_V), CAPTURE)
+                return self._release_command()
+            return self._fb(p.search_V)
 
         if self.state == EQUILIBRATE:
             if dt_state >= p.equilibrate_s:
-                self._enter(STRETCH, t, f"equilibrated {p.equilibrate_s:g} s; recording, "
-                            f"stretching at {p.stretch_V:g} V")
+                self.go(STRETCH, t, f"equilibrated {p.equilibrate_s:g} s; recording, "
+                        f"stretching at {p.stretch_V:g} V")
                 m.t_stretch_s = t
                 self._next_id += 1
-                if self.on_record_start is not None:
-                    self.on_record_start(m, frame)
-                cmd = Command(*self._control(frame, obs, p.stretch_V), STRETCH)
-                self._record(frame, obs, cmd)
-                return cmd
-            return Command(*self._control(frame, obs, 0.0), EQUILIBRATE)
+                self.molecule_id = m.molecule_id
+                self.recording = True
+                self.emit(documents.make("molecule_start", t + self.t_offset_s,
+                                         molecule_id=m.molecule_id))
+                self._record(frame, obs)
+                return self._fb(p.stretch_V)
+            return self._fb(0.0)
 
         if self.state == STRETCH:
-            cmd = Command(*self._control(frame, obs, p.stretch_V), STRETCH)
-            self._record(frame, obs, cmd)
+            self._record(frame, obs)
+            cmd = self._fb(p.stretch_V)
             if obs.found and np.isfinite(obs.extension_um):
                 self._ext_hist.append(obs.extension_um)
             if len(self._ext_hist) == self._ext_hist.maxlen:
@@ -314,47 +422,47 @@ class StretchProtocol:
                 if rng < p.stretched_range_um and self._ext_hist[-1] > p.min_extension_um:
                     return self._on_stretched(
                         frame, obs, t, f"fully stretched: {self._ext_hist[-1]:.1f} µm "
-                        f"(range {rng:.2f} µm over {p.history_s:g} s)")
+                        f"(range {rng:.2f} µm over {p.history_s:g} s)", cmd)
             if dt_state > p.stretch_timeout_s:
-                return self._on_stretch_timeout(frame, obs, t)
+                return self._on_stretch_timeout(frame, obs, t, cmd)
             return cmd
 
         # RELEASE
         if (obs.found and abs(obs.x_um) > p.release_um) or dt_state > p.release_timeout_s:
-            self._enter(SEARCH, t, "released" if dt_state <= p.release_timeout_s
-                        else "release timeout")
-            return Command(p.search_V, p.search_V, SEARCH)
-        return self._release_command(p)
+            self.go(SEARCH, t, "released" if dt_state <= p.release_timeout_s
+                    else "release timeout")
+            return self._v(p.search_V, p.search_V)
+        return self._release_command()
 
     def _start_release(self, obs: Observation, t: float, reason: str) -> None:
         x = obs.x_um if np.isfinite(obs.x_um) else 1.0
         self._push_sign = 1.0 if x >= 0 else -1.0
-        self._enter(RELEASE, t, reason)
+        self.go(RELEASE, t, reason)
 
-    def _release_command(self, p: StretchParams) -> Command:
+    def _release_command(self) -> Command:
         # drift along x is −c·(V1 − V2)/2: to push towards +x make V2 > V1
+        p = self.params
         d = p.release_push_V * self._push_sign
-        v1 = min(max(p.search_V - d, 0.0), self.controller.v_max_V)  # type: ignore[attr-defined]
-        v2 = min(max(p.search_V + d, 0.0), self.controller.v_max_V)  # type: ignore[attr-defined]
-        return Command(v1, v2, RELEASE)
+        v1 = min(max(p.search_V - d, 0.0), self.v_max_V)
+        v2 = min(max(p.search_V + d, 0.0), self.v_max_V)
+        return self._v(v1, v2)
 
-    def _record(self, frame: Frame, obs: Observation, cmd: Command) -> None:
+    def _record(self, frame: Frame, obs: Observation) -> None:
         m = self.molecule
+        self._recorded_now = True
         m.t.append(frame.t_exposure_end_s)
         m.extension.append(obs.extension_um)
-        m.intensity.append(obs.intensity)
+        m.intensity.append(obs.intensity_adu)
         if (self._frame_in_state % self.params.perturb_check_every == 0
                 and obs.found and self._another_molecule_in_roi(frame, obs)):
             m.others_seen += 1
         if frame.truth is not None:
             self._truth(frame, obs, m)
-        if self.on_record_frame is not None:
-            self.on_record_frame(m, frame, obs, cmd)
 
     def _another_molecule_in_roi(self, frame: Frame, obs: Observation) -> bool:
         """Another bright region (≥ 15 % of the molecule's intensity) whose bounding box comes
         within ``perturb_distance_um`` of the tracked cluster's bounding box."""
-        res = obs.extra
+        res = obs.measurement
         if res is None or not getattr(res, "measurement", None):
             return False
         x0, y0 = frame.roi[:2]
@@ -371,7 +479,7 @@ class StretchProtocol:
             cy0 += y0
             overlaps_cluster = (cx0 >= bx and cy0 >= by and cx0 + cw <= bx + bw
                                 and cy0 + ch <= by + bh)
-            if overlaps_cluster or c.intensity < 0.15 * max(obs.intensity, 1.0):
+            if overlaps_cluster or c.intensity < 0.15 * max(obs.intensity_adu, 1.0):
                 continue
             dx = max(bx - (cx0 + cw), cx0 - (bx + bw), 0)
             dy = max(by - (cy0 + ch), cy0 - (by + bh), 0)
@@ -403,14 +511,14 @@ def molecule_flags(
 ) -> dict[int, str]:
     """Quality flags from the data alone: 'broken' (intensity below broken_fraction of the run's
     median), 'perturbed' (another molecule seen in the ROI while stretching), 'lost'."""
-    levels = [r["intensity"] for r in rows
-              if r.get("outcome") == "stretched" and np.isfinite(r.get("intensity", np.nan))]
+    levels = [r["intensity_adu"] for r in rows
+              if r.get("outcome") == "stretched" and np.isfinite(r.get("intensity_adu", np.nan))]
     ref = float(np.median(levels)) if levels else math.nan
     out = {}
     for r in rows:
         f = []
-        if np.isfinite(ref) and np.isfinite(r.get("intensity", np.nan)) and \
-                r["intensity"] < broken_fraction * ref:
+        if np.isfinite(ref) and np.isfinite(r.get("intensity_adu", np.nan)) and \
+                r["intensity_adu"] < broken_fraction * ref:
             f.append("broken")
         if r.get("others_seen", 0) >= min_sightings:
             f.append("perturbed")
@@ -429,193 +537,3 @@ def expected_intensity_adu(settings: Any) -> float:
             / cam.gain_e_per_adu)
 
 
-@dataclass
-class StretchRun:
-    """What a stretch session leaves (the dataset holds the rest)."""
-
-    summary: dict[str, Any]
-    rows: list[dict[str, Any]]
-    error: str | None
-
-
-def run_stretch(
-    instrument: Any,
-    settings: Any,
-    calibration: Any,
-    params: StretchParams,
-    controller: Controller,
-    dataset: Any,
-    duration_s: float,
-    timing: str = "asap",
-    t_offset_s: float = 0.0,
-    progress: Callable[[str, float, int], None] | None = None,
-    observer: Any = None,
-    protocol_cls: type[StretchProtocol] | None = None,
-    protocol_kwargs: dict[str, Any] | None = None,
-    flags: Callable[[list[dict[str, Any]]], dict[int, str]] | None = None,
-) -> StretchRun:
-    """Run the protocol for ``duration_s`` of experiment time, writing into ``dataset``
-    (a :class:`~ekstretch.data.dataset.RunDataset`); outputs at 0 V on every exit.
-
-    ``observer`` (optional, a dashboard's :class:`ekstretch.dashboard.LiveHub`):
-    ``observer.attach(loop, protocol, controller)`` is called once before the run and returns
-    the policy to run (it may wrap ``loop.tracker`` and ``loop.on_frame``);
-    ``observer.on_event(t_s, state, reason)`` and ``observer.on_molecule(row)`` follow the
-    state transitions and finished molecules.
-
-    ``protocol_cls`` (default :class:`StretchProtocol`) and ``protocol_kwargs`` let a protocol
-    built on this one (the sort protocol) run through the same dataset plumbing; its
-    :meth:`StretchProtocol.extra_row` columns join each molecule's row. ``flags(rows)`` replaces
-    the quality flags of :func:`molecule_flags` (same return)."""
-    from ekstretch.analysis.stretching import extension_time_s
-    from ekstretch.control.loop import FrameLoop, LoopSettings
-
-    ts = settings.timing
-    rows: list[dict[str, Any]] = []
-    current: dict[str, Any] = {}
-
-    def on_event(t_s: float, state: str, reason: str) -> None:
-        dataset.log("state", t_s=t_s, state=state, reason=reason,
-                    molecule_id=proto.molecule.molecule_id if proto.molecule else None)
-        if observer is not None:
-            observer.on_event(t_s, state, reason)
-
-    def on_record_start(m: MoleculeState, frame: Frame) -> None:
-        shape = (frame.roi[3], frame.roi[2])
-        current["rec"] = dataset.start_molecule(m.molecule_id, shape, instrument.camera.pixel_um,
-                                                ts.frame_s)
-        dataset.log("record_start", t_s=frame.t_exposure_end_s + t_offset_s,
-                    molecule_id=m.molecule_id)
-
-    def on_record_frame(m: MoleculeState, frame: Frame, obs: Observation, cmd: Command) -> None:
-        current["rec"].add(frame.image, {
-            "t_s": frame.t_exposure_end_s + t_offset_s, "frame": frame.frame_number,
-            "x_um": obs.x_um, "y_um": obs.y_um, "extension_um": obs.extension_um,
-            "intensity": obs.intensity, "V1": cmd.v1, "V2": cmd.v2, "phase": cmd.phase,
-            "roi_x0": frame.roi[0], "roi_y0": frame.roi[1],
-        })
-
-    def on_record_end(m: MoleculeState, outcome: str, t_end_s: float) -> None:
-        t = np.asarray(m.t) - m.t_stretch_s
-        ext = np.asarray(m.extension, dtype=float)
-        ok = np.isfinite(ext)
-        row = {
-            "molecule_id": m.molecule_id,
-            "t_start_s": m.t_stretch_s + t_offset_s,
-            "t_end_s": t_end_s,
-            "max_extension_um": float(np.max(ext[ok])) if ok.any() else math.nan,
-            "extension_time_s": (extension_time_s(t[ok], ext[ok]) if ok.sum() > 3
-                                 else math.nan),
-            "intensity": float(np.mean(m.screen_intensity)) if m.screen_intensity else math.nan,
-            "outcome": outcome,
-            "flags": "",
-            "n_frames": len(m.t),
-            "others_seen": m.others_seen,
-        }
-        if m.true_ids:
-            ids, counts = np.unique(m.true_ids, return_counts=True)
-            row.update(true_object_id=int(ids[np.argmax(counts)]),
-                       true_broken=bool(m.true_broken), true_perturbed=bool(m.true_perturbed),
-                       true_switched=bool(len(ids) > 1))
-        row.update(proto.extra_row(m))
-        row["flags"] = flag_rows(rows + [row])[m.molecule_id]
-        rows.append(row)
-        dataset.finish_molecule(current.pop("rec"), row)
-        dataset.log("molecule", t_s=t_end_s, **{k: v for k, v in row.items()})
-        if observer is not None:
-            observer.on_molecule(row)
-
-    def flag_rows(rs: list[dict[str, Any]]) -> dict[int, str]:
-        if flags is not None:
-            return flags(rs)
-        return molecule_flags(rs, min_sightings=params.perturb_min_sightings)
-
-    proto = (protocol_cls or StretchProtocol)(
-        instrument.camera, tuple(calibration.stagnation_px), instrument.camera.pixel_um,
-        controller, params, ts.frame_s, settings.tracking.threshold_adu,
-        settings.tracking.neighborhood, settings.tracking.min_density, timing,
-        settings.control.processing_s, dataset.next_molecule_id, t_offset_s,
-        on_event, on_record_start, on_record_frame, on_record_end, **(protocol_kwargs or {}),
-    )
-    loop = FrameLoop(
-        instrument.camera, instrument.output, instrument.clock,
-        LoopSettings(frame_s=ts.frame_s, timing=timing, processing_s=settings.control.processing_s,
-                     watchdog_frames=settings.control.watchdog_frames),
-        proto.track,
-        (lambda f, o, c: progress(proto.state, f.t_exposure_end_s + t_offset_s, len(rows)))
-        if progress else None,
-    )
-    instrument.camera.set_exposure(ts.exposure_s, ts.frame_s)
-    t0 = instrument.clock.now()
-    policy = proto.policy if observer is None else observer.attach(loop, proto, controller)
-    res = loop.run(policy, until_s=t0 + duration_s, recorder=_NullRecorder())
-    if "rec" in current:  # stopped mid-recording: keep what is there, mark it incomplete
-        current["rec"].abandon()
-        dataset.log("record_abandoned", t_s=instrument.clock.now() + t_offset_s,
-                    molecule_id=proto.molecule.molecule_id if proto.molecule else None)
-    # flags depend on the run-wide median intensity: re-evaluate them over the whole run
-    all_rows = dataset.molecules.to_dict("records")
-    if all_rows:
-        dataset.update_flags(flag_rows(all_rows))
-    dataset.log("session_end", t_s=t0 + duration_s + t_offset_s
-                if res.stop_reason == "duration" else instrument.clock.now() + t_offset_s,
-                stop_reason=res.stop_reason, error=res.error)
-    return StretchRun({"stop_reason": res.stop_reason, "error": res.error,
-                       "screened_out": proto.screened_out, "frames": res.frames,
-                       "dropped_frames": res.dropped_frames}, rows, res.error)
-
-
-class _NullRecorder:
-    """The stretch loop keeps its records per molecule; nothing run-wide in memory."""
-
-    def __len__(self) -> int:
-        return 0
-
-    def append(self, **row: Any) -> None:
-        """Discard."""
-
-    def columns(self) -> dict[str, np.ndarray]:
-        """No columns."""
-        return {}
-
-
-def summarize_stretch(molecules: Any, elapsed_s: float) -> dict[str, Any]:
-    """Run-level numbers from molecules.parquet (a DataFrame), s and µm."""
-    import pandas as pd
-
-    df = molecules if isinstance(molecules, pd.DataFrame) else pd.DataFrame(molecules)
-    done = df[df["outcome"] == "stretched"] if len(df) else df
-    n = int(len(done))
-    clean = done[done["flags"].fillna("") == ""] if n else done
-    t_end = np.sort(done["t_end_s"].to_numpy(float)) if n else np.array([])
-    out: dict[str, Any] = {
-        "molecules": n,
-        "molecules_recorded": int(len(df)),
-        "molecules_per_hour": n / (elapsed_s / 3600.0) if elapsed_s > 0 else math.nan,
-        "intact_unperturbed_fraction": len(clean) / n if n else math.nan,
-        "median_extension_time_s": float(np.nanmedian(done["extension_time_s"]))
-        if n and done["extension_time_s"].notna().any() else math.nan,
-        "median_max_extension_um": float(np.nanmedian(done["max_extension_um"])) if n
-        else math.nan,
-        "time_to_10_molecules_s": float(t_end[9]) if n >= 10 else math.nan,
-        "elapsed_s": elapsed_s,
-        "outcomes": {str(k): int(v) for k, v in df["outcome"].value_counts().items()}
-        if len(df) else {},
-    }
-    if "true_broken" in df.columns and n:
-        out.update(_flag_scores(done))
-    return out
-
-
-def _flag_scores(done: Any) -> dict[str, Any]:
-    """Precision and recall of the data-derived flags against the twin's ground truth."""
-    out = {}
-    flags = done["flags"].fillna("")
-    for name, truth_col in (("broken", "true_broken"), ("perturbed", "true_perturbed")):
-        pred = flags.str.contains(name).to_numpy()
-        true = done[truth_col].fillna(False).astype(bool).to_numpy()
-        tp = int(np.sum(pred & true))
-        out[f"{name}_flag_precision"] = tp / pred.sum() if pred.sum() else math.nan
-        out[f"{name}_flag_recall"] = tp / true.sum() if true.sum() else math.nan
-        out[f"{name}_true_count"] = int(true.sum())
-    return out

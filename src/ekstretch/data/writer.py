@@ -1,0 +1,307 @@
+"""The dataset writer: a sink that turns a run's documents into one crash-safe folder layout.
+
+Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
+
+    DIR/run.json              the start document of the first session (+ ``sessions``)
+    DIR/events.jsonl          every document but frames, one JSON line each, fsync'd in batches
+                              (start/molecule_end/stop at once); a torn last line is repaired
+    DIR/frames/part-NNNNN.parquet   the per-frame records in chunks of ≤ 1 s (written whole,
+                              then renamed: a kill loses at most the chunk being filled)
+    DIR/molecules.parquet     one row per finished molecule (stretch, sort)
+    DIR/molecules/mol_NNNNN/  video.ome.tif + trajectory.parquet of each recorded molecule
+
+A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
+and tabled second (molecules.parquet rewritten atomically), so a kill between the two loses
+nothing: the reader rebuilds the table from the journal. It runs on its own thread
+(:class:`~ekstretch.engine.sinks.SinkRunner`), never on the control path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ekstretch.data.video import write_ome_tiff
+from ekstretch.engine.documents import FRAME_COLUMNS, serialisable
+
+MOLECULE_COLUMNS: dict[str, tuple[str, str | None]] = {
+    "molecule_id": ("int64", None),
+    "t_start_s": ("float64", "s"),
+    "t_end_s": ("float64", "s"),
+    "max_extension_um": ("float64", "um"),
+    "extension_time_s": ("float64", "s"),
+    "intensity_adu": ("float64", "ADU"),
+    "outcome": ("str", None),
+    "flags": ("str", None),
+    "n_frames": ("int64", None),
+}
+"""Contract columns of molecules.parquet (protocols may add more after them)."""
+
+TRAJECTORY_COLUMNS = ("t_s", "frame", "state", "x_um", "y_um", "extension_um",
+                      "intensity_adu", "V1_V", "V2_V", "roi_x0_px", "roi_y0_px", "found",
+                      "track_status", "true_id", "true_x_um", "true_y_um", "true_extension_um")
+"""Columns of a molecule's trajectory.parquet (a subset of the frame records)."""
+
+UNITS: dict[str, str] = {k: u for k, (_, u) in {**FRAME_COLUMNS, **MOLECULE_COLUMNS}.items()
+                         if u}
+
+
+def unit_of(column: str) -> str | None:
+    """The unit of a column (from the tables or from its name's suffix)."""
+    if column in UNITS:
+        return UNITS[column]
+    for suffix, unit in (("_um", "um"), ("_s", "s"), ("_V", "V"), ("_adu", "ADU"),
+                         ("_px", "px"), ("_us", "us"), ("_ms", "ms"), ("_hz", "Hz"),
+                         ("_V_per_um", "V/um"), ("_um2_per_s", "um^2/s"),
+                         ("_nN_per_m", "nN/m"), ("_per_s", "1/s")):
+        if column.endswith(suffix):
+            return unit
+    return None
+
+
+def table_with_units(df: pd.DataFrame) -> pa.Table:
+    """An Arrow table whose schema metadata gives each column's unit (``units`` JSON)."""
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    units = {c: unit_of(c) for c in df.columns if unit_of(c)}
+    meta = dict(table.schema.metadata or {})
+    meta[b"units"] = json.dumps(units).encode()
+    return table.replace_schema_metadata(meta)
+
+
+def write_parquet_atomic(df: pd.DataFrame, path: Path) -> None:
+    """Parquet with units, written to a temporary name, fsync'd, then renamed."""
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table_with_units(df), tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Text written to a temporary name, fsync'd, then renamed."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def repair_log(path: Path) -> int:
+    """Cut a torn last line off a JSON-lines log (a kill mid-write); returns bytes removed."""
+    if not path.exists():
+        return 0
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if not data or data.endswith(b"\n"):
+            return 0
+        keep = data.rfind(b"\n") + 1
+        fh.truncate(keep)
+        return len(data) - keep
+
+
+class MoleculeRecording:
+    """Frames and records of the molecule being recorded (raw frames stream to disk)."""
+
+    def __init__(self, molecule_id: int, folder: Path, shape: tuple[int, int], pixel_um: float,
+                 frame_s: float) -> None:
+        self.molecule_id, self.folder, self.shape = molecule_id, folder, shape
+        self.pixel_um, self.frame_s = pixel_um, frame_s
+        self.rows: list[dict[str, Any]] = []
+        self.n_frames = 0
+        folder.mkdir(parents=True, exist_ok=True)
+        self._raw = open(folder / "frames.partial", "wb")  # noqa: SIM115 - kept open
+
+    def add(self, image: np.ndarray, row: dict[str, Any]) -> None:
+        """Append one frame (cropped/padded to the recording's shape) and its record."""
+        h, w = self.shape
+        if image.shape == (h, w) and image.dtype == np.uint16:
+            self._raw.write(np.ascontiguousarray(image).tobytes())
+        else:
+            img = np.zeros((h, w), np.uint16)
+            ih, iw = min(h, image.shape[0]), min(w, image.shape[1])
+            img[:ih, :iw] = image[:ih, :iw]
+            self._raw.write(img.tobytes())
+        self.rows.append(row)
+        self.n_frames += 1
+
+    def finish(self) -> None:
+        """Write video.ome.tif and trajectory.parquet; remove the raw partial file."""
+        self._raw.close()
+        raw = self.folder / "frames.partial"
+        h, w = self.shape
+        if self.n_frames:
+            mm = np.memmap(raw, dtype=np.uint16, mode="r", shape=(self.n_frames, h, w))
+            write_ome_tiff(self.folder / "video.ome.tif", (mm[i] for i in range(self.n_frames)),
+                           self.n_frames, (h, w), self.pixel_um, self.frame_s)
+            del mm
+        write_parquet_atomic(_frame_table(self.rows, TRAJECTORY_COLUMNS),
+                             self.folder / "trajectory.parquet")
+        raw.unlink(missing_ok=True)
+
+    def abandon(self) -> None:
+        """Close the raw file, keeping it (an incomplete molecule)."""
+        if not self._raw.closed:
+            self._raw.close()
+
+
+def _frame_table(rows: list[dict[str, Any]], columns: tuple[str, ...] | None = None
+                 ) -> pd.DataFrame:
+    df = pd.DataFrame.from_records(rows)
+    if columns is not None:
+        df = df.reindex(columns=[c for c in columns if c in df.columns])
+    for c in df.columns:
+        dtype = FRAME_COLUMNS.get(c, (None,))[0]
+        if dtype == "int64":
+            df[c] = df[c].astype("int64")
+        elif dtype == "bool":
+            df[c] = df[c].astype(bool)
+        elif dtype == "str":
+            df[c] = df[c].astype(str)
+    return df
+
+
+def molecule_table(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """molecules.parquet from rows: contract columns first, integers as integers."""
+    df = pd.DataFrame.from_records(rows)
+    cols = list(MOLECULE_COLUMNS) + [c for c in df.columns if c not in MOLECULE_COLUMNS]
+    df = df.reindex(columns=cols)
+    for c, (dtype, _) in MOLECULE_COLUMNS.items():
+        if dtype == "int64":
+            df[c] = pd.to_numeric(df[c], errors="coerce").fillna(-1).astype("int64")
+        elif dtype == "str":
+            df[c] = df[c].fillna("").astype(str)
+    return df
+
+
+class DatasetWriter:
+    """The critical sink that writes a run folder (see the module docstring).
+
+    Args:
+        root: the run folder (locked by the command; see :mod:`ekstretch.data.runfolder`).
+        pixel_um, frame_s: for the molecule videos' metadata.
+        molecules: rows already finished (a resumed run).
+        chunk_s: longest stretch of frames held in memory before a chunk is written.
+    """
+
+    name = "dataset"
+    critical = True
+
+    def __init__(self, root: str | Path, pixel_um: float, frame_s: float,
+                 molecules: list[dict[str, Any]] | None = None, chunk_s: float = 1.0) -> None:
+        self.root = Path(root)
+        self.pixel_um, self.frame_s = pixel_um, frame_s
+        self.chunk_frames = max(1, int(round(chunk_s / frame_s)))
+        (self.root / "frames").mkdir(parents=True, exist_ok=True)
+        (self.root / "molecules").mkdir(exist_ok=True)
+        self._part = 1 + max((int(p.stem.split("-")[1]) for p in
+                              (self.root / "frames").glob("part-*.parquet")), default=0)
+        repair_log(self.root / "events.jsonl")
+        self._log = open(self.root / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self._rows: list[dict[str, Any]] = []
+        self._molecules = list(molecules or [])
+        self._rec: MoleculeRecording | None = None
+        self._last_sync = time.monotonic()
+        self.frames_written = 0
+
+    # ------------------------------------------------------------------ documents
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Consume one document."""
+        kind = doc["doc"]
+        if kind == "frame":
+            self._frame(doc)
+            return
+        self._write_line(doc, sync=kind in ("start", "molecule_end", "stop"))
+        if kind == "start":
+            self._start(doc)
+        elif kind == "molecule_end":
+            pass  # handled in _write_line's ordering below
+        elif kind == "stop":
+            self._flush_frames()
+            if self._rec is not None:
+                self._rec.abandon()
+                self._rec = None
+
+    def _start(self, doc: dict[str, Any]) -> None:
+        path = self.root / "run.json"
+        if path.exists():
+            meta = json.loads(path.read_text(encoding="utf-8"))
+            meta["sessions"] = int(doc.get("session", meta.get("sessions", 1)))
+        else:
+            meta = {**serialisable(doc), "sessions": int(doc.get("session", 1))}
+        write_text_atomic(path, json.dumps(meta, indent=2, sort_keys=True))
+
+    def _frame(self, doc: dict[str, Any]) -> None:
+        row = {k: doc[k] for k in FRAME_COLUMNS if k in doc}
+        for k, v in doc.items():  # protocol columns
+            if k not in row and k not in _FRAME_SKIP:
+                row[k] = v
+        self._rows.append(row)
+        if doc.get("recording"):
+            mid = int(doc["molecule_id"])
+            if self._rec is None or self._rec.molecule_id != mid:
+                if self._rec is not None:
+                    self._rec.abandon()
+                img = doc["image"]
+                self._rec = MoleculeRecording(
+                    mid, self.root / "molecules" / f"mol_{mid:05d}", img.shape, self.pixel_um,
+                    self.frame_s)
+            self._rec.add(doc["image"], row)
+        if len(self._rows) >= self.chunk_frames:
+            self._flush_frames()
+
+    def _flush_frames(self) -> None:
+        if not self._rows:
+            return
+        df = _frame_table(self._rows)
+        path = self.root / "frames" / f"part-{self._part:05d}.parquet"
+        tmp = path.with_name(path.name + ".tmp")
+        pq.write_table(table_with_units(df), tmp)
+        tmp.replace(path)
+        self._part += 1
+        self.frames_written += len(self._rows)
+        self._rows = []
+
+    def _write_line(self, doc: dict[str, Any], sync: bool) -> None:
+        if doc["doc"] == "molecule_end":
+            self._finish_molecule(doc)
+        self._log.write(json.dumps(serialisable(doc), allow_nan=False) + "\n")
+        self._log.flush()
+        now = time.monotonic()
+        if sync or now - self._last_sync > 0.5:
+            os.fsync(self._log.fileno())
+            self._last_sync = now
+        if doc["doc"] == "molecule_end":
+            # journal first (the line above, fsync'd), table second
+            self._molecules.append(serialisable(doc["row"]))
+            write_parquet_atomic(molecule_table(self._molecules),
+                                 self.root / "molecules.parquet")
+
+    def _finish_molecule(self, doc: dict[str, Any]) -> None:
+        mid = int(doc["molecule_id"])
+        if self._rec is not None and self._rec.molecule_id == mid:
+            self._rec.finish()
+            self._rec = None
+
+    def close(self) -> None:
+        """Write what is buffered and close the log."""
+        self._flush_frames()
+        if self._rec is not None:
+            self._rec.abandon()
+            self._rec = None
+        if not self._log.closed:
+            self._log.flush()
+            os.fsync(self._log.fileno())
+            self._log.close()
+
+
+_FRAME_SKIP = frozenset({"doc", "schema_version", "seq", "image", "measurement", "recording",
+                         "exposure_s"})

@@ -1,0 +1,199 @@
+"""Sinks consume a run's documents on their own threads, behind bounded queues.
+
+The engine only ever calls :meth:`SinkRunner.put` (a few µs, never blocks). Each sink has its
+own thread and queue, bounded in documents and in bytes (frame images):
+
+* a **critical** sink (the dataset writer, a user callable) that falls behind — its queue full —
+  makes :meth:`SinkRunner.put` answer False: the engine then stops the run safely with reason
+  ``writer_behind`` (outputs at 0 V; the backlog is still written before the run returns);
+* a **lossy** sink (the dashboard, a progress bar) gets frame documents only while it keeps up;
+  the frames it missed are counted (``dropped`` per sink, in the stop document and the summary);
+  every other document is always delivered.
+
+A sink that raises is reported (``errors``); a failing critical sink stops the run with reason
+``writer_error``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any, Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Sink(Protocol):
+    """A consumer of run documents (called on its own thread)."""
+
+    name: str
+    critical: bool
+
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Consume one document."""
+        ...
+
+    def close(self) -> None:
+        """The run is over (after its stop document)."""
+        ...
+
+
+class CallableSink:
+    """A user function as a sink: ``fn(doc)`` for every document (critical by default)."""
+
+    def __init__(self, fn: Callable[[dict[str, Any]], None], name: str = "callable",
+                 critical: bool = True) -> None:
+        self.fn, self.name, self.critical = fn, name, critical
+
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Pass the document on."""
+        self.fn(doc)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def _cost(doc: dict[str, Any]) -> int:
+    img = doc.get("image")
+    return 256 + (int(img.nbytes) if img is not None else 0)
+
+
+class _Worker:
+    def __init__(self, sink: Sink, max_docs: int, max_bytes: int) -> None:
+        self.sink = sink
+        self.critical = bool(getattr(sink, "critical", True))
+        self.max_docs, self.max_bytes = max_docs, max_bytes
+        self.q: deque[dict[str, Any] | None] = deque()
+        self.bytes = 0
+        self.cv = threading.Condition()
+        self.dropped = 0
+        self.errors: list[str] = []
+        self.max_backlog = 0
+        self.thread = threading.Thread(target=self._run, name=f"sink-{sink.name}", daemon=True)
+        self.thread.start()
+
+    def put(self, doc: dict[str, Any]) -> bool:
+        cost = _cost(doc)
+        with self.cv:
+            full = len(self.q) >= self.max_docs or self.bytes + cost > self.max_bytes
+            if full:
+                if self.critical:
+                    return False
+                if doc["doc"] == "frame":
+                    self.dropped += 1
+                    return True
+            self.q.append(doc)
+            self.bytes += cost
+            if len(self.q) > self.max_backlog:
+                self.max_backlog = len(self.q)
+            self.cv.notify()
+        return True
+
+    def _run(self) -> None:
+        while True:
+            with self.cv:
+                while not self.q:
+                    self.cv.wait()
+                doc = self.q.popleft()
+            if doc is None:
+                break
+            try:
+                self.sink(doc)
+            except Exception as exc:  # noqa: BLE001 - reported, never raised into the loop
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+            finally:
+                with self.cv:
+                    self.bytes -= _cost(doc)
+        try:
+            self.sink.close()
+        except Exception as exc:  # noqa: BLE001 - reported
+            self.errors.append(f"close: {type(exc).__name__}: {exc}")
+
+    def finish(self, timeout_s: float | None) -> bool:
+        with self.cv:
+            self.q.append(None)
+            self.cv.notify()
+        self.thread.join(timeout_s)
+        return not self.thread.is_alive()
+
+
+class SinkRunner:
+    """The run's sinks, each on its own thread (see the module docstring)."""
+
+    def __init__(self, sinks: Iterable[Sink], max_docs: int = 20000,
+                 max_bytes: int = 512 * 2**20) -> None:
+        self._workers = [_Worker(s, max_docs, max_bytes) for s in sinks]
+        self.behind: str | None = None
+
+    @property
+    def names(self) -> list[str]:
+        """The sinks' names."""
+        return [w.sink.name for w in self._workers]
+
+    def put(self, doc: dict[str, Any]) -> bool:
+        """Hand one document to every sink; False when a critical sink is full."""
+        ok = True
+        for w in self._workers:
+            if not w.put(doc):
+                ok = False
+                self.behind = self.behind or w.sink.name
+        return ok
+
+    def put_final(self, doc: dict[str, Any], timeout_s: float = 60.0) -> None:
+        """Deliver a document even to a full critical sink (after the loop: waits for room)."""
+        t_end = time.monotonic() + timeout_s
+        for w in self._workers:
+            while not w.put(doc):
+                if time.monotonic() > t_end:
+                    w.errors.append(f"could not deliver the final {doc['doc']} document")
+                    break
+                time.sleep(0.002)
+
+    def failed(self) -> str | None:
+        """The first error of a critical sink, or None."""
+        for w in self._workers:
+            if w.critical and w.errors:
+                return f"{w.sink.name}: {w.errors[0]}"
+        return None
+
+    def stats(self) -> dict[str, Any]:
+        """Per sink: frames dropped (lossy), errors, largest backlog (documents)."""
+        return {w.sink.name: {"dropped_documents": w.dropped, "errors": list(w.errors),
+                              "max_backlog_documents": w.max_backlog} for w in self._workers}
+
+    def close(self, timeout_s: float | None = None) -> bool:
+        """Let every sink drain its queue and close; True if all finished in time."""
+        return all([w.finish(timeout_s) for w in self._workers])
+
+
+class MemorySink:
+    """Collects a run's documents in memory (tuning holds, tests, notebooks): ``frames`` are
+    the frame records as columns (images dropped), ``docs`` every other document."""
+
+    name = "memory"
+    critical = True
+
+    def __init__(self) -> None:
+        self._rows: list[dict[str, Any]] = []
+        self.docs: list[dict[str, Any]] = []
+
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Keep the document (a frame's record without its image)."""
+        if doc["doc"] == "frame":
+            self._rows.append({k: v for k, v in doc.items()
+                               if k not in ("image", "measurement", "doc", "schema_version")})
+        else:
+            self.docs.append(doc)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def columns(self) -> dict[str, Any]:
+        """The frame records as numpy arrays by column."""
+        import numpy as np
+
+        if not self._rows:
+            return {}
+        keys = list(self._rows[0])
+        return {k: np.array([r.get(k) for r in self._rows]) for k in keys}
