@@ -1,0 +1,406 @@
+"""The run engine: timing modes, documents, safe shutdown on every exit path, sinks that fall
+behind, declared transitions, one controller call per frame."""
+
+from __future__ import annotations
+
+import enum
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ekstretch.clock import VirtualClock, WallClock
+from ekstretch.control.controllers import (
+    ControlInput,
+    ProportionalController,
+    proportional_voltages,
+)
+from ekstretch.engine import Command, EngineSettings, Feedback, Machine, Observation, RunEngine
+from ekstretch.engine.documents import FRAME_COLUMNS, serialisable
+from ekstretch.engine.machine import ControlError, TransitionError
+from ekstretch.engine.sinks import CallableSink, MemorySink, SinkRunner
+from ekstretch.hardware.base import CameraTimeout, Frame, VoltageLimitError, check_voltage
+
+
+class FakeCamera:
+    """Frames every frame_s on a clock; optional timeouts after n frames."""
+
+    def __init__(self, clock, frame_s: float = 0.01, latency_s: float = 0.002,
+                 fail_after: int | None = None, fail_times: int = 10**9) -> None:
+        self.clock, self.frame_s, self.latency_s = clock, frame_s, latency_s
+        self.fail_after, self.fail_times = fail_after, fail_times
+        self.n = 0
+        self.failed = 0
+        self.started = self.stopped = False
+        self.sensor_shape = (64, 64)
+        self.pixel_um = 0.2
+        self.roi = (0, 0, 64, 64)
+        self.dropped_frames = 0
+        self.rearms = 0
+
+    def set_roi(self, x0, y0, w, h) -> None:
+        self.roi = (x0, y0, w, h)
+
+    def start_sequence(self) -> None:
+        self.started = True
+        self.t0 = self.clock.now()
+
+    def stop_sequence(self) -> None:
+        self.stopped = True
+
+    def rearm(self) -> None:
+        self.rearms += 1
+
+    def next_frame(self, timeout_s: float) -> Frame:
+        if self.fail_after is not None and self.n >= self.fail_after \
+                and self.failed < self.fail_times:
+            self.failed += 1
+            raise CameraTimeout(f"no frame within {timeout_s} s")
+        t_end = self.t0 + (self.n + 1) * self.frame_s
+        t_av = t_end + self.latency_s
+        self.clock.sleep_until(t_av)
+        f = Frame(np.zeros((4, 4), np.uint16), self.n, t_end, t_av, self.roi, 0.001)
+        self.n += 1
+        return f
+
+
+class FakeOutput:
+    """Records (time, V1, V2) of every write and zero."""
+
+    def __init__(self, clock, v_max: float = 200.0) -> None:
+        self.clock = clock
+        self.v_max_V = v_max
+        self.log: list[tuple[float, float, float]] = []
+
+    def write(self, v1: float, v2: float) -> None:
+        check_voltage(v1, self.v_max_V, "V1")
+        check_voltage(v2, self.v_max_V, "V2")
+        self.log.append((self.clock.now(), v1, v2))
+
+    def zero(self) -> None:
+        self.log.append((self.clock.now(), 0.0, 0.0))
+
+    def close(self) -> None:
+        self.zero()
+
+    @property
+    def last(self) -> tuple[float, float]:
+        return self.log[-1][1:]
+
+
+class S(enum.StrEnum):
+    A = "a"
+    B = "b"
+
+
+class Scripted(Machine):
+    """A two-state machine whose observe/decide are given as functions."""
+
+    State = S
+    TRANSITIONS = {S.A: frozenset({S.B}), S.B: frozenset()}
+    initial = S.A
+
+    def __init__(self, decide=None, observe=None) -> None:
+        super().__init__()
+        self._decide = decide or (lambda m, f, o: Command(voltages=(25.0, 15.0)))
+        self._observe = observe or (lambda f: Observation(True, x_um=0.5, y_um=0.0))
+
+    def observe(self, frame):
+        return self._observe(frame)
+
+    def decide(self, frame, obs):
+        return self._decide(self, frame, obs)
+
+
+class CountingController:
+    """A proportional law that counts its calls per frame."""
+
+    def __init__(self) -> None:
+        self.inner = ProportionalController(2.0, 20.0, 200.0)
+        self.v_max_V = 200.0
+        self.calls: dict[float, int] = {}
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def update(self, inp, target=None):
+        self.calls[inp.t_s] = self.calls.get(inp.t_s, 0) + 1
+        return self.inner.update(inp, target)
+
+
+def _engine(machine_fail_after=None, timing="asap", frame_s=0.01, clock=None, sinks=(),
+            fail_times=10**9, rearms=3):
+    clock = clock or VirtualClock()
+    cam = FakeCamera(clock, frame_s=frame_s, fail_after=machine_fail_after,
+                     fail_times=fail_times)
+    out = FakeOutput(clock)
+    mem = MemorySink()
+    runner = SinkRunner([mem, *sinks])
+    eng = RunEngine(cam, out, clock, EngineSettings(frame_s=frame_s, timing=timing,
+                                                    processing_s=1e-4, camera_rearms=rearms),
+                    CountingController(), runner)
+    return eng, cam, out, mem, runner
+
+
+def _run(eng, runner, machine, **kw):
+    res = eng.run(machine, **kw)
+    runner.close()
+    return res
+
+
+def test_frame_documents_have_the_contract_columns_and_one_per_frame():
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(), max_frames=20)
+    cols = mem.columns()
+    assert set(FRAME_COLUMNS) <= set(cols)
+    assert res.frames == 20 and len(cols["frame"]) == 20
+    assert np.all(np.diff(cols["frame"]) == 1)
+    np.testing.assert_allclose(np.diff(cols["t_s"]), 0.01)
+    assert res.stop_reason == "completed"
+    assert out.last == (0.0, 0.0) and cam.stopped
+    # every logged document is valid JSON (null, not NaN)
+    for d in mem.docs:
+        json.dumps(serialisable(d), allow_nan=False)
+    assert mem.docs[0]["doc"] == "transition" and mem.docs[0]["to_state"] == "a"
+
+
+@pytest.mark.parametrize(("timing", "expected_delay"), [("asap", 0.002 + 1e-4), ("frame", 0.01)])
+def test_timing_modes_set_when_voltages_act(timing, expected_delay):
+    eng, cam, out, mem, runner = _engine(timing=timing)
+    _run(eng, runner, Scripted(), max_frames=5)
+    t_end = mem.columns()["t_s"]
+    writes = [t for t, v1, v2 in out.log if (v1, v2) == (25.0, 15.0)]
+    np.testing.assert_allclose(np.array(writes) - t_end, expected_delay, atol=1e-12)
+
+
+def test_exception_mid_run_zeroes_and_keeps_the_frames_before():
+    calls = {"n": 0}
+
+    def observe(frame):
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise RuntimeError("tracker exploded")
+        return Observation(True, x_um=0.1)
+
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(observe=observe), max_frames=50)
+    assert res.stop_reason == "error" and "tracker exploded" in res.error
+    assert len(mem.columns()["frame"]) == 6
+    assert out.last == (0.0, 0.0)
+
+
+def test_keyboard_interrupt_zeroes():
+    def decide(m, frame, obs):
+        if frame.frame_number == 3:
+            raise KeyboardInterrupt
+        return Command(voltages=(30.0, 30.0))
+
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(decide), max_frames=50)
+    assert res.stop_reason == "interrupted" and res.frames == 3
+    assert out.last == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT])
+def test_termination_signals_zero_and_restore_the_handlers(sig):
+    from ekstretch.engine import signals
+
+    before = signal.getsignal(sig)
+    signals._State.raised = None
+
+    def decide(m, frame, obs):
+        if frame.frame_number == 4:
+            os.kill(os.getpid(), sig)
+        return Command(voltages=(30.0, 30.0))
+
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(decide), max_frames=50)
+    signals._State.raised = None
+    assert res.stop_reason == "terminated" and signal.Signals(sig).name in res.error
+    assert out.last == (0.0, 0.0)
+    assert signal.getsignal(sig) == before
+
+
+def test_camera_timeouts_are_re_armed_then_stop_the_run():
+    eng, cam, out, mem, runner = _engine(machine_fail_after=5, fail_times=2)
+    res = _run(eng, runner, Scripted(), max_frames=10)
+    assert res.stop_reason == "completed" and res.rearms == 2 and cam.rearms == 2
+    names = [d.get("name") for d in mem.docs if d["doc"] == "event"]
+    assert names.count("camera_rearm") == 2
+    eng, cam, out, mem, runner = _engine(machine_fail_after=5, rearms=3)
+    res = _run(eng, runner, Scripted(), max_frames=50)
+    assert res.stop_reason == "camera_timeout" and res.rearms == 3 and res.frames == 5
+    assert out.last == (0.0, 0.0)
+
+
+def test_voltage_request_beyond_limits_stops_before_writing():
+    def decide(m, frame, obs):
+        return Command(voltages=(250.0 if frame.frame_number == 2 else 20.0, 20.0))
+
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(decide), max_frames=50)
+    assert res.stop_reason == "voltage_limit" and "250" in res.error
+    assert all(v1 <= 200 for _, v1, _ in out.log)
+    assert out.last == (0.0, 0.0)
+
+
+def _slow_observe(frame):
+    time.sleep(0.012)  # longer than the 10 ms frame, in wall time
+    return Observation(True, x_um=0.0)
+
+
+def test_processing_overrun_stops_on_a_wall_clock_only():
+    eng, cam, out, mem, runner = _engine(clock=WallClock())
+    res = _run(eng, runner, Scripted(observe=_slow_observe), max_frames=50)
+    assert res.stop_reason == "processing_overrun" and res.overruns == 3
+    assert out.last == (0.0, 0.0)
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(observe=_slow_observe), max_frames=5)
+    assert res.stop_reason == "completed" and res.overruns == 5
+
+
+def test_live_requests_from_another_thread():
+    eng, cam, out, mem, runner = _engine()
+    m = Scripted()
+    m.apply_control = lambda action, value: (_ for _ in ()).throw(ControlError("no such"))
+    bad = eng.request("gain", 3.0)
+    stop = eng.request("stop")
+    t = threading.Thread(target=lambda: None)
+    t.start()
+    t.join()
+    res = _run(eng, runner, m, max_frames=100)
+    assert res.stop_reason == "stopped by user" and res.frames == 1
+    assert stop.result() == "stopping"
+    with pytest.raises(ControlError):
+        bad.result()
+    ctl = [d for d in mem.docs if d["doc"] == "control"]
+    assert [c["accepted"] for c in ctl] == [False, True]
+    assert out.last == (0.0, 0.0)
+
+
+def test_pause_holds_with_feedback_and_freezes_the_machine():
+    def decide(m, frame, obs):
+        if frame.frame_number == 10:
+            m.go(S.B, frame.t_exposure_end_s, "ten frames")
+        return Command(feedback=Feedback(20.0))
+
+    class Holding(Scripted):
+        def hold(self, frame, obs):
+            return Command(feedback=Feedback(20.0))
+
+    eng, cam, out, mem, runner = _engine()
+    eng.request("pause")
+    m = Holding(decide)
+    res = _run(eng, runner, m, max_frames=30)
+    assert res.frames == 30 and m.state == S.A  # frozen: no transition while paused
+    assert set(mem.columns()["state"]) == {"paused"}
+    assert all(c == 1 for c in eng.controller.calls.values())
+
+
+def test_controller_is_called_once_per_feedback_frame_and_reset_after_open_loop():
+    def decide(m, frame, obs):
+        if frame.frame_number % 5 == 0:
+            return Command(voltages=(10.0, 10.0))
+        return Command(feedback=Feedback(20.0, setpoint_um=0.25, gain_V_per_um=4.0))
+
+    eng, cam, out, mem, runner = _engine()
+    _run(eng, runner, Scripted(decide), max_frames=20)
+    ctrl = eng.controller
+    assert len(ctrl.calls) == 16 and set(ctrl.calls.values()) == {1}
+    assert ctrl.resets == 4  # feedback resumed after each open-loop frame
+    cols = mem.columns()
+    v1 = cols["V1_V"][cols["frame"] % 5 != 0]
+    np.testing.assert_allclose(v1, 20.0 + 4.0 * (0.5 - 0.25))  # set-point and gain as inputs
+
+
+def test_undeclared_transition_raises_and_stops_safely():
+    def decide(m, frame, obs):
+        if frame.frame_number == 2:
+            m.go(S.B, frame.t_exposure_end_s, "declared")
+        if frame.frame_number == 4:
+            m.go(S.A, frame.t_exposure_end_s, "not declared")
+        return Command(voltages=(20.0, 20.0))
+
+    m = Scripted(decide)
+    with pytest.raises(TransitionError):
+        m.state = S.B
+        m.go(S.A, 0.0, "not declared")
+    eng, cam, out, mem, runner = _engine()
+    res = _run(eng, runner, Scripted(decide), max_frames=20)
+    assert res.stop_reason == "error" and "TransitionError" in res.error
+    assert out.last == (0.0, 0.0)
+    assert "a --> b" in Scripted.diagram()
+
+
+def test_a_sink_that_falls_behind_stops_the_run_without_touching_frame_timing():
+    """A critical sink sleeping 200 ms per document: the frame timing and the dropped frames are
+    those of a run without it, and the run stops with writer_behind once its queue is full."""
+    slow = CallableSink(lambda d: time.sleep(0.2), name="slow")
+    eng, cam, out, mem, runner = _engine(sinks=[])
+    ref = _run(eng, runner, Scripted(), max_frames=300)
+    ref_t = mem.columns()["t_s"]
+    clock = VirtualClock()
+    cam = FakeCamera(clock)
+    out = FakeOutput(clock)
+    mem = MemorySink()
+    slow.max_docs = 100
+    runner = SinkRunner([mem, slow])
+    eng = RunEngine(cam, out, clock, EngineSettings(frame_s=0.01, processing_s=1e-4),
+                    CountingController(), runner)
+    t0 = time.perf_counter()
+    res = eng.run(Scripted(), max_frames=300)
+    wall = time.perf_counter() - t0
+    assert res.stop_reason == "writer_behind" and "slow" in res.error
+    assert res.dropped_frames == ref.dropped_frames == 0
+    n = res.frames
+    deadline = time.monotonic() + 5
+    while len(mem._rows) < n and time.monotonic() < deadline:
+        time.sleep(0.01)  # the memory sink runs on its own thread
+    np.testing.assert_array_equal(mem.columns()["t_s"][:n], ref_t[:n])
+    assert wall < 2.0  # the loop never waited on the sink
+    assert out.last == (0.0, 0.0)
+    threading.Thread(target=runner.close, daemon=True).start()
+
+
+def test_a_lossy_sink_gets_every_non_frame_document():
+    got: list[str] = []
+    lossy = CallableSink(lambda d: (got.append(d["doc"]), time.sleep(0.01)), name="lossy",
+                         critical=False)
+    eng, cam, out, mem, runner = _engine(sinks=[lossy])
+    eng.sinks._workers[1].max_docs = 5
+
+    def decide(m, frame, obs):
+        if frame.frame_number == 50:
+            m.go(S.B, frame.t_exposure_end_s, "half way")
+        return Command(voltages=(20.0, 20.0))
+
+    res = _run(eng, runner, Scripted(decide), max_frames=100)
+    assert res.stop_reason == "completed"
+    assert got.count("transition") == 2
+    stats = runner.stats()["lossy"]
+    assert stats["dropped_documents"] > 0
+    assert got.count("frame") + stats["dropped_documents"] == 100
+
+
+def test_proportional_law_and_clamping():
+    assert proportional_voltages(1.0, 0.0, 20.0, 2.0, 200.0) == (22.0, 18.0)
+    assert proportional_voltages(-1.0, 0.0, 20.0, 2.0, 200.0) == (18.0, 22.0)
+    assert proportional_voltages(30.0, 0.0, 20.0, 2.0, 200.0) == (80.0, 0.0)
+    assert proportional_voltages(100.0, 0.0, 150.0, 13.3, 200.0) == (200.0, 0.0)
+    assert proportional_voltages(3.0, 1.0, 20.0, 2.0, 200.0) == (24.0, 16.0)
+    c = ProportionalController(1.1, 20.0, 200.0)
+    assert c.update(ControlInput(0.0, False, float("nan"), 0.0, 0.035)) == (20.0, 20.0)
+    with pytest.raises(ValueError, match="vs_V"):
+        ProportionalController(1.0, 250.0, 200.0)
+
+
+def test_check_voltage_rejects_nan_negative_and_over_limit():
+    for bad in (float("nan"), float("inf"), -0.1, 200.01):
+        with pytest.raises(VoltageLimitError):
+            check_voltage(bad, 200.0, "V1")
+    assert check_voltage(200.0, 200.0, "V1") == 200.0
