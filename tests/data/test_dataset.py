@@ -1,84 +1,163 @@
-"""The run dataset: atomic files, molecule completion, resume after a kill."""
+"""The one dataset layout: the writer sink, the reader, and run folders that cannot be
+corrupted (lock, --force, journal first, torn lines)."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 import tifffile
 
-from ekstretch.data.dataset import MOLECULE_COLUMNS, DatasetError, RunDataset
+from ekstretch.data.reader import open_run, read_events
+from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new, release_lock
+from ekstretch.data.writer import MOLECULE_COLUMNS, DatasetWriter, repair_log
+from ekstretch.engine import documents
 
 
-def _row(mid: int, outcome: str = "stretched") -> dict:
-    return {"molecule_id": mid, "t_start_s": 1.0 * mid, "t_end_s": 1.0 * mid + 0.5,
-            "max_extension_um": 60.0, "extension_time_s": 2.0, "intensity": 1e4,
-            "outcome": outcome, "flags": ""}
+def _frame(n, mid=-1, recording=False, seed=0):
+    rng = np.random.default_rng(seed + n)
+    return {"doc": "frame", "schema_version": 1, "seq": n, "t_s": 0.1 * n, "frame": n,
+            "segment": 0, "state": "stretch" if recording else "search", "found": True,
+            "track_status": "ok", "track_flags": "", "x_um": 0.1 * n, "y_um": -0.1 * n,
+            "extension_um": float(n), "intensity_adu": 1000.0 + n, "V1_V": 20.0, "V2_V": 21.0,
+            "molecule_id": mid, "roi_x0_px": 10, "roi_y0_px": 12, "roi_w_px": 8, "roi_h_px": 6,
+            "processing_us": 50.0, "control_path_us": 60.0, "true_id": -1,
+            "true_x_um": float("nan"), "true_y_um": float("nan"),
+            "true_extension_um": float("nan"), "recording": recording, "exposure_s": 0.1,
+            "image": rng.integers(0, 4000, (6, 8), dtype=np.uint16), "measurement": None}
 
 
-def test_create_record_finish_and_read_back_without_ekstretch(tmp_path):
-    ds = RunDataset.create(tmp_path / "run", {"seed": 3, "settings": {"a": 1}})
-    rec = ds.start_molecule(1, (16, 20), 0.183, 0.05)
-    for i in range(5):
-        rec.add(np.full((16, 20), i, np.uint16), {"t_s": 0.05 * i, "x_um": 0.1 * i})
-    ds.finish_molecule(rec, _row(1))
-    ds.log("note", t_s=1.5)
-    ds.close()
+def _start():
+    return documents.make("start", 0.0, run_kind="stretch", settings={"a": 1},
+                          calibration=None, software_version="x", seed=3, backend="sim",
+                          hardware_profile=None, plan={}, session=1, wall_time_iso="now")
+
+
+def _write_run(root):
+    root.mkdir()
+    w = DatasetWriter(root, pixel_um=0.2, frame_s=0.1, chunk_s=0.5)
+    w(_start())
+    images = []
+    for n in range(12):
+        rec = 3 <= n < 9
+        d = _frame(n, mid=1 if rec else -1, recording=rec)
+        if rec:
+            images.append(d["image"])
+        w(d)
+        if n == 3:
+            w(documents.make("molecule_start", d["t_s"], molecule_id=1))
+    row = {"molecule_id": 1, "t_start_s": 0.3, "t_end_s": 0.8, "max_extension_um": 8.0,
+           "extension_time_s": 0.4, "intensity_adu": 1003.0, "outcome": "stretched",
+           "flags": "", "n_frames": 6}
+    w(documents.make("molecule_end", 0.8, molecule_id=1, row=row))
+    w(documents.make("stop", 1.2, stop_reason="duration", error=None, frames=12))
+    w.close()
+    return images
+
+
+def test_a_run_reads_back_with_pandas_pyarrow_and_tifffile(tmp_path):
     root = tmp_path / "run"
-    meta = json.loads((root / "run.json").read_text())
-    assert meta["seed"] == 3 and "start_time" in meta
+    images = _write_run(root)
+    # per-frame records: chunks of ≤ chunk_s, integers as integers, units in the schema
+    parts = sorted((root / "frames").glob("part-*.parquet"))
+    assert len(parts) == 3
+    frames = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+    assert len(frames) == 12 and frames["frame"].tolist() == list(range(12))
+    assert frames["frame"].dtype == np.int64 and frames["roi_x0_px"].dtype == np.int64
+    units = json.loads(pq.read_schema(parts[0]).metadata[b"units"])
+    assert units["x_um"] == "um" and units["V1_V"] == "V" and units["t_s"] == "s"
+    assert "image" not in frames.columns and "measurement" not in frames.columns
+    # the molecule: its video holds exactly its frames, its trajectory its records
+    mol = root / "molecules" / "mol_00001"
+    with tifffile.TiffFile(mol / "video.ome.tif") as tif:
+        stack = tif.asarray()
+    np.testing.assert_array_equal(stack, np.stack(images))
+    traj = pd.read_parquet(mol / "trajectory.parquet")
+    assert traj["frame"].tolist() == list(range(3, 9))
     mols = pd.read_parquet(root / "molecules.parquet")
     assert list(mols.columns[: len(MOLECULE_COLUMNS)]) == list(MOLECULE_COLUMNS)
-    video = tifffile.imread(root / "molecules" / "mol_00001" / "video.ome.tif")
-    assert video.shape == (5, 16, 20) and video[3, 0, 0] == 3
-    traj = pd.read_parquet(root / "molecules" / "mol_00001" / "trajectory.parquet")
-    assert len(traj) == 5
-    assert not (root / "molecules" / "mol_00001" / "frames.partial").exists()
-    events = [json.loads(line) for line in (root / "events.jsonl").read_text().splitlines()]
-    assert [e["event"] for e in events] == ["run_started", "note"]
+    assert mols["molecule_id"].dtype == np.int64
+    # the log: every document but frames, valid JSON (NaN → null)
+    text = (root / "events.jsonl").read_text()
+    assert "NaN" not in text
+    docs, bad = read_events(root / "events.jsonl")
+    assert bad == 0 and [d["doc"] for d in docs] == ["start", "molecule_start", "molecule_end",
+                                                     "stop"]
+    run = open_run(root)
+    assert run.run_kind == "stretch" and len(run.frames) == 12 and len(run.molecules) == 1
+    assert json.loads((root / "run.json").read_text())["seed"] == 3
 
 
-def test_refuses_to_overwrite_a_run(tmp_path):
-    RunDataset.create(tmp_path, {}).close()
-    with pytest.raises(DatasetError, match="resume"):
-        RunDataset.create(tmp_path, {})
+def test_molecules_are_rebuilt_from_the_journal(tmp_path):
+    root = tmp_path / "run"
+    _write_run(root)
+    (root / "molecules.parquet").unlink()  # a kill between journal and table
+    assert open_run(root).molecules["molecule_id"].tolist() == [1]
+    (root / "molecules.parquet").write_bytes(b"PAR1 not really")  # a corrupt table
+    run = open_run(root)
+    assert run.molecules["molecule_id"].tolist() == [1] and "journal" in run.notes[0]
 
 
-def test_resume_marks_unfinished_molecule_incomplete_and_continues_ids(tmp_path):
-    ds = RunDataset.create(tmp_path, {})
-    rec = ds.start_molecule(1, (8, 8), 0.2, 0.05)
-    rec.add(np.zeros((8, 8), np.uint16), {"t_s": 0.0})
-    ds.finish_molecule(rec, _row(1))
-    rec2 = ds.start_molecule(2, (8, 8), 0.2, 0.05)
-    rec2.add(np.zeros((8, 8), np.uint16), {"t_s": 1.0})
-    ds.log("state", t_s=42.0)
-    # simulate a kill: nothing is closed or finished
-    again = RunDataset.resume(tmp_path)
-    mols = again.molecules
-    assert list(mols["molecule_id"]) == [1, 2]
-    assert list(mols["outcome"]) == ["stretched", "incomplete"]
-    assert again.next_molecule_id == 3
-    assert again.elapsed_s == pytest.approx(42.0)
-    assert (tmp_path / "molecules" / "mol_00002" / "frames.partial").exists()  # kept
-    assert json.loads((tmp_path / "run.json").read_text())["sessions"] == 2
-    for handle in (again, ds):
-        handle.close()
-    rec2.abandon()
+def test_a_torn_last_line_is_tolerated_and_repaired(tmp_path):
+    root = tmp_path / "run"
+    _write_run(root)
+    log = root / "events.jsonl"
+    with open(log, "ab") as fh:
+        fh.write(b'{"doc": "event", "t_s": 1.3, "na')  # cut by a kill
+    docs, bad = read_events(log)
+    assert bad == 1 and docs[-1]["doc"] == "stop"
+    assert repair_log(log) > 0
+    w = DatasetWriter(root, pixel_um=0.2, frame_s=0.1)
+    w(documents.make("event", 1.4, name="resumed", data={}))
+    w.close()
+    docs, bad = read_events(log)
+    assert bad == 0 and docs[-1]["name"] == "resumed"
 
 
-def test_resume_survives_a_truncated_event_line(tmp_path):
-    ds = RunDataset.create(tmp_path, {})
-    ds.log("state", t_s=10.0)
-    ds.close()
-    with open(tmp_path / "events.jsonl", "a") as fh:
-        fh.write('{"event": "state", "t_s": 1')  # cut mid-line by a kill
-    again = RunDataset.resume(tmp_path)
-    assert again.elapsed_s == pytest.approx(10.0)
-    again.close()
+def test_corrupt_or_foreign_run_files_give_clear_errors(tmp_path):
+    with pytest.raises(RunFolderError, match="run.json is missing"):
+        open_run(tmp_path)
+    (tmp_path / "run.json").write_bytes(b"\xff\xfe not json")
+    with pytest.raises(RunFolderError, match="not valid JSON"):
+        open_run(tmp_path)
+    (tmp_path / "run.json").write_text('{"seed": 1}')
+    with pytest.raises(RunFolderError, match="not an ekstretch run"):
+        open_run(tmp_path)
 
 
-def test_resume_of_a_folder_without_run(tmp_path):
-    with pytest.raises(DatasetError, match="no run"):
-        RunDataset.resume(tmp_path)
+def test_new_runs_refuse_a_non_empty_folder_unless_forced_and_force_keeps_user_files(tmp_path):
+    root = tmp_path / "run"
+    _write_run(root)
+    (root / "calibration.json").write_text("{}")
+    with pytest.raises(RunFolderError, match="not empty"):
+        prepare_new(root)
+    prepare_new(root, force=True)
+    release_lock(root)
+    assert sorted(p.name for p in root.iterdir()) == [".lock", "calibration.json"]
+
+
+def test_a_second_writer_is_refused_with_who_holds_the_folder(tmp_path):
+    root = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from ekstretch.data.runfolder import acquire_lock
+        acquire_lock({str(root)!r})
+        print("locked", flush=True)
+        time.sleep(30)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(RunFolderError, match=f"in use by pid {holder.pid}"):
+            acquire_lock(root)
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+    acquire_lock(root)  # the kernel dropped the dead holder's lock
+    release_lock(root)

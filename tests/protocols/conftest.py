@@ -19,3 +19,19 @@ def twin():
         return s, ins, truth_calibration(ins.microscope)
 
     return make
+
+
+@pytest.fixture
+def run_machine():
+    """Run a protocol machine on the twin into a run folder (the real engine, writer and
+    reader): (root, kind, settings, instrument, calibration, controller, machine, until_s)
+    → (RunResult, RunData)."""
+    from ekstretch.data.reader import open_run
+    from ekstretch.engine.run import ExperimentRun
+
+    def run(root, kind, s, ins, cal, ctrl, machine, until_s=None, plan=None):
+        with ExperimentRun.new(root, kind, s, cal, ins, ctrl, plan or {}) as er:
+            res = er.run(machine, until_s=until_s)
+        return res, open_run(root)
+
+    return run

@@ -8,13 +8,15 @@ import pandas as pd
 from click.testing import CliRunner
 
 from ekstretch.cli import main
+from ekstretch.data.reader import open_run
 from ekstretch.protocols.calibrate import write_truth_calibration
 
 TRAP_KEYS = {
-    "trapped_s", "sigma_x_um", "sigma_y_um", "stiffness_x_nN_per_m", "lost", "escape_s",
-    "frame_time_s", "strain_rate_per_s", "drift_um_per_s_per_V", "diffusion_um2_per_s",
-    "mean_processing_us", "dropped_frames", "stop_reason",
+    "trapped_s", "sigma_x_um", "sigma_y_um", "stiffness_x_nN_per_m", "frame_time_s",
+    "strain_rate_per_s", "drift_um_per_s_per_V", "diffusion_um2_per_s", "stop_reason",
 }
+RUN_KEYS = {"run_kind", "object", "seed", "software_version", "frames", "dropped_frames",
+            "control_path_p999_ms", "control_path_max_ms", "camera_rearms", "escaped", "lost"}
 
 
 def test_trap_command_writes_summary_and_trajectory(tmp_path):
@@ -25,16 +27,25 @@ def test_trap_command_writes_summary_and_trajectory(tmp_path):
                                   "--seed", "2", "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "summary.json").read_text())
-    assert TRAP_KEYS <= set(summary)
+    assert TRAP_KEYS | RUN_KEYS <= set(summary)
     assert summary["stop_reason"] == "completed" and summary["sigma_x_um"] < 1.2
-    traj = pd.read_parquet(out / "trajectory.parquet")
-    assert {"t_s", "frame", "x_um", "y_um", "extension_um", "intensity", "V1", "V2", "phase",
-            "processing_us"} <= set(traj.columns)
-    assert (traj["V1"] >= 0).all() and (traj["V2"] >= 0).all()
-    # the same folder is not overwritten
+    assert json.loads(r.output) == summary  # --json prints valid JSON: the summary
+    traj = open_run(out).frames
+    assert {"t_s", "frame", "x_um", "y_um", "extension_um", "intensity_adu", "V1_V", "V2_V",
+            "state", "control_path_us"} <= set(traj.columns)
+    assert traj["frame"].dtype == "int64" and traj["roi_x0_px"].dtype == "int64"
+    assert (traj["V1_V"] >= 0).all() and (traj["V2_V"] >= 0).all()
+    assert len(traj) == summary["frames"]
+    # the same folder is not overwritten without --force, and --force keeps a user's file
+    (out / "calibration.json").write_text(cal.read_text())
     r2 = CliRunner().invoke(main, ["trap", "--duration", "1", "--calibration", str(cal),
                                    "--out", str(out)])
-    assert r2.exit_code != 0 and "already holds a run" in r2.output
+    assert r2.exit_code != 0 and "not empty" in r2.output and "--force" in r2.output
+    r3 = CliRunner().invoke(main, ["trap", "--object", "bead190", "--duration", "2",
+                                   "--calibration", str(cal), "--out", str(out), "--force"])
+    assert r3.exit_code == 0, r3.output
+    assert (out / "calibration.json").read_text() == cal.read_text()
+    assert json.loads((out / "run.json").read_text())["plan"]["hold_s"] == 2.0
 
 
 def test_trap_rejects_voltage_above_the_amplifier_limit(tmp_path):
@@ -55,6 +66,12 @@ def test_sweep_rows_per_gain_and_timing(tmp_path):
     assert len(df) == 4 and set(df["timing"]) == {"frame", "asap"}
     assert {"gain_V_per_um", "ringing_hz"} | TRAP_KEYS <= set(df.columns)
     assert sorted(df["gain_V_per_um"].unique()) == [3.0, 6.0]
+    # analyze reads the sweep for both timings
+    r = CliRunner().invoke(main, ["report", str(out)])
+    assert r.exit_code == 0, r.output
+    html = (out / "report.html").read_text()
+    assert "Gain sweep (Fig. 4), frame timing" in html
+    assert "Gain sweep (Fig. 4), asap timing" in html
 
 
 def test_bad_gain_list(tmp_path):

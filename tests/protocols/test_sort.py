@@ -11,7 +11,6 @@ from click.testing import CliRunner
 
 from ekstretch.commands.sort import sort
 from ekstretch.control.controllers import make_controller
-from ekstretch.data.dataset import RunDataset
 from ekstretch.protocols.calibrate import write_truth_calibration
 from ekstretch.protocols.classify import make_classifier
 from ekstretch.protocols.sort import (
@@ -19,7 +18,7 @@ from ekstretch.protocols.sort import (
     RELAX,
     Ramp,
     SortParams,
-    run_sort,
+    SortProtocol,
     sort_stretch_params,
 )
 
@@ -34,38 +33,40 @@ def test_ramp_setpoint_and_velocity():
     assert r.velocity_um_per_s(6.0) == -10.0 and r.velocity_um_per_s(8.5) == 0.0
 
 
-def _one_molecule_sort(twin, tmp_path, preset, classifier, sort_params, duration_s=30.0):
+def _one_molecule_sort(twin, run_machine, tmp_path, preset, classifier, sort_params,
+                       duration_s=30.0):
     """One molecule placed off the central band in an empty twin, sorted for duration_s."""
     s, ins, cal = twin("t4", seed=11, sample={"concentration_pM": 0.0, "mixture": MIX})
     ins.microscope.add_object(5.0, 12.0, preset=preset)
     p = sort_stretch_params(gain_V_per_um=2.2, roi_px=s.tracking.roi_px)
     ctrl = make_controller("proportional", 2.2, p.search_V, s.device.electronics.v_max_V)
-    ds = RunDataset.create(tmp_path / "run", {})
+    m = SortProtocol(ins.camera.sensor_shape, tuple(cal.stagnation_px), ins.camera.pixel_um, p,
+                     s.timing.frame_s, s.device.electronics.v_max_V, classifier=classifier,
+                     sort=sort_params, strain_rate_per_s_per_V=cal.strain_rate_per_s_per_V,
+                     drift_um_per_s_per_V=cal.drift_um_per_s_per_V,
+                     side_of_class={"lambda": "left", "t4": "right"})
     try:
-        run = run_sort(ins, s, cal, p, sort_params, classifier, ctrl, ds, duration_s,
-                       {"lambda": "left", "t4": "right"})
+        res, data = run_machine(tmp_path / "run", "sort", s, ins, cal, ctrl, m,
+                                until_s=duration_s)
     finally:
         ins.close()
-        ds.close()
-    assert run.error is None
-    events = [json.loads(line) for line in
-              (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
-    return pd.read_parquet(tmp_path / "run" / "molecules.parquet"), events
+    assert res.error is None
+    return pd.read_parquet(tmp_path / "run" / "molecules.parquet"), data.events
 
 
 @pytest.mark.parametrize("feedforward", [True, False])
-def test_moving_setpoint_follower_in_the_twin(twin, tmp_path, feedforward):
+def test_moving_setpoint_follower_in_the_twin(twin, run_machine, tmp_path, feedforward):
     speed = 20.0
     clf = make_classifier("extension", threshold=21.0)
     mols, events = _one_molecule_sort(
-        twin, tmp_path, "t4", clf, SortParams(move_speed_um_per_s=speed, relax_s=1.0,
+        twin, run_machine, tmp_path, "t4", clf, SortParams(move_speed_um_per_s=speed, relax_s=1.0,
                                               feedforward=feedforward))
     row = mols.iloc[0]
     assert row["outcome"] == "sorted" and row["side"] == "right"
     traj = pd.read_parquet(tmp_path / "run" / "molecules" / "mol_00001" / "trajectory.parquet")
-    mv = traj[traj["phase"] == MOVE]
+    mv = traj[traj["state"] == MOVE]
     assert mv["x_um"].iloc[-1] == pytest.approx(40.0, abs=2.0)
-    assert (traj["phase"] == RELAX).any()
+    assert (traj["state"] == RELAX).any()
     # P feedback alone lags a ramp by v/(c·G) ≈ 20/(2.46·2.2) ≈ 3.7 µm; the calibrated
     # feed-forward removes the lag, leaving the trap's own noise
     if feedforward:
@@ -74,23 +75,24 @@ def test_moving_setpoint_follower_in_the_twin(twin, tmp_path, feedforward):
     else:
         assert row["move_rms_error_um"] > 0.1 * speed
         assert row["move_mean_error_um"] < -1.5  # behind the set-point (moving to +x)
-    states = [e for e in events if e["event"] == "state"]
+    states = [e for e in events if e["doc"] == "transition"]
     assert all(e["reason"] for e in states)
-    assert [e["state"] for e in states][-3:] == ["move", "release", "search"]
+    assert [e["to_state"] for e in states][-3:] == ["move", "release", "search"]
 
 
-def test_broken_user_classifier_releases_unsorted_and_logs(twin, tmp_path):
+def test_broken_user_classifier_releases_unsorted_and_logs(twin, run_machine, tmp_path):
     f = tmp_path / "broken.py"
     f.write_text("def decide(features):\n    raise RuntimeError('no idea')\n")
     clf = make_classifier(f"{f}:decide")
-    mols, events = _one_molecule_sort(twin, tmp_path, "lambda", clf, SortParams(), 20.0)
+    mols, events = _one_molecule_sort(twin, run_machine, tmp_path, "lambda", clf, SortParams(),
+                                      20.0)
     row = mols.iloc[0]
     assert row["outcome"] == "unsorted" and row["side"] == "" and "unsorted" in row["flags"]
     assert "RuntimeError: no idea" in row["classifier_error"]
-    err = [e for e in events if e["event"] == "classify_error"]
+    err = [e["data"] for e in events if e.get("name") == "classify_error"]
     assert len(err) == 1 and "no idea" in err[0]["error"]
     assert err[0]["features"]["max_extension_um"] > 0
-    assert not any(e["event"] == "state" and e["state"] == MOVE for e in events)
+    assert not any(e["doc"] == "transition" and e["to_state"] == MOVE for e in events)
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +131,7 @@ def test_short_twin_sort_run_sends_each_molecule_where_its_extension_says(sort_r
         assert r["move_rms_error_um"] < 1.0
     assert (done["true_side"] == done["side"]).mean() >= 0.95
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
-    decided = [e for e in events if e["event"] == "classified"]
+    decided = [e["data"] for e in events if e.get("name") == "classified"]
     assert len(decided) >= len(done)
     assert all(e["features_used"] == ["max_extension_um"] and "max_extension_um" in e["features"]
                for e in decided)
@@ -138,7 +140,7 @@ def test_short_twin_sort_run_sends_each_molecule_where_its_extension_says(sort_r
 def test_cli_resume_continues_a_sort_run(sort_run):
     res, out, _ = sort_run
     assert res.exit_code == 0
-    again = CliRunner().invoke(sort, ["--resume", str(out), "--json"])
+    again = CliRunner().invoke(sort, ["--resume", str(out), "--duration", "260s", "--json"])
     assert again.exit_code == 0, again.output
     sm = json.loads((out / "summary.json").read_text())
     assert sm["sessions"] == 2 and sm["sorted"] >= 3

@@ -14,9 +14,10 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from ekstretch.commands.stretch import parse_duration, stretch
+from ekstretch.analysis.run_summary import summarize_run
+from ekstretch.commands.experiment import parse_duration
+from ekstretch.commands.stretch import stretch
 from ekstretch.control.controllers import ProportionalController
-from ekstretch.data.dataset import RunDataset
 from ekstretch.protocols.calibrate import write_truth_calibration
 from ekstretch.protocols.stretch import (
     CAPTURE,
@@ -26,22 +27,24 @@ from ekstretch.protocols.stretch import (
     SEARCH,
     STRETCH,
     StretchParams,
+    StretchProtocol,
     expected_intensity_adu,
-    run_stretch,
-    summarize_stretch,
 )
 
 
-def test_state_machine_records_stretched_molecules(twin, tmp_path):
+def test_state_machine_records_stretched_molecules(twin, tmp_path, run_machine):
     s, ins, cal = twin("t4", seed=5)
-    ds = RunDataset.create(tmp_path / "run", {"seed": 5})
     p = StretchParams(min_intensity=0.5 * expected_intensity_adu(s), equilibrate_s=2.0,
                       min_extension_um=0.4 * s.object.contour_length_um)
-    run = run_stretch(ins, s, cal, p, ProportionalController(2.2, 20.0, 200.0), ds, 120.0)
-    ds.close()
-    assert run.summary["stop_reason"] == "duration"
+    m = StretchProtocol(ins.camera.sensor_shape, tuple(cal.stagnation_px), ins.camera.pixel_um,
+                        p, s.timing.frame_s, 200.0)
+    res, data = run_machine(tmp_path / "run", "stretch", s, ins, cal,
+                            ProportionalController(2.2, 20.0, 200.0), m, until_s=120.0,
+                            plan={"duration_s": 120.0})
+    assert res.stop_reason == "duration"
     assert ins.output.v == (0.0, 0.0)
     mols = pd.read_parquet(tmp_path / "run" / "molecules.parquet")
+    assert mols["molecule_id"].dtype == np.int64 and mols["n_frames"].dtype == np.int64
     done = mols[mols["outcome"] == "stretched"]
     assert len(done) >= 3
     assert list(mols["molecule_id"]) == list(range(1, len(mols) + 1))
@@ -51,18 +54,27 @@ def test_state_machine_records_stretched_molecules(twin, tmp_path):
     for mid in done["molecule_id"]:
         traj = pd.read_parquet(tmp_path / "run" / "molecules" / f"mol_{mid:05d}" /
                                "trajectory.parquet")
-        assert set(traj["phase"]) == {STRETCH}
+        # the first recorded frame is the coil when the field goes on (taken in equilibrate)
+        assert traj["state"].iloc[0] == EQUILIBRATE and set(traj["state"][1:]) == {STRETCH}
         assert np.all(np.diff(traj["t_s"]) > 0)
+        # the video holds exactly the recorded frames
+        import tifffile
+
+        with tifffile.TiffFile(tmp_path / "run" / "molecules" / f"mol_{mid:05d}" /
+                               "video.ome.tif") as tif:
+            assert len(tif.pages) == len(traj)
     # the event log shows the protocol's path with reasons
-    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
-    states = [e["state"] for e in events if e["event"] == "state"]
+    states = [e["to_state"] for e in data.of_kind("transition")]
     first = states.index(STRETCH)
     assert states[first - 4:first + 2] == [SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH,
                                            RELEASE][: len(states[first - 4:first + 2])]
-    assert all(e["reason"] for e in events if e["event"] == "state")
-    sm = summarize_stretch(mols, 120.0)
+    assert all(e["reason"] for e in data.of_kind("transition"))
+    # every frame is in the run's frame records, with its state
+    assert len(data.frames) == res.frames and set(data.frames["state"]) <= set(states)
+    sm = summarize_run(tmp_path / "run")
     assert sm["molecules"] == len(done)
     assert 0.0 <= sm["intact_unperturbed_fraction"] <= 1.0
+    assert sm["time_in_state_s"]["stretch"]["total_s"] > 0
 
 
 @pytest.mark.parametrize(("text", "seconds"), [("4h", 14400), ("30min", 1800), ("90s", 90),
@@ -73,7 +85,7 @@ def test_parse_duration(text, seconds):
 
 def test_bad_duration_and_missing_out():
     r = CliRunner().invoke(stretch, ["--duration", "soon", "--out", "x"])
-    assert r.exit_code != 0 and "4h" in r.output
+    assert r.exit_code != 0 and "5min" in r.output
     r = CliRunner().invoke(stretch, ["--duration", "1min"])
     assert r.exit_code != 0 and "--resume" in r.output
 
@@ -82,7 +94,7 @@ def _event_kinds(path) -> list[str]:
     if not path.exists():
         return []
     lines = path.read_text().splitlines()
-    return [json.loads(x)["event"] for x in lines if x.strip().endswith("}")]
+    return [json.loads(x)["doc"] for x in lines if x.strip().endswith("}")]
 
 
 def _wait_for(pred, timeout_s: float) -> bool:
@@ -107,7 +119,7 @@ def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp
 
         def recording_after_one_molecule() -> bool:
             kinds = _event_kinds(events)
-            return "molecule" in kinds and kinds[-1] == "record_start"
+            return "molecule_end" in kinds and kinds[-1] == "molecule_start"
 
         assert _wait_for(recording_after_one_molecule, 240), "no molecule recorded in time"
         proc.send_signal(signal.SIGKILL)  # mid-recording (checked from the log below)
@@ -116,8 +128,8 @@ def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp
         if proc.poll() is None:
             proc.kill()
     log = [json.loads(x) for x in events.read_text().splitlines() if x.strip().endswith("}")]
-    starts = [e["molecule_id"] for e in log if e["event"] == "record_start"]
-    finished = [e["molecule_id"] for e in log if e["event"] == "molecule"]
+    starts = [e["molecule_id"] for e in log if e["doc"] == "molecule_start"]
+    finished = [e["molecule_id"] for e in log if e["doc"] == "molecule_end"]
     in_progress = [m for m in starts if m not in finished]
     print("in progress at the kill:", in_progress)
     before = pd.read_parquet(run_dir / "molecules.parquet")

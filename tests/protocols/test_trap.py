@@ -26,14 +26,14 @@ def test_bead_held_at_20V_with_sub_micron_sigma(twin):
     assert sm["trapped_s"] >= 60.0
     assert sm["sigma_x_um"] < 1.0
     # the tracker follows the true bead: same object all along, sub-0.2 µm error
-    hold = run.records["phase"] == "hold"
+    hold = run.records["state"] == "hold"
     assert len(np.unique(run.records["true_id"][hold])) == 1
     err = run.records["x_um"][hold] - run.records["true_x_um"][hold]
     assert np.sqrt(np.nanmean(err**2)) < 0.05
     # the fitted diffusion coefficient is the configured one
     assert sm["diffusion_um2_per_s"] == pytest.approx(s.object.diffusion_um2_per_s, rel=0.15)
     assert ins.output.v == (0.0, 0.0)  # outputs at 0 V after the run
-    phases = [e.state for e in run.events]
+    phases = [e["to_state"] for e in run.docs if e["doc"] == "transition"]
     assert phases[:3] == ["search", "capture", "hold"]
 
 
@@ -42,7 +42,7 @@ def test_without_feedback_the_bead_escapes_along_x(twin):
     sm = run.summary
     assert sm["stop_reason"] == "escaped"
     assert 0 < sm["escape_s"] < 15.0
-    hold = run.records["phase"] == "hold"
+    hold = run.records["state"] == "hold"
     x = run.records["x_um"][hold]
     y = run.records["y_um"][hold]
     assert abs(x[-1]) > 10.0 and abs(x[-1]) > abs(y[-1])  # along the elongational axis

@@ -2,12 +2,10 @@
 
 Kinds (:func:`detect_kind`):
 
-* ``trap`` — ``ekstretch trap --out DIR``: ``DIR/trajectory.parquet`` (phase ``hold`` is the
-  trapped part), ``summary.json``, ``settings.json``, ``calibration.json``, ``events.json``;
-* ``sweep`` — ``ekstretch sweep --out DIR``: ``DIR/sweep.parquet`` (one row per gain) and
-  ``DIR/trajectories/gain_G.parquet``;
-* ``stretch`` — ``ekstretch stretch --out DIR`` (:mod:`ekstretch.data.dataset`): ``run.json``,
-  ``molecules.parquet``, ``molecules/mol_NNNNN/{video.ome.tif, trajectory.parquet}``;
+* run folders — every experiment command writes one layout (:mod:`ekstretch.data.writer`,
+  read by :func:`ekstretch.data.reader.open_run`); its ``run_kind`` decides the loader:
+  ``trap`` (the ``hold`` frames are the trapped part), ``sweep`` (one segment per gain and
+  timing), ``stretch`` and ``sort`` (``molecules.parquet``, ``molecules/mol_NNNNN/``);
 * ``table`` — a CSV/TSV/Parquet file with columns ``t_s, x_um[, y_um]`` from any setup
   (``t_s`` may be missing when the frame time is given). A ``phase`` column, if present, selects
   the ``hold`` rows; ``frame`` (integer frame numbers) marks lost frames.
@@ -25,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,6 +275,8 @@ class SweepDataset:
             file is missing are absent.
         records: per gain the full per-frame rows.
         frame_s, exposure_s, voltage_V: run settings.
+        timing: the loop timing of these gains ('frame' or 'asap').
+        others: the same sweep's other timings (a default sweep runs both).
     """
 
     path: Path
@@ -290,6 +289,8 @@ class SweepDataset:
     temperature_K: float = 293.15
     summary: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
+    timing: str = "asap"
+    others: dict[str, SweepDataset] = field(default_factory=dict)
     kind: DatasetKind = "sweep"
 
 
@@ -301,7 +302,7 @@ class MoleculeData:
         molecule_id: id in ``molecules.parquet``.
         row: its row of ``molecules.parquet`` (as a dict).
         trajectory: per-frame records (``t_s`` absolute, ``x_um``, ``extension_um``, …,
-            ``roi_x0``, ``roi_y0``).
+            ``roi_x0_px``, ``roi_y0_px``).
         folder: ``molecules/mol_NNNNN``.
     """
 
@@ -402,16 +403,15 @@ def detect_kind(path: str | Path) -> DatasetKind:
             f"{p}: unknown file type {p.suffix!r}; expected a table ({', '.join(TABLE_SUFFIXES)})"
             " or a run folder"
         )
-    if (p / "sweep.parquet").exists():
-        return "sweep"
-    if (p / "run.json").exists() or (p / "molecules.parquet").exists():
-        return "stretch"
-    if (p / "trajectory.parquet").exists():
-        return "trap"
-    raise AnalysisInputError(
-        f"{p}: unknown folder layout; expected trajectory.parquet (ekstretch trap), "
-        "sweep.parquet (ekstretch sweep) or run.json + molecules.parquet (ekstretch stretch)"
-    )
+    if (p / "run.json").exists():
+        kind = _read_json(p / "run.json").get("run_kind")
+        if kind in ("trap", "sweep"):
+            return kind
+        if kind in ("stretch", "sort"):
+            return "stretch"
+        raise AnalysisInputError(f"{p}/run.json: run kind {kind!r} has no analysis "
+                                 "(trap, sweep, stretch, sort)")
+    raise AnalysisInputError(f"{p}: not an ekstretch run folder (no run.json)")
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
@@ -429,8 +429,9 @@ def read_table(path: str | Path) -> pd.DataFrame:
 
 
 def _held_rows(df: pd.DataFrame) -> pd.DataFrame:
-    if "phase" in df.columns and (df["phase"] == "hold").any():
-        return df[df["phase"] == "hold"]
+    for col in ("state", "phase"):
+        if col in df.columns and (df[col] == "hold").any():
+            return df[df[col] == "hold"]
     return df
 
 
@@ -458,74 +459,77 @@ def _trajectory_from_frame(
     )
 
 
+def _run(p: Path) -> Any:
+    from ekstretch.data.reader import open_run
+    from ekstretch.data.runfolder import RunFolderError
+
+    try:
+        return open_run(p)
+    except RunFolderError as exc:
+        raise AnalysisInputError(str(exc)) from None
+
+
 def _load_trap(p: Path, exposure_s: float | None, frame_s: float | None) -> TrapDataset:
+    run = _run(p)
+    settings = run.settings
     summary = _read_json(p / "summary.json")
-    settings = _read_json(p / "settings.json")
     f_s, e_s = _timing(settings, summary)
     frame_s = frame_s or f_s
-    records = pd.read_parquet(p / "trajectory.parquet")
-    src = str(p / "trajectory.parquet")
-    held = _trajectory_from_frame(_held_rows(records), src, frame_s)
-    events = _read_json(p / "events.json").get("events", [])
+    records = run.frames
+    if not len(records):
+        raise AnalysisInputError(f"{p}: the run has no frame records (frames/)")
+    held = _trajectory_from_frame(_held_rows(records), str(p / "frames"), frame_s)
     return TrapDataset(
         path=p, records=records, held=held, frame_s=held.frame_s,
         exposure_s=e_s if exposure_s is None else exposure_s,
         temperature_K=_temperature(settings), viscosity_Pa_s=_viscosity(settings),
-        summary=summary, settings=settings, calibration=_read_json(p / "calibration.json"),
-        events=events if isinstance(events, list) else [],
+        summary=summary, settings=settings, calibration=run.meta.get("calibration") or {},
+        events=run.of_kind("transition"),
     )
 
 
-_GAIN_FILE = re.compile(r"^gain_(.+)\.parquet$")
+def _load_sweep(p: Path, exposure_s: float | None, frame_s: float | None,
+                timing: str | None = None) -> SweepDataset:
+    from ekstretch.analysis.run_summary import sweep_rows
 
-
-def _load_sweep(p: Path, exposure_s: float | None, frame_s: float | None) -> SweepDataset:
-    table = pd.read_parquet(p / "sweep.parquet")
-    _require(table, ("gain_V_per_um",), str(p / "sweep.parquet"))
+    run = _run(p)
+    settings = run.settings
     summary = _read_json(p / "summary.json")
-    settings = _read_json(p / "settings.json")
+    table = sweep_rows(run)
+    if not len(table):
+        raise AnalysisInputError(f"{p}: the sweep has no finished gain yet")
     f_s, e_s = _timing(settings, summary)
     frame_s = frame_s or f_s
-    files: dict[float, Path] = {}
-    for f in sorted((p / "trajectories").glob("gain_*.parquet")):
-        m = _GAIN_FILE.match(f.name)
-        if m:
-            try:
-                files[float(m.group(1))] = f
-            except ValueError:
-                continue
+    timings = list(dict.fromkeys(table["timing"]))
+    timing = timing or timings[0]
+    sub = table[table["timing"] == timing]
     held: dict[float, Trajectory] = {}
     records: dict[float, pd.DataFrame] = {}
-    for g in table["gain_V_per_um"].to_numpy(float):
-        match = [k for k in files if math.isclose(k, g, rel_tol=1e-6, abs_tol=1e-9)]
-        if not match:
-            continue
-        df = pd.read_parquet(files[match[0]])
+    for seg, g in zip(sub["segment"], sub["gain_V_per_um"].astype(float), strict=True):
+        df = run.frames[run.frames["segment"] == seg]
         records[float(g)] = df
-        rows = _held_rows(df)
-        if "phase" in df.columns and not (df["phase"] == "hold").any():
-            continue  # never trapped at this gain
+        rows = df[df["state"] == "hold"]
         if len(rows) >= 2:
-            held[float(g)] = _trajectory_from_frame(rows, str(files[match[0]]), frame_s)
+            held[float(g)] = _trajectory_from_frame(rows, f"{p} segment {seg}", frame_s)
     if frame_s is None:
         frame_s = next(iter(held.values())).frame_s if held else math.nan
-    voltage = summary.get("voltage_V")
-    if voltage is None and "voltage_V" in table.columns and len(table):
-        voltage = table["voltage_V"].iloc[0]
+    voltage = (run.meta.get("plan") or {}).get("voltage_V", math.nan)
+    others = {} if len(timings) == 1 or timing != timings[0] else {
+        tm: _load_sweep(p, exposure_s, frame_s, tm) for tm in timings[1:]}
     return SweepDataset(
-        path=p, table=table, held=held, records=records, frame_s=float(frame_s),
-        exposure_s=e_s if exposure_s is None else exposure_s,
-        voltage_V=math.nan if voltage is None else float(voltage),
-        temperature_K=_temperature(settings), summary=summary, settings=settings,
+        path=p, table=sub.reset_index(drop=True), held=held, records=records,
+        frame_s=float(frame_s), exposure_s=e_s if exposure_s is None else exposure_s,
+        voltage_V=float(voltage), temperature_K=_temperature(settings), summary=summary,
+        settings=settings, timing=timing, others=others,
     )
 
 
 def _load_stretch(p: Path, frame_s: float | None) -> StretchDataset:
     run = _read_json(p / "run.json")
     mp = p / "molecules.parquet"
-    if not mp.exists():
-        raise AnalysisInputError(f"{mp} is missing (no molecule recorded yet?)")
-    molecules = pd.read_parquet(mp)
+    molecules = _run(p).molecules
+    if not len(molecules):
+        raise AnalysisInputError(f"{mp}: no molecule recorded yet")
     _require(molecules, ("molecule_id",), str(mp))
     settings = run.get("settings", {}) if isinstance(run.get("settings"), dict) else {}
     cal = run.get("calibration", {}) if isinstance(run.get("calibration"), dict) else {}
@@ -553,7 +557,7 @@ def _load_table(p: Path, exposure_s: float | None, frame_s: float | None) -> Dat
     df = read_table(p)
     src = str(p)
     _require(df, ("x_um",), src)
-    if "phase" in df.columns and (df["phase"] == "hold").any():
+    if any(c in df.columns and (df[c] == "hold").any() for c in ("state", "phase")):
         held = _trajectory_from_frame(_held_rows(df), src, frame_s)
         return TrapDataset(path=p, records=df, held=held, frame_s=held.frame_s,
                            exposure_s=exposure_s)

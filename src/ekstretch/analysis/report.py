@@ -120,7 +120,7 @@ def _trap_sections(ds: TrapDataset | TableDataset, s: TrapSummary) -> list[tuple
     d = s.to_dict()
     if isinstance(ds, TrapDataset) and "x_um" in ds.records.columns and "t_s" in ds.records:
         rec = ds.records
-        held = (rec["phase"] == "hold").to_numpy() if "phase" in rec.columns \
+        held = (rec["state"] == "hold").to_numpy() if "state" in rec.columns \
             else np.ones(len(rec), bool)
         traj_fig = figures.trap_trajectories(
             rec["t_s"].to_numpy(float), rec["x_um"].to_numpy(float),
@@ -147,7 +147,8 @@ def _trap_sections(ds: TrapDataset | TableDataset, s: TrapSummary) -> list[tuple
     return [("trap", "Trapping (Fig. 3)", text + "".join(figs))]
 
 
-def _sweep_sections(ds: SweepDataset, s: SweepSummary) -> list[tuple[str, str, str]]:
+def _sweep_sections(ds: SweepDataset, s: SweepSummary, timing: str = ""
+                    ) -> list[tuple[str, str, str]]:
     d = s.to_dict()
     figs = [
         _png_figure(figures.sweep_rms(s), "Positional RMS in both axes vs gain.",
@@ -164,7 +165,9 @@ def _sweep_sections(ds: SweepDataset, s: SweepSummary) -> list[tuple[str, str, s
             + (f"γ_eff changes sign at {_fmt(g)} ± "
                f"{_fmt(d['instability_gain_err_V_per_um'])} V/µm (predicted instability)."
                if g is not None else html.escape(d["fit_error"] or "no fit")) + "</p>")
-    return [("sweep", "Gain sweep (Fig. 4)", text + _row_table(d["gains"]) + "".join(figs))]
+    figs = [f.replace('id="fig-sweep', f'id="fig-{timing}-sweep') for f in figs]
+    return [(f"sweep-{timing}", f"Gain sweep (Fig. 4), {timing} timing",
+             text + _row_table(d["gains"]) + "".join(figs))]
 
 
 def pick_examples(summary: StretchSummary) -> list[MoleculeAnalysis]:
@@ -265,7 +268,13 @@ def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSumma
         table = _kv_table(d)
     elif isinstance(ds, SweepDataset):
         assert isinstance(summary, SweepSummary)
-        sections = _sweep_sections(ds, summary)
+        sections = _sweep_sections(ds, summary, ds.timing)
+        for tm, other in ds.others.items():
+            from ekstretch.analysis.summary import sweep_summary
+
+            s2 = sweep_summary(other.held, voltage_V=other.voltage_V,
+                               temperature_K=other.temperature_K)
+            sections += _sweep_sections(other, s2, tm)
         table = _kv_table(d, skip=("gains",))
     elif isinstance(ds, StretchDataset):
         assert isinstance(summary, StretchSummary)

@@ -123,6 +123,7 @@ def _trap_like(run: RunData, frames: pd.DataFrame, plan: dict[str, Any]) -> dict
                           float((s.get("device") or {}).get("temperature_K", 293.15)),
                           1 if timing == "frame" else 0)
     out.update(timing=timing, voltage_V=vs, gain_V_per_um=_f(plan.get("gain_V_per_um")),
+               frame_time_s=float(ts["frame_s"]), exposure_s=float(ts["exposure_s"]),
                strain_rate_per_s=_f(strain), drift_um_per_s_per_V=_f(drift),
                reached_hold=bool(out["hold_frames"] > 0),
                diffusion_configured_um2_per_s=_f((s.get("object") or {}).get(

@@ -730,13 +730,13 @@ def stretch_summary(
 
 def _seed_function(ds: StretchDataset, traj: Any) -> Any:
     """index → (col, row) of the molecule in its ROI image, from x/y and the calibration."""
-    if ds.stagnation_px is None or not {"roi_x0", "roi_y0", "y_um"} <= set(traj.columns):
+    if ds.stagnation_px is None or not {"roi_x0_px", "roi_y0_px", "y_um"} <= set(traj.columns):
         return None
     sx, sy = ds.stagnation_px
     x = traj["x_um"].to_numpy(float)
     y = traj["y_um"].to_numpy(float)
-    x0 = traj["roi_x0"].to_numpy(float)
-    y0 = traj["roi_y0"].to_numpy(float)
+    x0 = traj["roi_x0_px"].to_numpy(float)
+    y0 = traj["roi_y0_px"].to_numpy(float)
 
     def seed(k: int) -> tuple[float, float] | None:
         if not (math.isfinite(x[k]) and math.isfinite(y[k])):
@@ -752,7 +752,7 @@ def _analyze_loaded(ds: StretchDataset, m: MoleculeData, conformation_fraction: 
     t_abs = traj["t_s"].to_numpy(float)
     t_on = m.row.get("t_start_s")
     if t_on is None or not math.isfinite(float(t_on)):
-        phase = traj["phase"].to_numpy() if "phase" in traj.columns else np.array(["stretch"])
+        phase = traj["state"].to_numpy() if "state" in traj.columns else np.array(["stretch"])
         t_on = t_abs[int(np.flatnonzero(phase == "stretch")[0])] if (phase == "stretch").any() \
             else t_abs[0]
     t = t_abs - float(t_on)

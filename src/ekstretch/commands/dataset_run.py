@@ -76,17 +76,22 @@ def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_
               quiet: bool, force: bool, plan: dict[str, Any]) -> OpenRun:
     """Lock the new folder, open the instrument and calibrate (or load --calibration). The
     instrument is closed (outputs at 0 V) if anything here fails."""
-    from ekstretch.data.runfolder import RunFolderError, prepare_new
+    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
 
     try:
         root = prepare_new(out, force)
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
-    ins = open_instrument(settings, backend, hardware)
+    try:
+        ins = open_instrument(settings, backend, hardware)
+    except BaseException:
+        abandon_new(root)
+        raise
     try:
         cal = obtain_calibration(ins, settings, calibration_path, quiet)
     except BaseException:
         ins.close()
+        abandon_new(root)
         raise
     return OpenRun(root, settings, cal, ins, plan, backend, hardware, 1, 0.0, [], 1, [])
 

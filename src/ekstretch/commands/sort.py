@@ -235,7 +235,10 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
             plan = plan_for_mixture(s.sample.mixture, s, eps, sc.long_side, sc.sides)
             clf = make_classifier(sc.classifier, plan, sc.threshold)
         except ClassifierError as exc:
+            from ekstretch.data.runfolder import abandon_new
+
             run.instrument.close()
+            abandon_new(run.root)
             raise click.UsageError(str(exc)) from None
         bands = []
         for n in s.sample.mixture:

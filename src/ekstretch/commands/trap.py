@@ -58,7 +58,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
     from ekstretch.dashboard.session import dashboard_session
-    from ekstretch.data.runfolder import RunFolderError, prepare_new
+    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
     from ekstretch.engine.run import ExperimentRun
 
     base = build_settings(preset, config_path, seed)
@@ -70,9 +70,17 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
         out_dir = prepare_new(out, force)
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
-    ins = open_instrument(s, backend, hardware)
     try:
-        cal = obtain_calibration(ins, s, calibration_path, as_json)
+        ins = open_instrument(s, backend, hardware)
+    except BaseException:
+        abandon_new(out_dir)
+        raise
+    try:
+        try:
+            cal = obtain_calibration(ins, s, calibration_path, as_json)
+        except BaseException:
+            abandon_new(out_dir)
+            raise
         tuned = None if gain is not None else tuned_gain_V_per_um(
             cal, s, s.control.stretch_voltage_V, s.control.timing)
         g = tuned or s.control.gain_V_per_um

@@ -147,10 +147,10 @@ class DatasetViewer:
         tp = self._folder(molecule_id) / "trajectory.parquet"
         if tp.exists() and self.stagnation_index_px and math.isfinite(self.pixel_um):
             df = pd.read_parquet(tp)
-            if k < len(df) and {"x_um", "y_um", "roi_x0", "roi_y0"} <= set(df.columns):
+            if k < len(df) and {"x_um", "y_um", "roi_x0_px", "roi_y0_px"} <= set(df.columns):
                 r = df.iloc[k]
                 sx, sy = self.stagnation_index_px
-                x0, y0 = float(r["roi_x0"]), float(r["roi_y0"])
+                x0, y0 = float(r["roi_x0_px"]), float(r["roi_y0_px"])
                 meta["stagnation_px"] = (sx - x0, sy - y0)
                 if np.isfinite(r["x_um"]) and np.isfinite(r["y_um"]):
                     meta["centroid_px"] = (sx + r["x_um"] / self.pixel_um - x0,

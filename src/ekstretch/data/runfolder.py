@@ -102,3 +102,17 @@ def read_json(path: Path) -> dict:
     if not isinstance(obj, dict):
         raise RunFolderError(f"{path} does not hold a JSON object")
     return obj
+
+
+def abandon_new(root: str | Path) -> None:
+    """Undo :func:`prepare_new` for a run that never started: release the lock and remove the
+    folder if it holds nothing but the lock."""
+    root = Path(root)
+    release_lock(root)
+    try:
+        rest = [p for p in root.iterdir() if p.name != ".lock"]
+        if not rest:
+            (root / ".lock").unlink(missing_ok=True)
+            root.rmdir()
+    except OSError:
+        pass

@@ -52,8 +52,10 @@ FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
     "true_y_um": ("float64", "um"),
     "true_extension_um": ("float64", "um"),
 }
-"""Per-frame record columns every run writes: (dtype, unit). ``true_*`` hold the twin's ground
-truth of the object nearest to the measurement (−1 / NaN on hardware)."""
+"""Per-frame record columns every run writes: (dtype, unit). ``state`` is the protocol state the
+frame was taken in (its decision may move to the next state; V1_V/V2_V are the voltages that
+decision wrote). ``true_*`` hold the twin's ground truth of the object nearest to the
+measurement (−1 / NaN on hardware)."""
 
 
 def json_safe(value: Any) -> Any:

@@ -277,9 +277,9 @@ class RunEngine:
                             cmd = machine.hold(frame, obs)
                         state = "paused"
                     else:
+                        state = str(machine.state)  # the state the frame was taken in
                         obs = machine.observe(frame)
                         cmd = machine.decide(frame, obs)
-                        state = str(machine.state)
                     if cmd.feedback is not None:
                         fb = cmd.feedback
                         if not closed_loop:  # voltages it did not choose were applied

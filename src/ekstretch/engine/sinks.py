@@ -1,7 +1,8 @@
 """Sinks consume a run's documents on their own threads, behind bounded queues.
 
 The engine only ever calls :meth:`SinkRunner.put` (a few µs, never blocks). Each sink has its
-own thread and queue, bounded in documents and in bytes (frame images):
+own thread and queue, bounded in documents (a sink's own ``max_docs`` attribute, if it has
+one, else the runner's) and in bytes (frame images):
 
 * a **critical** sink (the dataset writer, a user callable) that falls behind — its queue full —
   makes :meth:`SinkRunner.put` answer False: the engine then stops the run safely with reason
@@ -123,7 +124,8 @@ class SinkRunner:
 
     def __init__(self, sinks: Iterable[Sink], max_docs: int = 20000,
                  max_bytes: int = 512 * 2**20) -> None:
-        self._workers = [_Worker(s, max_docs, max_bytes) for s in sinks]
+        self._workers = [_Worker(s, int(getattr(s, "max_docs", max_docs)), max_bytes)
+                         for s in sinks]
         self.behind: str | None = None
 
     @property

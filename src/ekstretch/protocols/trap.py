@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -290,5 +290,6 @@ def run_trap(instrument: Any, settings: Any, calibration: Any, params: TrapParam
                          1 if timing == "frame" else 0)
     sm = {k: (math.nan if v is None else v) for k, v in sm.items()}
     sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
-              dropped_frames=res.dropped_frames, **res.timing_stats())
+              dropped_frames=res.dropped_frames, lost=machine.lost,
+              escape_s=machine.escape_s, **res.timing_stats())
     return TrapRun(rec, sm, sink.docs)
