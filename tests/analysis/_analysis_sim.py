@@ -90,3 +90,36 @@ def simulate_feedback_blurred(
         meas[:, n] = acc / n_sub
         v = -kappa_per_s * meas[:, n]
     return true, meas
+
+
+def simulate_ou_camera(
+    corner_frequency_hz: float,
+    diffusion_um2_per_s: float,
+    frame_s: float,
+    exposure_s: float,
+    n_frames: int,
+    seed: int,
+    n_sub: int = 20,
+) -> np.ndarray:
+    """Camera samples of an OU process ``dx = −2π f_c x dt + √(2D) dW``.
+
+    The path is drawn exactly (AR(1) with ``ρ = e^{−λ dt}``) on a fine grid of ``dt =
+    exposure/n_sub`` (``frame/n_sub`` without exposure), started in the stationary state; each
+    sample is the trapezoid average of the path over the exposure ``[t_n − t_e, t_n]`` (the
+    instantaneous ``x(t_n)`` for ``t_e = 0``). ``frame_s`` must be a multiple of ``dt``.
+    """
+    dt = (exposure_s if exposure_s > 0 else frame_s) / n_sub
+    per_frame = int(round(frame_s / dt))
+    if abs(per_frame * dt - frame_s) > 1e-9 * frame_s:
+        raise ValueError("frame_s must be a multiple of exposure_s/n_sub")
+    lam = 2 * np.pi * corner_frequency_hz
+    var = diffusion_um2_per_s / lam
+    path = simulate_ou_fine(1 / lam, var, dt, n_frames * per_frame + 1, seed)[0]
+    ends = per_frame * np.arange(1, n_frames + 1)
+    if exposure_s == 0:
+        return path[ends]
+    w = np.ones(n_sub + 1)
+    w[[0, -1]] = 0.5
+    w /= w.sum()
+    idx = ends[:, None] - n_sub + np.arange(n_sub + 1)[None, :]
+    return path[idx] @ w

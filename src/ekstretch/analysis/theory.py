@@ -66,6 +66,7 @@ __all__ = [
     "continuous_delay_variance_um2",
     "discrete_trap_model",
     "exact_feedback_alpha",
+    "exposure_lag_factor",
     "feedback_floor_sigma_um",
     "feedback_gain_limits_V_per_um",
     "max_confinable_diffusion_um2_per_s",
@@ -557,6 +558,21 @@ def motion_blur_factor(exposure_s: npt.ArrayLike, relaxation_time_s: npt.ArrayLi
     # S(β) = 2 Σ_j (−β)^j/(j + 2)!, truncated at j = 9 (error < 1e-17 for β < 0.1)
     series = sum(2.0 * (-beta) ** j / math.factorial(j + 2) for j in range(10))
     return _out(np.where(small, series, exact))
+
+
+def exposure_lag_factor(beta: npt.ArrayLike) -> Any:
+    """``B(β) = (sinh(β/2)/(β/2))²``: lag-k ≥ 1 autocovariance of an exposure-averaged OU
+    process relative to the instantaneous one, ``C_X(k t_s) = B(λ t_e) σ² e^{−λ k t_s}`` for
+    ``t_e ≤ t_s`` (two exposure windows do not overlap). ``B → 1 + β²/12`` for short
+    exposures. Broadcasting; ``β ≥ 0``."""
+    b = np.asarray(beta, dtype=float)
+    if np.any(b < 0):
+        raise ValueError("need beta >= 0")
+    h = 0.5 * b
+    small = h < 1e-3
+    hs = np.where(small, 1.0, h)
+    ratio = np.where(small, 1.0 + h * h / 6.0 + h**4 / 120.0, np.sinh(hs) / hs)
+    return _out(ratio**2)
 
 
 def blur_corrected_variance(

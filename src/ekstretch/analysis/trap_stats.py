@@ -29,12 +29,14 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import curve_fit
 
+from ekstretch.analysis.fitting import FitResult, checked, failed
 from ekstretch.analysis.theory import DEFAULT_TEMPERATURE_K, motion_blur_factor, thermal_energy_J
 
 __all__ = [
     "GaussianFit",
     "TrapStatistics",
     "autocovariance",
+    "diffusion_from_increments",
     "first_escape_index",
     "first_escape_time_s",
     "fit_displacement_histogram",
@@ -343,3 +345,209 @@ def trap_statistics(
         temperature_K=float(temperature_K),
         about=about,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Diffusion coefficient of a controlled trajectory
+# ---------------------------------------------------------------------------------------------
+
+DIFFUSION_STDERR_METHOD = (
+    "standard error of the mean of the per-increment terms, from their autocovariance up to "
+    "lag 3 (neighbouring increments share an exposure)"
+)
+_REGULAR_STEP_TOLERANCE = 0.05  # relative deviation of Δt from the frame time still "regular"
+_MIN_INCREMENTS = 20
+
+
+def _expm1_over(z: float, y: npt.NDArray[np.float64] | float) -> npt.NDArray[np.float64]:
+    """``(e^{z y} − 1)/z`` (→ ``y`` for ``z = 0``), stable for small ``z y``."""
+    y = np.asarray(y, dtype=float)
+    return y.copy() if z == 0 else np.expm1(z * y) / z
+
+
+def _gauss_pieces(edges: list[float], n: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights over consecutive intervals of ``edges``."""
+    u, w = np.polynomial.legendre.leggauss(n)
+    nodes, weights = [], []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        if b > a:
+            nodes.append(0.5 * (b - a) * u + 0.5 * (a + b))
+            weights.append(0.5 * (b - a) * w)
+    if not nodes:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(nodes), np.concatenate(weights)
+
+
+def _increment_noise_factors(rate: float, frame_s: float, exposure_s: float) -> tuple[float, float]:
+    """``(v₀, v₁)`` with ``Var ξ_n = D v₀`` and ``Cov(ξ_n, ξ_{n+1}) = D v₁`` for the residual
+    ``ξ_n = X_{n+1} − a X_n − (deterministic part)`` of exposure-averaged positions.
+
+    ``ξ_n = √(2D) ∫ h(t_{n+1} − r) dW(r)`` with ``h(τ) = (1/t_e) ∫ e^{ε̇(τ − s)} ds`` over
+    ``s ∈ [max(0, τ − t_s), min(t_e, τ)]``; ``v₀ = 2∫h²``, ``v₁ = 2∫h(τ)h(τ + t_s)dτ``.
+    For ε̇ = 0: ``v₀ = 2(t_s − t_e/3)``, ``v₁ = t_e/3``.
+    """
+    ts, te = frame_s, exposure_s
+    if te == 0:
+        return 2.0 * float(_expm1_over(2.0 * rate, ts)), 0.0
+
+    def h(tau: np.ndarray) -> np.ndarray:
+        lo = np.maximum(0.0, tau - ts)
+        hi = np.minimum(te, tau)
+        return np.exp(rate * (tau - hi)) * _expm1_over(rate, np.maximum(hi - lo, 0.0)) / te
+
+    nodes, weights = _gauss_pieces([0.0, te, ts, ts + te])
+    v0 = 2.0 * float(np.sum(weights * h(nodes) ** 2))
+    nodes, weights = _gauss_pieces([0.0, te])
+    v1 = 2.0 * float(np.sum(weights * h(nodes) * h(nodes + ts)))
+    return v0, v1
+
+
+def _velocity_weights(
+    rate: float, frame_s: float, exposure_s: float, delay_s: float
+) -> dict[int, float]:
+    """Weights ``W_j`` of the velocities ``u_{n+j}`` in ``X_{n+1} − a X_n``.
+
+    The velocity computed from frame ``k`` acts during ``[t_k + δ, t_{k+1} + δ)``. With
+    ``X_n`` the mean of ``x`` over ``[t_n − t_e, t_n]``, ``X_{n+1} − a X_n = Σ_j W_j u_{n+j} +
+    ξ_n`` with ``W_j = (1/t_e) ∫₀^{t_e} ds ∫ e^{ε̇(t_s − s − r)} dr`` over
+    ``r ∈ [−s, t_s − s) ∩ [j t_s + δ, (j + 1) t_s + δ)`` (times relative to ``t_n``).
+    ``Σ_j W_j = (a − 1)/ε̇``.
+    """
+    ts, te = frame_s, exposure_s
+    j_min = math.floor((-te - delay_s) / ts) - 1
+    j_max = math.ceil((ts - delay_s) / ts) + 1
+    out: dict[int, float] = {}
+    for j in range(j_min, j_max + 1):
+        b0, b1 = j * ts + delay_s, (j + 1) * ts + delay_s
+        if te == 0:
+            p, q = max(0.0, b0), min(ts, b1)
+            w = float(np.exp(rate * (ts - q)) * _expm1_over(rate, q - p)) if q > p else 0.0
+        else:
+            kinks = sorted({0.0, te, *(min(max(v, 0.0), te) for v in (-b0, -b1, ts - b0,
+                                                                        ts - b1))})
+            s, ws = _gauss_pieces(kinks)
+            p = np.maximum(-s, b0)
+            q = np.minimum(ts - s, b1)
+            inner = np.where(q > p, np.exp(rate * (ts - s - q)) *
+                             _expm1_over(rate, np.maximum(q - p, 0.0)), 0.0)
+            w = float(np.sum(ws * inner)) / te
+        if w != 0.0:
+            out[j] = w
+    return out
+
+
+def _mean_and_stderr(values: np.ndarray, index: np.ndarray, max_lag: int = 3) -> tuple[float,
+                                                                                       float]:
+    """Mean of ``values`` (at integer positions ``index``) and its standard error from the
+    autocovariance at lags 0..max_lag (pairs present in ``index`` only)."""
+    n = values.size
+    m = float(np.mean(values))
+    d = values - m
+    pos = {int(i): k for k, i in enumerate(index)}
+    var_sum = float(d @ d) / n
+    for lag in range(1, max_lag + 1):
+        pairs = [(k, pos[int(i) + lag]) for k, i in enumerate(index) if int(i) + lag in pos]
+        if pairs:
+            a, b = np.array(pairs).T
+            var_sum += 2.0 * float(d[a] @ d[b]) / n
+    return m, math.sqrt(max(var_sum, 0.0) / n)
+
+
+def diffusion_from_increments(
+    t_s: npt.ArrayLike,
+    x_um: npt.ArrayLike,
+    v_diff_V: npt.ArrayLike,
+    strain_rate_per_s: float,
+    drift_um_per_s_per_V: float,
+    frame_s: float,
+    exposure_s: float,
+    delay_frames: float,
+    localization_noise: bool = False,
+) -> FitResult:
+    """Diffusion coefficient (µm²/s) of a trajectory under known applied motion.
+
+    Model (``control/predictive.py``, ``DESIGN.md``): ``dx = (ε̇ x + u) dt + √(2D) dW`` with
+    ``u = −c·(V1 − V2)/2`` (``c`` = ``drift_um_per_s_per_V``, ``v_diff_V`` = the recorded
+    ``(V1 − V2)/2`` per frame), the voltages recorded with frame ``k`` acting during
+    ``[t_k + δ, t_{k+1} + δ)``, ``δ = delay_frames × frame_s`` (0: from the end of the
+    exposure; 1: the paper's one-frame latency; fractional values allowed, e.g. readout +
+    processing), and ``X_n`` the mean of ``x`` over the exposure ``[t_n − t_e, t_n]``.
+
+    Exactly, ``X_{n+1} − e^{ε̇ t_s} X_n = Σ_j W_j u_{n+j} + ξ_n`` (strain flow and the
+    commanded drift integrated over the exposure windows; :func:`_velocity_weights`), with
+    ``Var ξ_n = D v₀`` and ``Cov(ξ_n, ξ_{n+1}) = D v₁`` (:func:`_increment_noise_factors`;
+    for ε̇ = 0 the classic ``2D(t_s − t_e/3)`` and ``D t_e/3``). Estimators:
+
+    * ``localization_noise=False``: ``D = ⟨r²⟩/v₀`` over the residuals ``r_n``;
+    * ``True``: white localisation noise of variance σ² adds ``σ²(1 + a²)`` to ``⟨r_n²⟩`` and
+      ``−aσ²`` to ``⟨r_n r_{n+1}⟩``; both equations are solved for ``D`` and σ²
+      (``localization_variance_um2``) — unbiased with noise, about 1.5× the error without.
+
+    Only increments whose frames are consecutive with ``|Δt − t_s| ≤ 5 %`` of ``t_s`` and with
+    finite positions and voltages for every velocity that acts in them are used. ε̇ is taken
+    constant (no clamping of the voltages). Uncertainty: :data:`DIFFUSION_STDERR_METHOD`.
+    Failed (with the reason) for fewer than 20 usable increments, a non-positive ``D`` or an
+    error not smaller than ``D``.
+    """
+    t = _as_1d(t_s, "t_s")
+    x = _as_1d(x_um, "x_um")
+    v = _as_1d(v_diff_V, "v_diff_V")
+    method = DIFFUSION_STDERR_METHOD
+    if not (t.shape == x.shape == v.shape):
+        raise ValueError("t_s, x_um and v_diff_V must have the same length")
+    for name, val in (("strain_rate_per_s", strain_rate_per_s),
+                      ("drift_um_per_s_per_V", drift_um_per_s_per_V)):
+        if not math.isfinite(val):
+            raise ValueError(f"{name} must be finite, got {val}")
+    if not (math.isfinite(frame_s) and frame_s > 0):
+        raise ValueError("frame_s must be finite and > 0")
+    if not (math.isfinite(exposure_s) and 0 <= exposure_s <= frame_s * (1 + 1e-9)):
+        raise ValueError("need 0 <= exposure_s <= frame_s")
+    if not (math.isfinite(delay_frames) and delay_frames >= 0):
+        raise ValueError("delay_frames must be finite and >= 0")
+    te = min(float(exposure_s), frame_s)
+    rate = float(strain_rate_per_s)
+    a = math.exp(rate * frame_s)
+    weights = _velocity_weights(rate, frame_s, te, delay_frames * frame_s)
+    v0, v1 = _increment_noise_factors(rate, frame_s, te)
+    n = x.size
+    if n < 2:
+        return failed("fewer than 2 samples", method)
+    # rows i, i+1 are neighbouring frames when Δt ≈ t_s; a run id changes at every gap
+    regular = np.abs(np.diff(t) - frame_s) <= _REGULAR_STEP_TOLERANCE * frame_s
+    run = np.concatenate([[0], np.cumsum(~regular)])
+    u = -float(drift_um_per_s_per_V) * v
+    det = np.zeros(n - 1)
+    usable = np.isfinite(x[:-1]) & np.isfinite(x[1:]) & regular
+    idx = np.arange(n - 1)
+    for j, w in weights.items():
+        k = idx + j
+        inside = (k >= 0) & (k < n)
+        kk = np.clip(k, 0, n - 1)
+        same = inside & (run[kk] == run[idx]) & np.isfinite(u[kk])
+        usable &= same
+        det += np.where(same, w * np.where(np.isfinite(u[kk]), u[kk], 0.0), 0.0)
+    with np.errstate(invalid="ignore"):
+        r = x[1:] - a * x[:-1] - det
+    good = np.flatnonzero(usable)
+    if good.size < _MIN_INCREMENTS:
+        return failed(f"only {good.size} usable increments (need {_MIN_INCREMENTS})", method)
+    rg = r[good]
+    method = f"{method}; {good.size} increments"
+    if not localization_noise:
+        msq, msq_err = _mean_and_stderr(rg**2, good)
+        d = msq / v0
+        return checked({"diffusion_um2_per_s": d}, {"diffusion_um2_per_s": msq_err / v0},
+                       method, positive=("diffusion_um2_per_s",))
+    nxt = {int(i) for i in good}
+    pair = np.array([i for i in good if int(i) + 1 in nxt], dtype=np.int64)
+    if pair.size < _MIN_INCREMENTS:
+        return failed(f"only {pair.size} pairs of neighbouring increments (need "
+                      f"{_MIN_INCREMENTS})", method)
+    r0, r1 = r[pair], r[pair + 1]
+    den = a * v0 + (1.0 + a * a) * v1
+    d, d_err = _mean_and_stderr((a * r0 * r0 + (1.0 + a * a) * r0 * r1) / den, pair)
+    s2, s2_err = _mean_and_stderr((v1 * r0 * r0 - v0 * r0 * r1) / den, pair)
+    return checked({"diffusion_um2_per_s": d, "localization_variance_um2": s2},
+                   {"diffusion_um2_per_s": d_err, "localization_variance_um2": s2_err},
+                   method, positive=("diffusion_um2_per_s",))

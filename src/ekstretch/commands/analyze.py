@@ -89,16 +89,95 @@ def _human(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _fit_line(name: str, fit: dict[str, Any], keys: tuple[tuple[str, str, str], ...]) -> str:
+    if not fit.get("ok"):
+        return f"  {name:<34} failed: {fit.get('reason')}"
+    parts = []
+    for key, label, unit in keys:
+        v, e = fit.get(key), fit.get(f"{key}_err")
+        if v is not None:
+            parts.append(f"{label} {_fmt(v)} ± {_fmt(e)} {unit}".rstrip())
+    return f"  {name:<34} " + ", ".join(parts)
+
+
+def _trace_human(d: dict[str, Any]) -> str:
+    ts = d["timestamps"]
+    lines = [f"trace: {d['source']} ({d['n_samples']} samples, {d['frame_s'] * 1e3:.4g} ms "
+             f"steps, {_fmt(d['duration_s'])} s, {d['temperature_K']:.5g} K)"]
+    for note in d["notes"]:
+        lines.append(f"  warning: {note}")
+    lines.append(f"  time stamps: {ts['method']} — {ts['reason']}")
+    if ts.get("n_interpolated_in_gaps"):
+        lines.append(f"  warning: {ts['n_interpolated_in_gaps']} grid points interpolated "
+                     "across gaps longer than 1.5 steps")
+    lines.append(f"  blur correction: {d['blur_correction']}")
+    psd_keys = (("corner_frequency_hz", "f_c", "Hz"), ("diffusion_um2_per_s", "D", "µm²/s"),
+                ("stiffness_nN_per_m", "k", "nN/m"))
+    for axis in ("x", "y"):
+        a = d.get(axis)
+        if a is None:
+            continue
+        lines.append(f" {axis}: σ = {_fmt(a['sigma_um'])} µm, mean {_fmt(a['mean_um'])} µm")
+        lines.append(_fit_line("stiffness, equipartition", a["equipartition"],
+                               (("stiffness_nN_per_m", "k", "nN/m"),)))
+        if "equipartition_blur_corrected" in a:
+            e = a["equipartition_blur_corrected"]
+            lines.append(f"  {'  blur-corrected':<34} k {_fmt(e.get('stiffness_nN_per_m'))} "
+                         f"nN/m (S = {_fmt(e.get('blur_factor'))})" if e["ok"] else
+                         f"  {'  blur-corrected':<34} failed: {e['reason']}")
+        lines.append(_fit_line("PSD fit, no blur correction", a["psd_fit"], psd_keys))
+        if "psd_fit_blur_corrected" in a:
+            lines.append(_fit_line("PSD fit, blur-corrected", a["psd_fit_blur_corrected"],
+                                   psd_keys))
+    r = d["recommended"]
+    lines.append(f"  use: {r['method']}: k = {_fmt(r['stiffness_x_nN_per_m'])} nN/m, "
+                 f"f_c = {_fmt(r['corner_frequency_x_hz'])} Hz, "
+                 f"D = {_fmt(r['diffusion_x_um2_per_s'])} µm²/s"
+                 + (f" (failed: {r['reason']})" if r["reason"] else ""))
+    return "\n".join(lines)
+
+
+def _analyze_table(path: str, exposure_ms: float | None, frame_ms: float | None,
+                   temperature_K: float, radius_um: float, latency_ms: float | None,
+                   nperseg: int) -> dict[str, Any]:
+    from ekstretch.analysis.traces import analyze_trace, read_trace
+
+    try:
+        trace = read_trace(path, frame_ms=frame_ms)
+        return analyze_trace(trace, temperature_K=temperature_K,
+                             exposure_s=None if exposure_ms is None else exposure_ms / 1e3,
+                             nperseg=nperseg, confinement_radius_um=radius_um,
+                             latency_s=None if latency_ms is None else latency_ms / 1e3)
+    except ValueError as exc:  # TraceInputError and any invalid argument
+        raise click.ClickException(str(exc)) from None
+
+
 @click.command()
 @click.argument("path", type=click.Path(exists=True))
 @_analysis_options
+@click.option("--temperature-K", "temperature_K", type=float, default=None,
+              help="Tables: temperature for k_BT, K (0 < T ≤ 1000) [default: 293.15]. Run "
+                   "folders use their settings.")
 @click.option("--json", "as_json", is_flag=True, help="Print the numbers as JSON.")
 def analyze(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
-            conformation_fraction, as_json) -> None:
-    """Analyse a run folder (trap, sweep, stretch) or a trajectory table (CSV/Parquet with
-    t_s, x_um[, y_um]): positional RMS, stiffness (with the motion-blur correction),
-    confinement estimate; gain-sweep spectra, γ_eff fit and instability gain; extension
-    times and conformations."""
+            conformation_fraction, temperature_K, as_json) -> None:
+    """Analyse a run folder (trap, sweep, stretch) or a trajectory table (CSV/TSV/Parquet with
+    t_s, x_um[, y_um], or one column of x_um with --frame-ms): positional RMS, stiffness
+    (equipartition and from the PSD fit, with the motion-blur correction), corner frequency,
+    diffusion coefficient, confinement estimate; gain-sweep spectra, γ_eff fit and
+    instability gain; extension times and conformations."""
+    if Path(path).is_file():
+        from ekstretch.analysis.theory import DEFAULT_TEMPERATURE_K
+
+        d = _analyze_table(path, exposure_ms, frame_ms,
+                           DEFAULT_TEMPERATURE_K if temperature_K is None else temperature_K,
+                           radius_um, latency_ms, nperseg)
+        d = {"path": str(Path(path)), **d}
+        click.echo(json.dumps(d, indent=2, allow_nan=False) if as_json else _trace_human(d))
+        return
+    if temperature_K is not None:
+        raise click.ClickException("--temperature-K applies to trace tables; a run folder "
+                                   "uses the temperature in its settings.json")
     ds, summary = _load_and_analyze(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg,
                                     no_conformations, conformation_fraction,
                                     progress=not as_json)
