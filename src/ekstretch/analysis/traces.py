@@ -39,6 +39,7 @@ __all__ = [
     "Trace",
     "TraceInputError",
     "analyze_trace",
+    "check_temperature_K",
     "read_trace",
     "regular_samples",
 ]
@@ -411,6 +412,14 @@ def _json_safe(v: Any) -> Any:
     return v
 
 
+def check_temperature_K(temperature_K: float, source: str = "trace") -> None:
+    """``TraceInputError`` unless ``0 < T ≤ 1000`` K and finite."""
+    if not (isinstance(temperature_K, int | float) and math.isfinite(temperature_K)
+            and 0 < temperature_K <= 1000):
+        raise TraceInputError(f"{source}: temperature must be within (0, 1000] K, got "
+                              f"{temperature_K}")
+
+
 def analyze_trace(
     trace: Trace,
     temperature_K: float = theory.DEFAULT_TEMPERATURE_K,
@@ -437,10 +446,7 @@ def analyze_trace(
     Raises :class:`TraceInputError` for invalid arguments.
     """
     src = trace.source
-    if not (isinstance(temperature_K, int | float) and math.isfinite(temperature_K)
-            and 0 < temperature_K <= 1000):
-        raise TraceInputError(f"{src}: temperature must be within (0, 1000] K, got "
-                              f"{temperature_K}")
+    check_temperature_K(temperature_K, src)
     if not (isinstance(nperseg, int) and nperseg >= 8):
         raise TraceInputError(f"{src}: nperseg must be an integer >= 8, got {nperseg}")
     cols = {"x_um": trace.x_um}

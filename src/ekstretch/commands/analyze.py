@@ -140,9 +140,10 @@ def _trace_human(d: dict[str, Any]) -> str:
 def _analyze_table(path: str, exposure_ms: float | None, frame_ms: float | None,
                    temperature_K: float, radius_um: float, latency_ms: float | None,
                    nperseg: int) -> dict[str, Any]:
-    from ekstretch.analysis.traces import analyze_trace, read_trace
+    from ekstretch.analysis.traces import analyze_trace, check_temperature_K, read_trace
 
     try:
+        check_temperature_K(temperature_K, Path(path).name)
         trace = read_trace(path, frame_ms=frame_ms)
         return analyze_trace(trace, temperature_K=temperature_K,
                              exposure_s=None if exposure_ms is None else exposure_ms / 1e3,
