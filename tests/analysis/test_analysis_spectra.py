@@ -158,3 +158,91 @@ def test_paper_procedure_on_exact_trap_predicts_instability() -> None:
     assert res.slope_per_s_per_V_per_um < 0
     assert res.instability_gain_V_per_um == pytest.approx(exact, rel=0.10)
     assert res.reference.natural_frequency_hz == pytest.approx(4.5, abs=0.3)
+
+
+# ------------------------------------------------------------------ fits that refuse nonsense
+
+
+def test_oscillator_fit_of_a_lorentzian_is_failed_not_a_number() -> None:
+    """An over-damped (Lorentzian) spectrum determines only A/γ and ω0²/γ: the paper's
+    oscillator fit must say so instead of returning ω0 far above Nyquist (the 20-s sweep that
+    printed 1121 Hz and 2.8e6 1/s)."""
+    p = sp.aliased_lorentzian_psd_um2_per_hz(FREQ, 2.0, 2.8, FRAME_S)
+    rng = np.random.default_rng(0)
+    for k in (1, 3):
+        noisy = p if k == 1 else p * rng.gamma(k, 1 / k, p.size)
+        fit = sp.fit_damped_oscillator(sp.PowerSpectrum(FREQ, noisy, FRAME_S, k))
+        assert not fit.ok and fit.reason
+        assert math.isnan(fit.omega0_rad_per_s) and math.isnan(fit.gamma_eff_per_s)
+        assert fit.result.params == {}
+
+
+def test_oscillator_fit_reports_errors_for_every_parameter() -> None:
+    spec = model_spectrum(11.1, noise_segments=20, seed=3)[0]
+    fit = sp.fit_damped_oscillator(spec)
+    assert fit.ok
+    for k in ("amplitude", "omega0_rad_per_s", "gamma_eff_per_s", "natural_frequency_hz"):
+        assert 0 < fit.result.stderr[k] < fit.result.params[k]
+    assert fit.result.method
+
+
+def test_gain_sweep_with_failed_reference_raises_or_reports_failure() -> None:
+    lorentz = sp.PowerSpectrum(FREQ, sp.aliased_lorentzian_psd_um2_per_hz(FREQ, 2.0, 2.8,
+                                                                           FRAME_S), FRAME_S, 1)
+    spectra = [model_spectrum(g)[0] for g in GAINS[:-1]] + [lorentz]
+    with pytest.raises(sp.FitFailedError, match="reference fit at 11.1 V/µm failed"):
+        sp.fit_gain_sweep(spectra, GAINS)
+    res = sp.fit_gain_sweep(spectra, GAINS, raise_on_failure=False)
+    assert not res.ok and "search bound" in res.reason
+    assert math.isnan(res.instability_gain_V_per_um)
+    assert math.isnan(res.instability_gain_err_V_per_um)
+    assert np.all(np.isnan(res.gamma_eff_per_s))
+
+
+def test_instability_line_refuses_rising_damping_and_imprecise_intercepts() -> None:
+    g = np.array([2.0, 4.0, 6.0, 8.0])
+    rising = sp.instability_gain_fit(g, 10 + 2 * g)
+    assert not rising.ok and "does not fall" in rising.reason
+    assert math.isnan(rising.value("instability_gain_V_per_um"))
+    noisy = sp.instability_gain_fit(g, [30.0, 10.0, 35.0, 12.0])  # slope ≈ −2 ± 5
+    assert not noisy.ok
+    good = sp.instability_gain_fit(g, 40 * (1 - g / 13))
+    assert good.ok and good.params["instability_gain_V_per_um"] == pytest.approx(13)
+    two = sp.instability_gain_fit(g[:2], [30.0, 25.0], [1.0, 1.0])  # errors propagated
+    assert two.ok and two.stderr["instability_gain_V_per_um"] > 0
+
+
+def test_gain_sweep_error_includes_the_reference_uncertainty() -> None:
+    k = 20
+    spectra = [model_spectrum(g, k, seed=i)[0] for i, g in enumerate(GAINS)]
+    res = sp.fit_gain_sweep(spectra, GAINS)
+    ols_only = sp.instability_gain_fit(GAINS, res.gamma_eff_per_s, res.gamma_eff_err_per_s)
+    assert res.instability.ok and "central differences" in res.instability.method
+    assert res.instability_gain_err_V_per_um > ols_only.error("instability_gain_V_per_um")
+
+
+@pytest.mark.parametrize("exposure_s", [0.0, 0.02, FRAME_S])
+def test_lorentzian_fit_recovers_noise_free_model(exposure_s: float) -> None:
+    p = sp.blurred_lorentzian_psd_um2_per_hz(FREQ, 2.0, 2.8, FRAME_S, exposure_s)
+    fit = sp.fit_lorentzian_psd(sp.PowerSpectrum(FREQ, p, FRAME_S, 1), exposure_s)
+    assert fit.ok
+    assert fit.params["corner_frequency_hz"] == pytest.approx(2.8, rel=1e-6)
+    assert fit.params["diffusion_um2_per_s"] == pytest.approx(2.0, rel=1e-6)
+    assert fit.params["variance_um2"] == pytest.approx(2.0 / (2 * np.pi * 2.8), rel=1e-6)
+
+
+def test_lorentzian_fit_of_white_noise_fails_above_nyquist() -> None:
+    fit = sp.fit_lorentzian_psd(sp.PowerSpectrum(FREQ, np.full(FREQ.size, 0.1), FRAME_S, 1))
+    assert not fit.ok and "above" in fit.reason and "Nyquist" in fit.reason
+    assert math.isnan(fit.value("corner_frequency_hz"))
+
+
+def test_blurred_psd_model_matches_numerical_autocovariance() -> None:
+    """Lag factors of an exposure-averaged OU, by direct double integration."""
+    lam, te = 2 * np.pi * 2.8, 0.02
+    s = np.linspace(0, te, 801)
+    for k, expected in ((0, th.motion_blur_factor(te, 1 / lam)),
+                        (1, th.exposure_lag_factor(lam * te) * np.exp(-lam * FRAME_S))):
+        d = np.abs(s[:, None] - s[None, :] + k * FRAME_S)
+        num = np.trapezoid(np.trapezoid(np.exp(-lam * d), s, axis=1), s) / te**2
+        assert num == pytest.approx(expected, rel=1e-4)

@@ -169,7 +169,7 @@ def test_short_and_malformed_tables_give_one_line_errors(tmp_path) -> None:
     assert "line 11 has 8 fields, expected 3" in res.output
     (tmp_path / "names.csv").write_text("time,pos\n" + "\n".join(f"{i},{i}" for i in range(99)))
     res = _run(tmp_path / "names.csv")
-    assert "no x_um column" in res.output
+    assert "missing column(s) x_um" in res.output
     (tmp_path / "word.csv").write_text("t_s,x_um\n" + "\n".join(
         f"{i},{'abc' if i == 7 else i}" for i in range(99)))
     assert "line 9: x_um = 'abc' is not a number" in _run(tmp_path / "word.csv").output

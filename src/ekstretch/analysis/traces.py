@@ -131,7 +131,8 @@ def _parse_text(text: str, source: str) -> tuple[dict[str, FloatArray], list[str
         body = rows[1:]
         if "x_um" not in names:
             found = ", ".join(repr(h) for h in head[:8])
-            raise TraceInputError(f"{source}: no x_um column (header: {found}); {_EXPECTED}")
+            raise TraceInputError(f"{source}: missing column(s) x_um (header: {found}); "
+                                  f"{_EXPECTED}")
         for want in ("t_s", "x_um", "y_um", "phase"):
             if names.count(want) > 1:
                 raise TraceInputError(f"{source}: column {want} appears twice in the header")
@@ -172,7 +173,8 @@ def _parse_parquet(path: Path, source: str) -> tuple[dict[str, FloatArray], list
     df.columns = [str(c).strip().lower() for c in df.columns]
     if "x_um" not in df.columns:
         found = ", ".join(list(df.columns)[:8]) or "none"
-        raise TraceInputError(f"{source}: no x_um column (columns: {found}); {_EXPECTED}")
+        raise TraceInputError(f"{source}: missing column(s) x_um (columns: {found}); "
+                                  f"{_EXPECTED}")
     cols: dict[str, FloatArray] = {}
     for name in ("t_s", "x_um", "y_um"):
         if name in df.columns:
