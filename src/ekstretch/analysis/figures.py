@@ -162,9 +162,10 @@ def sweep_gamma_eff(summary: SweepSummary) -> Figure:
     fig = _fig(4.5, 3.0)
     ax = fig.add_subplot()
     fit = summary.fit
-    if fit is None:
-        ax.text(0.5, 0.5, summary.fit_error or "no fit", ha="center", va="center",
-                transform=ax.transAxes)
+    if fit is None or not getattr(fit, "ok", True):
+        why = summary.fit_error or getattr(fit, "reason", None) or "no fit"
+        ax.text(0.5, 0.5, f"γ_eff fit failed:\n{why}", ha="center", va="center",
+                transform=ax.transAxes, wrap=True, fontsize=8)
         ax.set_axis_off()
         return fig
     g = fit.gains_V_per_um

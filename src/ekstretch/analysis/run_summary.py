@@ -72,9 +72,10 @@ def hold_statistics(frames: pd.DataFrame, frame_s: float, exposure_s: float,
                     temperature_K: float, delay_frames: int) -> dict[str, Any]:
     """Trap statistics of the ``hold`` frames (µm, s, nN/m).
 
-    ``diffusion_um2_per_s`` comes from the x increments after removing the deterministic motion
-    (strain flow and the commanded drift from the recorded V1 − V2), corrected for exposure
-    averaging (increments of blurred Brownian positions have variance 2D(tₛ − tₑ/3)).
+    ``diffusion_um2_per_s`` (± ``diffusion_err_um2_per_s``) comes from the x increments with the
+    applied motion taken out — strain flow and the commanded drift from the recorded V1 − V2,
+    acting after each frame's recorded delay — corrected for exposure averaging
+    (:func:`ekstretch.analysis.trap_stats.diffusion_from_increments`).
     ``delay_frames``: 0 when the voltages recorded with frame n act from frame n on (``asap``),
     1 when they act one frame later (``frame`` timing).
     """
@@ -97,17 +98,20 @@ def hold_statistics(frames: pd.DataFrame, frame_s: float, exposure_s: float,
     out["stiffness_x_nN_per_m"] = (float(stiffness_nN_per_m(sx, temperature_K))
                                    if sx else None)
     out["diffusion_um2_per_s"] = None
-    if ok.sum() > 10:
+    if len(hold) > 10:
+        from ekstretch.analysis.trap_stats import diffusion_from_increments
+
+        if "delay_s" in hold and np.isfinite(hold["delay_s"]).any():
+            delay = float(np.nanmedian(hold["delay_s"].to_numpy(float))) / frame_s
+        else:
+            delay = float(delay_frames)
         dv = (hold["V1_V"].to_numpy(float) - hold["V2_V"].to_numpy(float)) / 2
-        d = int(delay_frames)
-        dx = np.diff(x)[d:]
-        dv = dv[: dv.size - 1 - d] if d else dv[:-1]
-        pred = (strain_rate_per_s * x[d:-1] - drift_um_per_s_per_V * dv) * frame_s
-        r = dx - pred
-        r = r[np.isfinite(r)]
-        if r.size > 10:
-            eff = max(frame_s - exposure_s / 3.0, 1e-12)
-            out["diffusion_um2_per_s"] = float(np.var(r) / (2 * eff))
+        fit = diffusion_from_increments(t, x, dv, strain_rate_per_s, drift_um_per_s_per_V,
+                                        frame_s, exposure_s, delay)
+        d = fit.to_dict()
+        out["diffusion_um2_per_s"] = d.get("diffusion_um2_per_s")
+        out["diffusion_err_um2_per_s"] = d.get("diffusion_um2_per_s_err")
+        out["diffusion_method"] = fit.method if fit.ok else f"failed: {fit.reason}"
     return out
 
 

@@ -45,6 +45,7 @@ FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
     "roi_y0_px": ("int64", "px"),
     "roi_w_px": ("int64", "px"),
     "roi_h_px": ("int64", "px"),
+    "delay_s": ("float64", "s"),
     "processing_us": ("float64", "us"),
     "control_path_us": ("float64", "us"),
     "true_id": ("int64", None),

@@ -378,6 +378,9 @@ class RunEngine:
             "control_path_us": path_us, "true_id": tid, "true_x_um": tx, "true_y_um": ty,
             "true_extension_um": te, "recording": bool(getattr(machine, "recording", False)),
             "exposure_s": frame.exposure_s,
+            "delay_s": (self.settings.frame_s if self.settings.timing == "frame" else
+                        frame.t_available_s - frame.t_exposure_end_s
+                        + self.settings.processing_s),
             "image": frame.image, "measurement": obs.measurement,
         }
         if cmd.record:
