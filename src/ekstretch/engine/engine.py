@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -43,6 +44,10 @@ FAILURE_REASONS = frozenset({"error", "camera_timeout", "voltage_limit", "proces
 
 INTERRUPT_REASONS = frozenset({"interrupted", "terminated"})
 """Stop reasons of a signal (exit code 130 / 143)."""
+
+SWITCH_INTERVAL_S = 2e-4
+"""The interpreter's thread switch interval during a run (default 5 ms): the longest a sink
+thread holding the GIL can keep the loop waiting."""
 
 
 @dataclass(frozen=True)
@@ -228,8 +233,12 @@ class RunEngine:
         ctrl = self.controller
         started = False
         closed_loop = False
+        switch = sys.getswitchinterval()
         try:
+            # a sink thread holding the GIL delays the loop by at most this much
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
             with terminating_signals():
+                machine.warmup()
                 roi = machine.initial_roi()
                 if roi is not None:
                     self.camera.set_roi(*roi)
@@ -349,6 +358,7 @@ class RunEngine:
             res.stop_reason, res.error = "error", f"{type(exc).__name__}: {exc}"
         finally:
             _safe_zero(self.output)
+            sys.setswitchinterval(switch)
             try:
                 self.camera.stop_sequence()
             except Exception:  # noqa: BLE001 - already shutting down

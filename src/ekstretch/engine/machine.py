@@ -86,6 +86,9 @@ class Machine:
         self.t_state_s += dt_s
 
     # ------------------------------------------------------------------ to override
+    def warmup(self) -> None:
+        """Run the compiled kernels once before the loop (no JIT on the first frames)."""
+
     def initial_roi(self) -> tuple[int, int, int, int] | None:
         """The camera ROI to set before the sequence starts (None: leave it)."""
         return None

@@ -63,6 +63,18 @@ class Follower:
         )
         self.search_roi: Roi = search.centred_on(*self.stagnation_index_px)
 
+    def warmup(self) -> None:
+        """Run search and tracking once on a blank frame (compiled kernels loaded before the
+        loop), then forget it."""
+        import numpy as np
+
+        img = np.zeros((64, 64), np.uint16)
+        img[30:34, 20:44] = 500
+        find_candidates(img, (32.0, 32.0), self.pixel_um, self.threshold)
+        self.tracker.reset((0.0, 0.0))
+        self.tracker.update(img, (0, 0))
+        self.tracker.reset()
+
     def to_search(self) -> None:
         """Forget the object and show the search frame."""
         self.tracker.reset()

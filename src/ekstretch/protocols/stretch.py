@@ -189,6 +189,10 @@ class StretchProtocol(Machine):
         self._push_sign = 1.0
         self.follower.to_search()
 
+    def warmup(self) -> None:
+        """Load the tracker's compiled kernels before the first frame."""
+        self.follower.warmup()
+
     def initial_roi(self) -> tuple[int, int, int, int] | None:
         """The search frame."""
         return self.follower.take_roi()

@@ -132,6 +132,10 @@ class TrapProtocol(Machine):
         self._misses = 0
         self.follower.to_search()
 
+    def warmup(self) -> None:
+        """Load the tracker's compiled kernels before the first frame."""
+        self.follower.warmup()
+
     def initial_roi(self) -> tuple[int, int, int, int] | None:
         """The search frame."""
         return self.follower.take_roi()
