@@ -102,7 +102,7 @@ def test_tune_proportional_on_twin_finds_the_optimum():
 
 def test_tuning_is_stored_in_the_calibration(tmp_path):
     from ekstretch.config import load_settings
-    from ekstretch.tracking.calibration import Calibration
+    from ekstretch.calibration import Calibration
 
     s = load_settings("bead190")
     cal = Calibration(
@@ -132,7 +132,7 @@ def test_tune_cli_predictive(tmp_path):
     from ekstretch.commands.tune import tune
     from ekstretch.config import load_settings
     from ekstretch.protocols.backend import make_instrument
-    from ekstretch.tracking.calibration import Calibration
+    from ekstretch.calibration import Calibration
 
     s = load_settings("bead190")
     ins = make_instrument(s)

@@ -23,7 +23,7 @@ from ekstretch.protocols.calibrate import (
     run_calibration,
     twin_tracer_settings,
 )
-from ekstretch.tracking.calibration import (
+from ekstretch.calibration import (
     Calibration,
     CalibrationError,
     VelocitySamples,

@@ -348,7 +348,7 @@ def tune_predictive(
 
 def with_tuning(calibration: Any, controller: str, result: dict[str, Any]) -> Any:
     """A copy of the calibration with ``result`` stored in ``extra["tuning"][controller]``
-    (the :class:`~ekstretch.tracking.calibration.Calibration` file format is unchanged)."""
+    (the :class:`~ekstretch.calibration.Calibration` file format is unchanged)."""
     extra = dict(getattr(calibration, "extra", None) or {})
     tuning = dict(extra.get("tuning") or {})
     tuning[controller] = {k: v for k, v in result.items() if k != "scan"}

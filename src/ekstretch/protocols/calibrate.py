@@ -35,7 +35,7 @@ from ekstretch import __version__
 from ekstretch.clock import Clock
 from ekstretch.config import Settings
 from ekstretch.hardware.base import Camera, VoltageOutput
-from ekstretch.tracking.calibration import (
+from ekstretch.calibration import (
     Calibration,
     CalibrationError,
     FlowFit,
