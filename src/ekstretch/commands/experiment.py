@@ -145,23 +145,34 @@ def fit_time_step(overrides: dict[str, Any], base: Settings) -> dict[str, Any]:
 
 def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
                        quiet: bool) -> Any:
-    """Load --calibration, or calibrate the instrument now (outputs at 0 V afterwards)."""
-    from ekstretch.tracking.calibration import Calibration
+    """Load --calibration, or calibrate the instrument now (outputs at 0 V afterwards).
+
+    On hardware (and the twin behind Micro-Manager): the instrument method with the sample in
+    the device (streak image + one held object, :func:`~ekstretch.protocols.calibrate_instrument.
+    calibrate_instrument`, at most 4 min). On the twin: tracer velocimetry on a separate tracer
+    sample of the same device (faster in wall time at equal accuracy; docs/calibration.md)."""
+    from ekstretch.calibration import Calibration
 
     if path is not None:
         try:
             return Calibration.load(path)
         except (OSError, ValueError) as exc:
             raise click.UsageError(f"cannot use --calibration {path}: {exc}") from None
-    from ekstretch.protocols.calibrate import calibrate_twin, run_calibration
-    from ekstretch.tracking.calibration import CalibrationError
+    from ekstretch.calibration import CalibrationError
+    from ekstretch.protocols.calibrate import calibrate_twin
+    from ekstretch.protocols.calibrate_instrument import (
+        CalibrationProgressBar,
+        calibrate_instrument,
+    )
 
     if not quiet:
         click.echo("calibrating (no --calibration given) …", err=True)
     try:
         if instrument.microscope is not None:  # the twin: calibrate on a tracer sample
             return calibrate_twin(settings)
-        return run_calibration(instrument.camera, instrument.output, instrument.clock, settings)
+        max_s = 240.0
+        return calibrate_instrument(instrument, settings, max_duration_s=max_s,
+                                    sinks=[CalibrationProgressBar(max_s, quiet)])
     except CalibrationError as exc:
         raise click.ClickException(
             f"calibration failed: {exc} (outputs at 0 V; check the sample and the field of "

@@ -1,4 +1,12 @@
-"""Calibration protocol: stagnation point, strain rate per volt and drift per volt.
+"""Calibration protocols: stagnation point, strain rate per volt and drift per volt.
+
+Two methods. On an instrument with the sample in it (no tracers, one object at a time):
+:func:`calibrate_instrument` / :class:`InstrumentPlan` (the run-engine protocols of
+:mod:`ekstretch.protocols.calibrate_instrument`: streak image + one held object). On the twin
+with a dense tracer sample: :func:`run_calibration` (this module; tracer velocimetry), used
+by :func:`calibrate_twin`. :func:`truth_calibration` gives the twin's exact values.
+
+The tracer-velocimetry protocol:
 
 Runs over the :class:`~ekstretch.hardware.base.Camera` and
 :class:`~ekstretch.hardware.base.VoltageOutput` interfaces, so the same code drives the twin
@@ -32,9 +40,6 @@ import numpy as np
 import pandas as pd
 
 from ekstretch import __version__
-from ekstretch.clock import Clock
-from ekstretch.config import Settings
-from ekstretch.hardware.base import Camera, VoltageOutput
 from ekstretch.calibration import (
     Calibration,
     CalibrationError,
@@ -49,13 +54,22 @@ from ekstretch.calibration import (
     link_tracks,
     velocity_samples,
 )
+from ekstretch.clock import Clock
+from ekstretch.config import Settings
+from ekstretch.hardware.base import Camera, VoltageOutput
+from ekstretch.protocols.calibrate_instrument import InstrumentPlan, calibrate_instrument
 
 __all__ = [
     "CalibrationPlan",
+    "InstrumentPlan",
     "ProgressCallback",
     "analyse_calibration",
+    "calibrate_instrument",
+    "calibrate_twin",
     "run_calibration",
+    "truth_calibration",
     "twin_tracer_settings",
+    "write_truth_calibration",
 ]
 
 ProgressCallback = Callable[[str, float], None]

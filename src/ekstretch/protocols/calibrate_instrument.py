@@ -778,8 +778,8 @@ class CalibrationProgressBar:
         from tqdm import tqdm
 
         self.bar = tqdm(total=round(max_duration_s), unit="s", desc="calibrate",
-                        disable=disable, leave=False,
-                        bar_format="{desc}: {n:.0f}/{total:.0f} s |{bar}| {postfix}")
+                        disable=disable, leave=False, mininterval=0.5,
+                        bar_format="{desc}: {n:.0f}/{total:.0f} s |{bar}|{postfix}")
         self._t0: float | None = None
         self._n = 0.0
         self._state = ""
