@@ -101,8 +101,8 @@ def test_tune_proportional_on_twin_finds_the_optimum():
 
 
 def test_tuning_is_stored_in_the_calibration(tmp_path):
-    from ekstretch.config import load_settings
     from ekstretch.calibration import Calibration
+    from ekstretch.config import load_settings
 
     s = load_settings("bead190")
     cal = Calibration(
@@ -129,10 +129,10 @@ def test_tuning_is_stored_in_the_calibration(tmp_path):
 
 
 def test_tune_cli_predictive(tmp_path):
+    from ekstretch.calibration import Calibration
     from ekstretch.commands.tune import tune
     from ekstretch.config import load_settings
     from ekstretch.protocols.backend import make_instrument
-    from ekstretch.calibration import Calibration
 
     s = load_settings("bead190")
     ins = make_instrument(s)
@@ -153,3 +153,14 @@ def test_tune_cli_predictive(tmp_path):
     tuned = Calibration.load(out / "calibration.json")
     assert tuned.extra["tuning"]["predictive"]["object"] == "bead190"
     assert tuned.stagnation_px == pytest.approx(cal.stagnation_px)
+    # the holds are segments of one run folder (identification, verification)
+    from ekstretch.data.reader import open_run
+
+    run = open_run(out)
+    assert run.run_kind == "tune" and run.stop is not None
+    purposes = [d["data"]["purpose"] for d in run.of_kind("event", "segment_start")]
+    assert purposes == ["identification", "verification"]
+    assert set(run.frames["segment"]) == {0, 1}
+    assert (run.frames[run.frames["segment"] == 0]["state"] == "hold").any()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["holds"] == 2 and summary["run_kind"] == "tune"

@@ -12,17 +12,6 @@ import pytest
 from click.testing import CliRunner
 from scipy import ndimage
 
-from ekstretch.commands.calibrate import calibrate
-from ekstretch.config import load_settings
-from ekstretch.hardware.base import CameraTimeout
-from ekstretch.hardware.sim import SimCamera, SimVoltageOutput
-from ekstretch.physics.microscope import SimulatedMicroscope
-from ekstretch.protocols.calibrate import (
-    CalibrationPlan,
-    analyse_calibration,
-    run_calibration,
-    twin_tracer_settings,
-)
 from ekstretch.calibration import (
     Calibration,
     CalibrationError,
@@ -33,6 +22,17 @@ from ekstretch.calibration import (
     fit_streak_stagnation,
     link_tracks,
     velocity_samples,
+)
+from ekstretch.commands.calibrate import calibrate
+from ekstretch.config import load_settings
+from ekstretch.hardware.base import CameraTimeout
+from ekstretch.hardware.sim import SimCamera, SimVoltageOutput
+from ekstretch.physics.microscope import SimulatedMicroscope
+from ekstretch.protocols.calibrate import (
+    CalibrationPlan,
+    analyse_calibration,
+    run_calibration,
+    twin_tracer_settings,
 )
 
 
@@ -397,16 +397,17 @@ def test_twin_tracer_settings_raise_only():
 
 
 # ============================================================================ command
-def test_cli_calibrate_refuses_then_forces(tmp_path):
+def test_cli_calibrate_tracer_refuses_then_forces(tmp_path):
     out = tmp_path / "cal"
     out.mkdir()
     (out / "calibration.json").write_text("{}")
     runner = CliRunner()
-    r = runner.invoke(calibrate, ["--out", str(out), "--seed", "2"])
+    r = runner.invoke(calibrate, ["--tracer", "--out", str(out), "--seed", "2"])
     assert r.exit_code == 2 and "--force" in r.output
-    r = runner.invoke(calibrate, ["--out", str(out), "--voltage", "300"])
+    r = runner.invoke(calibrate, ["--tracer", "--out", str(out), "--voltage", "300"])
     assert r.exit_code == 2 and "--voltage" in r.output
-    r = runner.invoke(calibrate, ["--out", str(out), "--seed", "2", "--force", "--json"])
+    r = runner.invoke(calibrate, ["--tracer", "--out", str(out), "--seed", "2", "--force",
+                                  "--json"])
     assert r.exit_code == 0, r.output
     printed = json.loads(r.output)
     cal = Calibration.load(out / "calibration.json")

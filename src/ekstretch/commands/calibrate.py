@@ -163,7 +163,10 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
         raise click.ClickException(f"calibration failed: {failure} (outputs at 0 V; the run so "
                                    f"far is in {out_dir})")
     cal.to_json(out_dir / "calibration.json")
-    summary.update(calibrated=True, **_cal_fields(cal))
+    # the calibration succeeded: a segment the camera ended (and that was started again) is
+    # reported per segment, not as the run's failure
+    summary.update(calibrated=True, stop_reason="completed", error=None,
+                   segment_stop_reasons=[r.stop_reason for r in res.results], **_cal_fields(cal))
     if truth is not None:
         summary.update(_truth_fields(cal, truth))
     lines = [_describe(cal, experiment_s, wall)]

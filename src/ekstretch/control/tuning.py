@@ -15,6 +15,13 @@ Units: µm, s, V. Two pieces:
   adaptive predictive controller and read back its converged strain-rate and drift
   coefficients, with D rescaled from the innovation variance.
 
+Each hold is a trap protocol run on the run engine through a *hold function*
+``hold(params, controller, timing, info) → summary``: :func:`memory_hold` keeps the records in
+memory (tests, notebooks); :class:`SegmentedHolds` runs each hold as one segment of an
+:class:`~ekstretch.engine.run.ExperimentRun` (``ekstretch tune`` writes a run folder with one
+segment per tuning hold, like ``ekstretch sweep``), and computes its summary from the
+segment's frame records.
+
 Results are stored in the calibration's ``extra["tuning"][controller]`` (see
 :func:`with_tuning`), which the trap and sweep commands read back.
 """
@@ -32,8 +39,16 @@ from scipy.optimize import minimize_scalar
 
 from ekstretch.control.predictive import segment_transition
 
+HoldFunction = Callable[[Any, Any, str, dict[str, Any]], dict[str, Any]]
+"""``hold(trap_params, controller, timing, info) → summary`` of one tuning hold: the hold
+statistics of :func:`ekstretch.analysis.run_summary.hold_statistics` plus ``stop_reason``,
+``error``, ``frames``; ``info`` names the hold (``label``, ``gain_V_per_um``)."""
+
 __all__ = [
+    "HoldFunction",
+    "SegmentedHolds",
     "asap_delay_s",
+    "memory_hold",
     "proportional_optimum_theory",
     "proportional_sigma_theory",
     "tune_predictive",
@@ -189,6 +204,7 @@ def tune_proportional(
     hold_s: float = 15.0,
     factors: Sequence[float] = (0.55, 0.7, 0.85, 1.0, 1.15, 1.3),
     progress: Callable[[str], None] | None = None,
+    hold: HoldFunction | None = None,
 ) -> dict[str, Any]:
     """Pick the P gain that minimises the measured σx on a trapped object.
 
@@ -199,11 +215,11 @@ def tune_proportional(
     measured σx (robust to the noise of short holds); the vertex of the parabola through the
     lowest σx and its neighbours is reported as ``parabola_gain_V_per_um``. Returns a flat dict with
     ``gain_V_per_um``, ``theory_gain_V_per_um``, ``scan`` (one entry per gain) and the run
-    conditions.
+    conditions. ``hold`` runs each hold (default: :func:`memory_hold`).
     """
     from ekstretch.control.controllers import ProportionalController
-    from ekstretch.protocols.trap import run_trap
 
+    hold = hold or memory_hold(instrument, settings, calibration)
     base = _common(settings, calibration, vs_V, timing)
     c = float(calibration.drift_um_per_s_per_V)
     g0, s0 = proportional_optimum_theory(
@@ -216,10 +232,9 @@ def tune_proportional(
         if progress is not None:
             progress(f"G = {g:g} V/µm")
         ctrl = ProportionalController(g, vs_V, settings.device.electronics.v_max_V)
-        run = run_trap(instrument, settings, calibration, _trap_params(settings, vs_V, hold_s, g0),
-                       ctrl, timing)
-        sm = run.summary
-        scan.append({"gain_V_per_um": g, "sigma_x_um": float(sm["sigma_x_um"]),
+        sm = hold(_trap_params(settings, vs_V, hold_s, g0), ctrl, timing,
+                  {"label": f"gain {g:g} V/µm", "gain_V_per_um": g})
+        scan.append({"gain_V_per_um": g, "sigma_x_um": _float(sm["sigma_x_um"]),
                      "hold_frames": int(sm["hold_frames"]), "stop_reason": sm["stop_reason"],
                      "theory_sigma_x_um": proportional_sigma_theory(
                          g, c, base["strain_rate_per_s"], settings.object.diffusion_um2_per_s,
@@ -288,6 +303,7 @@ def tune_predictive(
     timing: str = "asap",
     hold_s: float = 30.0,
     progress: Callable[[str], None] | None = None,
+    hold: HoldFunction | None = None,
 ) -> dict[str, Any]:
     """Model parameters of the predictive controller from a hold on a trapped object.
 
@@ -299,8 +315,8 @@ def tune_predictive(
     ``diffusion_um2_per_s``, ``meas_noise_um`` and the σx of both holds.
     """
     from ekstretch.control.predictive import PredictiveController, predictive_params
-    from ekstretch.protocols.trap import run_trap
 
+    hold = hold or memory_hold(instrument, settings, calibration)
     base = _common(settings, calibration, vs_V, timing)
     vmax = settings.device.electronics.v_max_V
     params = predictive_params(settings, calibration)
@@ -308,12 +324,12 @@ def tune_predictive(
     if progress is not None:
         progress("identification hold")
     ctrl = PredictiveController(vs_V, vmax, **params)
-    run = run_trap(instrument, settings, calibration, _trap_params(settings, vs_V, hold_s, None),
-                   ctrl, timing)
-    if run.summary["stop_reason"] != "completed":
-        raise RuntimeError(f"identification hold ended: {run.summary['stop_reason']} "
-                           f"({run.summary['error']})")
-    n_hold = int(run.summary["hold_frames"])
+    sm1 = hold(_trap_params(settings, vs_V, hold_s, None), ctrl, timing,
+               {"label": "identification", "gain_V_per_um": None})
+    if sm1["stop_reason"] != "completed":
+        raise RuntimeError(f"identification hold ended: {sm1['stop_reason']} "
+                           f"({sm1['error']})")
+    n_hold = int(sm1["hold_frames"])
     inn = list(ctrl.innovations)[-n_hold:]
     skip = min(len(inn) // 4, round(1.0 / settings.timing.frame_s))
     inn = inn[skip:]
@@ -334,15 +350,15 @@ def tune_predictive(
     if progress is not None:
         progress("verification hold")
     check = PredictiveController(vs_V, vmax, **{**params, **tuned})
-    run2 = run_trap(instrument, settings, calibration,
-                    _trap_params(settings, vs_V, hold_s, None), check, timing)
+    sm2 = hold(_trap_params(settings, vs_V, hold_s, None), check, timing,
+               {"label": "verification", "gain_V_per_um": None})
     return {**base, "controller": "predictive", **tuned,
             "calibrated_drift_um_per_s_per_V": float(calibration.drift_um_per_s_per_V),
             "calibrated_strain_rate_per_s_per_V": float(calibration.strain_rate_per_s_per_V),
             "configured_diffusion_um2_per_s": float(d_model),
-            "identification_sigma_x_um": float(run.summary["sigma_x_um"]),
-            "verification_sigma_x_um": float(run2.summary["sigma_x_um"]),
-            "verification_stop_reason": run2.summary["stop_reason"],
+            "identification_sigma_x_um": _float(sm1["sigma_x_um"]),
+            "verification_sigma_x_um": _float(sm2["sigma_x_um"]),
+            "verification_stop_reason": sm2["stop_reason"],
             "hold_s": hold_s, "innovations_used": len(inn)}
 
 
@@ -370,3 +386,104 @@ def tuned_gain_V_per_um(calibration: Any, settings: Any, vs_V: float, timing: st
             and math.isclose(float(t.get("frame_s", math.nan)), settings.timing.frame_s,
                              rel_tol=1e-6))
     return float(g) if same else None
+
+
+def _float(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def memory_hold(instrument: Any, settings: Any, calibration: Any) -> HoldFunction:
+    """Holds run in memory (:func:`ekstretch.protocols.trap.run_trap`, no run folder)."""
+    from ekstretch.protocols.trap import run_trap
+
+    def hold(params: Any, controller: Any, timing: str, info: dict[str, Any]) -> dict[str, Any]:
+        return run_trap(instrument, settings, calibration, params, controller, timing).summary
+
+    return hold
+
+
+class SegmentCollector:
+    """A critical sink keeping the frame records of each segment in memory (so a tuning hold's
+    statistics come from the same records the dataset writer stores)."""
+
+    name = "tuning"
+    critical = True
+
+    def __init__(self) -> None:
+        import threading
+
+        self.rows: dict[int, list[dict[str, Any]]] = {}
+        self._ended: set[int] = set()
+        self._cv = threading.Condition()
+
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Keep frames by segment; note segment ends."""
+        if doc["doc"] == "frame":
+            self.rows.setdefault(int(doc["segment"]), []).append(
+                {k: doc[k] for k in ("t_s", "state", "x_um", "y_um", "V1_V", "V2_V", "delay_s")
+                 if k in doc})
+        elif doc["doc"] == "event" and doc.get("name") == "segment_end":
+            with self._cv:
+                self._ended.add(int(doc["data"]["segment"]))
+                self._cv.notify_all()
+
+    def wait(self, segment: int, timeout_s: float = 120.0) -> list[dict[str, Any]]:
+        """The records of ``segment`` once its ``segment_end`` event was consumed."""
+        with self._cv:
+            if not self._cv.wait_for(lambda: segment in self._ended, timeout_s):
+                raise RuntimeError(f"the records of tuning hold {segment} did not arrive in "
+                                   f"{timeout_s:g} s")
+        return self.rows.get(segment, [])
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class SegmentedHolds:
+    """Tuning holds as segments of one run (a :data:`HoldFunction`).
+
+    Args:
+        run: the :class:`~ekstretch.engine.run.ExperimentRun` (its sinks must include
+            ``collector``).
+        instrument, settings, calibration: what the holds run on.
+        collector: the run's :class:`SegmentCollector`.
+    """
+
+    def __init__(self, run: Any, instrument: Any, settings: Any, calibration: Any,
+                 collector: SegmentCollector) -> None:
+        self.run, self.instrument, self.settings = run, instrument, settings
+        self.calibration, self.collector = calibration, collector
+        self.segment = 0
+
+    def __call__(self, params: Any, controller: Any, timing: str,
+                 info: dict[str, Any]) -> dict[str, Any]:
+        """Run one hold as the next segment; its summary from its records."""
+        import pandas as pd
+
+        from ekstretch.analysis.run_summary import hold_statistics
+        from ekstretch.protocols.trap import TrapProtocol
+
+        seg, run, s, cal = self.segment, self.run, self.settings, self.calibration
+        self.segment += 1
+        run.engine.controller = controller
+        run.engine.settings = dataclasses.replace(run.engine.settings, timing=timing)
+        t = s.tracking
+        gain = getattr(controller, "gain_V_per_um", None)
+        machine = TrapProtocol(self.instrument.camera.sensor_shape, tuple(cal.stagnation_px),
+                               self.instrument.camera.pixel_um, params, s.timing.frame_s, gain,
+                               s.device.electronics.v_max_V, t.threshold_adu, t.neighborhood,
+                               t.min_density)
+        run.event("segment_start", segment=seg, timing=timing,
+                  gain_V_per_um=info.get("gain_V_per_um"), purpose=info.get("label", ""))
+        res = run.run(machine, segment=seg)
+        run.event("segment_end", segment=seg, stop_reason=res.stop_reason, error=res.error)
+        rows = self.collector.wait(seg)
+        frames = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["state"])
+        ts = s.timing
+        sm = hold_statistics(frames, ts.frame_s, ts.exposure_s,
+                             cal.strain_rate_per_s_per_V * params.vs_V,
+                             cal.drift_um_per_s_per_V, s.device.temperature_K,
+                             1 if timing == "frame" else 0)
+        sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
+                  dropped_frames=res.dropped_frames, segment=seg)
+        return sm

@@ -261,6 +261,8 @@ class HeldCalibrationProtocol(Machine):
         frame_s: frame period, s.
         v_max_V: amplifier limit, V.
         threshold, neighborhood, min_density: tracking parameters.
+        resume: the machine of a segment that ended on a camera fault: its normal equations,
+            counters and object numbers carry on (the provisional point must be the same).
     """
 
     State = HeldState
@@ -276,7 +278,7 @@ class HeldCalibrationProtocol(Machine):
     def __init__(self, sensor_shape: tuple[int, int], provisional_px: tuple[float, float],
                  pixel_um: float, plan: InstrumentPlan, frame_s: float, v_max_V: float,
                  threshold: float | None = None, neighborhood: int = 5,
-                 min_density: int = 6) -> None:
+                 min_density: int = 6, resume: HeldCalibrationProtocol | None = None) -> None:
         super().__init__()
         self.plan = p = plan
         self.frame_s = float(frame_s)
@@ -296,6 +298,10 @@ class HeldCalibrationProtocol(Machine):
         self._misses = 0
         self._t_step_start = math.nan
         self._x_step_start = math.nan
+        if resume is not None:  # continue a segment the camera ended (same provisional point)
+            self.acc_x, self.acc_y = resume.acc_x, resume.acc_y
+            self.progress = resume.progress
+            self.molecule_id = resume.molecule_id
         self.follower.to_search()
 
     def warmup(self) -> None:
@@ -602,14 +608,16 @@ class InstrumentRunResult:
     provisional_px: tuple[float, float]
     provisional_source: str
     results: list[Any]
+    pairs: int = 0
 
     @property
     def stop_reason(self) -> str:
-        """The held segment's stop reason (the streak's if it failed)."""
-        for r in self.results:
-            if r.failed:
-                return r.stop_reason
+        """The last segment's stop reason."""
         return self.results[-1].stop_reason if self.results else "error"
+
+
+MAX_RESTARTS = 3
+"""Held segments started again after a camera timeout ended one (the data so far are kept)."""
 
 
 def run_instrument_calibration(run: Any, instrument: Any, settings: Any, plan: InstrumentPlan,
@@ -664,11 +672,24 @@ def run_instrument_calibration(run: Any, instrument: Any, settings: Any, plan: I
     machine = HeldCalibrationProtocol(cam.sensor_shape, prov, cam.pixel_um, plan, ts.frame_s,
                                       settings.device.electronics.v_max_V, t.threshold_adu,
                                       t.neighborhood, t.min_density)
-    res = run.run(machine, until_s=t_end, segment=1)
-    results.append(res)
-    run.event("segment_end", segment=1, stop_reason=res.stop_reason, error=res.error,
-              objects=machine.progress.objects, pairs=machine.acc_x.n)
-    return InstrumentRunResult(image, roi, prov, source, results)
+    seg, restarts = 1, 0
+    while True:
+        res = run.run(machine, until_s=t_end, segment=seg)
+        results.append(res)
+        run.event("segment_end", segment=seg, stop_reason=res.stop_reason, error=res.error,
+                  objects=machine.progress.objects, pairs=machine.acc_x.n)
+        if (res.stop_reason != "camera_timeout" or restarts >= MAX_RESTARTS
+                or clock.now() > t_end - 5.0):
+            break
+        restarts += 1
+        seg += 1
+        run.event("segment_start", segment=seg, phase="held", provisional_px=list(prov),
+                  provisional_source=source, resumed_after="camera_timeout")
+        machine = HeldCalibrationProtocol(cam.sensor_shape, prov, cam.pixel_um, plan,
+                                          ts.frame_s, settings.device.electronics.v_max_V,
+                                          t.threshold_adu, t.neighborhood, t.min_density,
+                                          resume=machine)
+    return InstrumentRunResult(image, roi, prov, source, results, machine.acc_x.n)
 
 
 class _MemoryRun:
@@ -719,25 +740,37 @@ def calibrate_instrument(instrument: Any, settings: Any, plan: InstrumentPlan | 
     cols = mrun.memory.columns()
     frames = pd.DataFrame(cols) if cols else pd.DataFrame()
     if len(frames):
-        frames = frames[frames["segment"] == 1]
+        frames = frames[frames["segment"] >= 1]
     return analyse_instrument(frames, out.streak_image, out.streak_roi, out.provisional_px,
                               plan, instrument.camera.pixel_um, settings.timing.frame_s,
                               settings.timing.exposure_s)
 
 
+ANALYSABLE = frozenset({"completed", "duration", "camera_timeout", "no_object",
+                        "stopped by user"})
+"""Stop reasons of the held segment after which what was collected is analysed (and accepted
+if precise enough)."""
+
+
 def _check_result(out: InstrumentRunResult) -> None:
+    """Raise CalibrationError when the run cannot give a calibration."""
     reason = out.stop_reason
     res = out.results[-1] if out.results else None
-    if reason == "no_object":
-        raise CalibrationError("no object came into the field to hold (search timeout): check "
-                               "the sample and the field of view")
     if reason == "step_too_weak":
         raise CalibrationError("an open-loop step did not overcome the flow at ±X: raise the "
                                "step voltage (--step-voltage) or lower Vs")
-    if res is not None and res.failed:
-        raise CalibrationError(f"calibration run stopped: {reason} ({res.error})")
-    if reason in ("interrupted", "terminated", "stopped by user"):
+    if reason in ("interrupted", "terminated"):
         raise CalibrationError(f"calibration run {reason}")
+    if reason not in ANALYSABLE or (res is not None and res.failed
+                                    and reason != "camera_timeout"):
+        raise CalibrationError(f"calibration run stopped: {reason} "
+                               f"({res.error if res is not None else ''})")
+    if out.pairs == 0:
+        if reason == "no_object":
+            raise CalibrationError("no object came into the field to hold (search timeout): "
+                                   "check the sample and the field of view")
+        raise CalibrationError(f"no tracked frames of a held object before the run stopped "
+                               f"({reason}{': ' + res.error if res and res.error else ''})")
 
 
 def calibration_from_run(root: Any) -> Calibration:
@@ -759,7 +792,7 @@ def calibration_from_run(root: Any) -> Calibration:
     sp = Path(root) / STREAK_FILE
     image = np.load(sp) if sp.exists() else None
     roi = tuple(starts[0]["roi"]) if 0 in starts else (0, 0, 0, 0)
-    frames = run.frames[run.frames["segment"] == 1] if len(run.frames) else run.frames
+    frames = run.frames[run.frames["segment"] >= 1] if len(run.frames) else run.frames
     ts = run.settings["timing"]
     return analyse_instrument(frames, image, roi, tuple(seg1["provisional_px"]), plan,
                               float(meta["pixel_um"]), float(ts["frame_s"]),
