@@ -148,7 +148,7 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
     experiment_s = ins.clock.now() - t_start
     wall = time.perf_counter() - wall0
     summary = summarize_run(out_dir)
-    summary.update(experiment_time_s=experiment_s, calibration_wall_s=wall)
+    summary.update(experiment_time_s=experiment_s)
     cal, failure = None, None
     try:
         _check_result(res)
