@@ -132,7 +132,9 @@ class InstrumentPlan:
         d = min(0.3 * vs, vmax - vs, vs) if step_V is None else float(step_V)
         t = settings.tracking
         offset = float(kw.get("offset_um", cls.offset_um))
-        roi = calibration_roi_px(t.roi_px, t.search_px, offset, settings.device.optics.pixel_um)
+        extent = settings.object.contour_length_um if settings.object.kind == "dna" else 0.0
+        roi = calibration_roi_px(t.roi_px, t.search_px, offset, settings.device.optics.pixel_um,
+                                 extent)
         return cls(voltage_V=vs, gain_V_per_um=float(g), step_V=float(d),
                    search_px=t.search_px, roi_px=roi, min_intensity=t.min_intensity,
                    max_jump_um=t.jump_um, **kw)
@@ -156,12 +158,15 @@ class InstrumentPlan:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
 
 
-def calibration_roi_px(roi_px: int, search_px: int, offset_um: float, pixel_um: float) -> int:
+def calibration_roi_px(roi_px: int, search_px: int, offset_um: float, pixel_um: float,
+                       extent_um: float = 0.0) -> int:
     """Tracking ROI side for the calibration: large enough that an object held at ±(X + 4 µm)
     stays inside the quarter of the ROI where the tracker does not re-centre it (every ROI
-    move restarts the camera sequence and breaks the regular frame spacing), at least the
+    move restarts the camera sequence and breaks the regular frame spacing) and that an object
+    of length ``extent_um`` (a stretched DNA, centred there) stays inside the ROI; at least the
     experiment's ROI, at most the search frame; a multiple of 8 px."""
-    need = int(math.ceil(4 * (offset_um + 4.0) / pixel_um / 8.0)) * 8
+    half = max(2 * (offset_um + 4.0), offset_um + 4.0 + extent_um / 2)
+    need = int(math.ceil(2 * half / pixel_um / 8.0)) * 8
     return int(min(max(roi_px, need), search_px))
 
 
@@ -420,7 +425,9 @@ class HeldCalibrationProtocol(Machine):
             if t - self.t_state_s > p.search_timeout_s:
                 return self._cmd((0.0, 0.0), stop=True, reason="no_object")
             return self._cmd((vs, vs))
-        self._misses = 0 if obs.status == TrackStatus.OK.value else self._misses + 1
+        # cut off by the ROI edge still steers (not a miss), but is no regression data
+        self._misses = 0 if obs.status in (TrackStatus.OK.value, TrackStatus.LOST_EDGE.value) \
+            else self._misses + 1
         if self._misses >= p.lost_frames:
             self.go(SEARCH, t, f"object lost in {self.state} ({obs.status}); data kept")
             self.step_sign = 0
