@@ -19,53 +19,74 @@ from ekstretch.analysis.datasets import (
     load_dataset,
     regular_trajectory,
 )
-from ekstretch.data.dataset import RunDataset
+from ekstretch.data.writer import DatasetWriter
+from ekstretch.engine import documents
 
 FRAME_S = 0.035
 PIXEL_UM = 0.2
 
 
-def write_trap_run(root: Path, n_hold: int = 400, seed: int = 0, sigma: float = 0.5) -> Path:
-    """A trap folder in the layout of ``ekstretch trap``: 50 capture frames, then hold."""
-    rng = np.random.default_rng(seed)
+def _frame_doc(t_s, frame, x, y, state, segment=0, **extra):
+    return {"doc": "frame", "t_s": float(t_s), "frame": int(frame), "segment": segment,
+            "state": state, "found": True, "track_status": "ok", "x_um": float(x),
+            "y_um": float(y), "extension_um": 0.3, "intensity_adu": 1e4, "V1_V": 20.0,
+            "V2_V": 20.0, "molecule_id": -1, "roi_x0_px": 0, "roi_y0_px": 0, "roi_w_px": 8,
+            "roi_h_px": 8, "processing_us": 500.0, "control_path_us": 500.0, "true_id": -1,
+            "true_x_um": np.nan, "true_y_um": np.nan, "true_extension_um": np.nan, **extra}
+
+
+def _open(root: Path, kind: str, settings: dict, plan: dict, calibration: dict | None = None
+          ) -> DatasetWriter:
     root.mkdir(parents=True, exist_ok=True)
+    w = DatasetWriter(root, PIXEL_UM, settings["timing"]["frame_s"])
+    w(documents.make("start", 0.0, run_kind=kind, settings=settings, calibration=calibration,
+                     software_version="test", seed=0, backend="sim", hardware_profile=None,
+                     plan=plan, session=1, wall_time_iso="now"))
+    return w
+
+
+def write_trap_run(root: Path, n_hold: int = 400, seed: int = 0, sigma: float = 0.5) -> Path:
+    """A trap run folder written by the real dataset writer: 50 capture frames, then hold."""
+    rng = np.random.default_rng(seed)
     n = 50 + n_hold
     x = np.concatenate([np.linspace(10, 1, 50), rng.normal(0, sigma, n_hold)])
     y = np.concatenate([np.linspace(-5, 0, 50), rng.normal(0, 2 * sigma, n_hold)])
-    df = pd.DataFrame({
-        "t_s": 0.005 + FRAME_S * np.arange(n), "frame": np.arange(n), "x_um": x, "y_um": y,
-        "extension_um": 0.3, "intensity": 1e4, "V1": 20.0, "V2": 20.0,
-        "phase": ["capture"] * 50 + ["hold"] * n_hold, "processing_us": 500.0,
-    })
-    df.to_parquet(root / "trajectory.parquet", index=False)
-    (root / "settings.json").write_text(json.dumps({
-        "timing": {"frame_s": FRAME_S, "exposure_s": 0.005},
-        "device": {"temperature_K": 300.0, "viscosity_Pa_s": 1.0e-3},
-    }))
+    settings = {"timing": {"frame_s": FRAME_S, "exposure_s": 0.005},
+                "device": {"temperature_K": 300.0, "viscosity_Pa_s": 1.0e-3}}
+    w = _open(root, "trap", settings, {"hold_s": n_hold * FRAME_S})
+    w(documents.make("transition", 0.005, from_state=None, to_state="capture", reason="found"))
+    for i in range(n):
+        w(_frame_doc(0.005 + FRAME_S * i, i, x[i], y[i], "capture" if i < 50 else "hold"))
+        if i == 50:
+            w(documents.make("transition", 0.005 + FRAME_S * i, from_state="capture",
+                             to_state="hold", reason="trapped"))
+    w(documents.make("stop", FRAME_S * n, stop_reason="completed", frames=n))
+    w.close()
     (root / "summary.json").write_text(json.dumps({"frame_time_s": FRAME_S}))
-    (root / "events.json").write_text(json.dumps({"events": [
-        {"t_s": 0.005, "state": "capture", "reason": "found"},
-        {"t_s": 1.755, "state": "hold", "reason": "trapped"}]}))
     return root
 
 
 def write_sweep_run(root: Path, traces: dict[float, np.ndarray], frame_s: float = FRAME_S,
                     voltage: float = 50.0) -> Path:
-    """A sweep folder in the layout of ``ekstretch sweep``."""
-    (root / "trajectories").mkdir(parents=True, exist_ok=True)
-    rows = []
+    """A sweep run folder (one segment per gain) written by the real dataset writer."""
     rng = np.random.default_rng(1)
-    for g, x in traces.items():
-        n = x.size
-        pd.DataFrame({
-            "t_s": frame_s * np.arange(n), "frame": np.arange(n), "x_um": x,
-            "y_um": rng.normal(0, 1.0, n), "phase": "hold",
-        }).to_parquet(root / "trajectories" / f"gain_{g:g}.parquet", index=False)
-        rows.append({"gain_V_per_um": g, "sigma_x_um": float(np.std(x)), "ringing_hz": np.nan})
-    pd.DataFrame(rows).to_parquet(root / "sweep.parquet", index=False)
-    (root / "settings.json").write_text(json.dumps({"timing": {"frame_s": frame_s,
-                                                               "exposure_s": frame_s}}))
-    (root / "summary.json").write_text(json.dumps({"voltage_V": voltage}))
+    gains = list(traces)
+    settings = {"timing": {"frame_s": frame_s, "exposure_s": frame_s}}
+    w = _open(root, "sweep", settings, {"voltage_V": voltage, "timings": ["asap"],
+                                        "gains_V_per_um": gains, "hold_s": 1.0,
+                                        "segments": [["asap", g] for g in gains]})
+    k = 0
+    for seg, (g, x) in enumerate(traces.items()):
+        w(documents.make("event", 0.0, name="segment_start",
+                         data={"segment": seg, "timing": "asap", "gain_V_per_um": g}))
+        y = rng.normal(0, 1.0, x.size)
+        for i in range(x.size):
+            w(_frame_doc(frame_s * i, k, x[i], y[i], "hold", segment=seg))
+            k += 1
+        w(documents.make("event", 0.0, name="segment_end",
+                         data={"segment": seg, "stop_reason": "completed", "error": None}))
+    w(documents.make("stop", 1.0, stop_reason="completed", frames=k))
+    w.close()
     return root
 
 
@@ -90,29 +111,32 @@ def dumbbell_image(ext_um: float, shape: tuple[int, int], blob: float, rng) -> n
 def write_stretch_run(root: Path, taus: list[float], final_um: float = 30.0,
                       shape: tuple[int, int] = (48, 256), n_frames: int = 80,
                       extra_columns: dict | None = None) -> Path:
-    """A stretch run written with the real writer (RunDataset): exponential stretching
+    """A stretch run written with the real dataset writer: exponential stretching
     ``final × (1 − e^{−t/τ})`` (t from field-on), dumbbell images."""
     rng = np.random.default_rng(2)
-    meta = {"settings": {"timing": {"frame_s": 0.05, "exposure_s": 0.05}},
-            "calibration": {"pixel_um": PIXEL_UM, "stagnation_px": [128.0, 24.0]}}
-    ds = RunDataset.create(root, meta)
+    settings = {"timing": {"frame_s": 0.05, "exposure_s": 0.05}}
+    w = _open(root, "stretch", settings, {"duration_s": 60.0},
+              {"pixel_um": PIXEL_UM, "stagnation_px": [128.0, 24.0]})
     for i, tau in enumerate(taus, start=1):
         t_on = 30.0 * i
-        rec = ds.start_molecule(i, shape, PIXEL_UM, 0.05)
         t_rel = 0.05 * np.arange(n_frames)
         ext = final_um * -np.expm1(-t_rel / tau)
         ext = np.maximum(ext, 1.0)
+        w(documents.make("molecule_start", t_on, molecule_id=i))
         for k in range(n_frames):
-            rec.add(dumbbell_image(ext[k], shape, blob=8.0, rng=rng), {
-                "t_s": t_on + t_rel[k], "frame": 1000 * i + k, "x_um": 0.0, "y_um": 0.0,
-                "extension_um": ext[k], "intensity": 1e4, "V1": 50.0, "V2": 50.0,
-                "phase": "stretch", "roi_x0": 0, "roi_y0": 0})
+            d = _frame_doc(t_on + t_rel[k], 1000 * i + k, 0.0, 0.0, "stretch", molecule_id=i,
+                           recording=True, image=dumbbell_image(ext[k], shape, blob=8.0,
+                                                                rng=rng))
+            d["extension_um"] = ext[k]
+            d["V1_V"] = d["V2_V"] = 50.0
+            w(d)
         row = {"molecule_id": i, "t_start_s": t_on, "t_end_s": t_on + t_rel[-1],
                "max_extension_um": float(ext.max()), "extension_time_s": np.nan,
-               "intensity": 1e4, "outcome": "stretched", "flags": "",
+               "intensity_adu": 1e4, "outcome": "stretched", "flags": "", "n_frames": n_frames,
                **(extra_columns or {}).get(i, {})}
-        ds.finish_molecule(rec, row)
-    ds.close()
+        w(documents.make("molecule_end", t_on + t_rel[-1], molecule_id=i, row=row))
+    w(documents.make("stop", 30.0 * len(taus) + 5, stop_reason="duration", frames=0))
+    w.close()
     return root
 
 
@@ -207,7 +231,7 @@ def test_missing_column_is_named(tmp_path: Path) -> None:
 
 def test_unknown_layouts(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
-    with pytest.raises(AnalysisInputError, match="unknown folder layout"):
+    with pytest.raises(AnalysisInputError, match="not an ekstretch run folder"):
         load_dataset(tmp_path / "empty")
     (tmp_path / "notes.docx").write_text("x")
     with pytest.raises(AnalysisInputError, match="unknown file type"):
@@ -217,5 +241,8 @@ def test_unknown_layouts(tmp_path: Path) -> None:
     run = tmp_path / "run"
     run.mkdir()
     (run / "run.json").write_text("{}")
-    with pytest.raises(AnalysisInputError, match="molecules.parquet is missing"):
+    with pytest.raises(AnalysisInputError, match="run kind None has no analysis"):
+        load_dataset(run)
+    (run / "run.json").write_text('{"run_kind": "stretch", "settings": {}}')
+    with pytest.raises(AnalysisInputError, match="no molecule recorded yet"):
         load_dataset(run)

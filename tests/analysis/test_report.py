@@ -255,7 +255,8 @@ def test_report_sweep(tmp_path: Path) -> None:
     ds = load_dataset(write_sweep_run(tmp_path / "sw", _ar2_sweep([2.0, 6.0, 10.0], n=3000),
                                       frame_s=0.037))
     text = build_report(ds, analyze(ds))
-    check_html(text, {"summary", "sweep"}, {"fig-sweep-rms", "fig-sweep-psd", "fig-sweep-gamma"})
+    check_html(text, {"summary", "sweep-asap"},
+               {"fig-asap-sweep-rms", "fig-asap-sweep-psd", "fig-asap-sweep-gamma"})
     assert "instability_gain_V_per_um" in text
 
 
@@ -320,7 +321,7 @@ def test_cli_bad_inputs(tmp_path: Path) -> None:
     assert "missing column(s) x_um" in r.output and "Traceback" not in r.output
     (tmp_path / "folder").mkdir()
     r = CliRunner().invoke(report_cmd, [str(tmp_path / "folder")])
-    assert r.exit_code == 1 and "unknown folder layout" in r.output
+    assert r.exit_code == 1 and "not an ekstretch run folder" in r.output
     only_x = tmp_path / "only_x.csv"
     pd.DataFrame({"x_um": [1.0, 2.0, 3.0]}).to_csv(only_x, index=False)
     r = CliRunner().invoke(analyze_cmd, [str(only_x)])

@@ -98,7 +98,9 @@ def hold_statistics(frames: pd.DataFrame, frame_s: float, exposure_s: float,
     out["stiffness_x_nN_per_m"] = (float(stiffness_nN_per_m(sx, temperature_K))
                                    if sx else None)
     out["diffusion_um2_per_s"] = None
-    if len(hold) > 10:
+    if not (math.isfinite(strain_rate_per_s) and math.isfinite(drift_um_per_s_per_V)):
+        out["diffusion_method"] = "not computed: no calibrated strain rate and drift per volt"
+    elif len(hold) > 10:
         from ekstretch.analysis.trap_stats import diffusion_from_increments
 
         if "delay_s" in hold and np.isfinite(hold["delay_s"]).any():
