@@ -189,3 +189,32 @@ def test_missing_package_is_named(monkeypatch) -> None:
     with pytest.raises(HardwareError) as err:
         NIDaqVoltageOutput(PROFILE)
     assert str(err.value) == PACKAGE_MISSING
+
+
+def test_guardian_spec_reopens_and_zeroes(monkeypatch) -> None:
+    import json
+
+    from ekstretch.hardware.nidaq import zero_from_spec
+
+    calls: list = []
+    install(monkeypatch, fake_nidaqmx(calls))
+    out = NIDaqVoltageOutput(PROFILE)
+    out.write(100.0, 30.0)
+    spec = json.loads(json.dumps(out.guardian_spec()))  # survives JSON to another process
+    assert spec == {"kind": "nidaqmx", "channels": ["Dev1/ao2", "Dev1/ao3"],
+                    "daq_range_V": [-10.0, 10.0], "write_timeout_s": 0.5}
+    calls.clear()
+    zero_from_spec(spec)
+    assert calls == [
+        ("Task",),
+        ("add_ao_voltage_chan", "Dev1/ao2", "V1", -10.0, 10.0, "VOLTS"),
+        ("add_ao_voltage_chan", "Dev1/ao3", "V2", -10.0, 10.0, "VOLTS"),
+        ("writer", "OUT_STREAM", False),
+        ("start",),
+        ("write", (0.0, 0.0), 0.5),
+        ("stop",),
+        ("close",),
+    ]
+    with pytest.raises(ValueError, match="not 'nidaqmx'"):
+        zero_from_spec({"kind": "mm_da"})
+    out.close()

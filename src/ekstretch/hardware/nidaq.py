@@ -147,6 +147,17 @@ class NIDaqVoltageOutput:
         finally:
             self._release()
 
+    def guardian_spec(self) -> dict[str, Any]:
+        """Everything a separate process needs to reopen the channels and write 0 V
+        (JSON-serialisable; :func:`zero_from_spec`)."""
+        p = self.profile
+        return {
+            "kind": "nidaqmx",
+            "channels": [p.v1_channel, p.v2_channel],
+            "daq_range_V": [float(v) for v in p.daq_range_V],
+            "write_timeout_s": float(p.write_timeout_s),
+        }
+
     def __enter__(self) -> NIDaqVoltageOutput:
         return self
 
@@ -184,6 +195,43 @@ class NIDaqVoltageOutput:
             task.stop()
         except Exception:  # noqa: BLE001 - closing anyway
             log.debug("NI-DAQ task stop failed", exc_info=True)
+        finally:
+            task.close()
+
+
+def zero_from_spec(spec: dict[str, Any], nidaqmx: ModuleType | None = None) -> None:
+    """Open the channels of :meth:`NIDaqVoltageOutput.guardian_spec` in a new task, write
+    0 V to both and release the task (for a guardian process after a crash).
+
+    Raises:
+        ValueError: not an ``nidaqmx`` spec.
+        HardwareError: nidaqmx or its driver missing, or the device refusing.
+    """
+    if spec.get("kind") != "nidaqmx":
+        raise ValueError(f"zero_from_spec: spec kind {spec.get('kind')!r} is not 'nidaqmx'")
+    nx = nidaqmx if nidaqmx is not None else import_nidaqmx()
+    lo, hi = (float(v) for v in spec["daq_range_V"])
+    try:
+        task = nx.Task()
+    except (OSError, _error_class(nx, "DaqNotFoundError")) as exc:
+        raise HardwareError(f"{DRIVER_MISSING} ({exc})") from exc
+    try:
+        for i, chan in enumerate(spec["channels"]):
+            task.ao_channels.add_ao_voltage_chan(
+                chan, name_to_assign_to_channel=f"V{i + 1}", min_val=lo, max_val=hi,
+                units=nx.constants.VoltageUnits.VOLTS,
+            )
+        writer = nx.stream_writers.AnalogMultiChannelWriter(task.out_stream, auto_start=False)
+        task.start()
+        writer.write_one_sample(np.zeros(len(spec["channels"])),
+                                timeout=float(spec.get("write_timeout_s", 1.0)))
+    except Exception as exc:
+        raise HardwareError(f"guardian: could not zero NI-DAQ {spec['channels']}: {exc}") from exc
+    finally:
+        try:
+            task.stop()
+        except Exception:  # noqa: BLE001 - closing anyway
+            log.debug("NI-DAQ guardian task stop failed", exc_info=True)
         finally:
             task.close()
 
