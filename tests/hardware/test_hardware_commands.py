@@ -15,7 +15,8 @@ from ekstretch.commands.trap import trap  # noqa: E402
 
 
 def test_hardware_check_twin() -> None:
-    res = CliRunner().invoke(hardware, ["check", "twin", "--duration", "1.5", "--json"])
+    res = CliRunner().invoke(hardware, ["check", "twin", "--duration", "1.5", "--roi-changes",
+                                        "2", "--json"])
     assert res.exit_code == 0, res.output
     r = json.loads(res.output)
     assert r["ok"] and r["outputs_zeroed"] and r["stop_reason"] == "duration"
@@ -24,9 +25,42 @@ def test_hardware_check_twin() -> None:
     assert 0 <= r["latency_median_ms"] <= r["latency_p99_ms"] <= r["latency_max_ms"]
     assert r["latency_median_ms"] < 35.0
     assert sum(r["latency_histogram_counts"]) == r["frames"]
-    human = CliRunner().invoke(hardware, ["check", "twin", "--duration", "0.5"])
+    rc = r["roi_change"]
+    assert rc["mode"] == "hardware"  # the twin renders only its ROI
+    # a software crop neither blocks nor costs a frame; a hardware ROI restarts the sequence
+    assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
+    assert rc["software"]["gap_periods"] == pytest.approx(1.0, abs=0.3)
+    human = CliRunner().invoke(hardware, ["check", "twin", "--duration", "0.5",
+                                          "--roi-changes", "0"])
     assert human.exit_code == 0, human.output
     assert "loop latency" in human.output and "p99" in human.output
+    assert "ROI change" not in human.output
+
+
+def test_hardware_check_demo_on_the_real_core(mm_demo_dir: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MICROMANAGER_PATH", str(mm_demo_dir))
+    res = CliRunner().invoke(hardware, ["check", "demo", "--duration", "0.6",
+                                        "--roi-changes", "3", "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.output)
+    assert r["ok"] and r["outputs_zeroed"] and r["camera"] == "Camera"
+    assert r["sensor_px"] == [512, 512] and r["frames"] >= 5
+    assert r["dropped_frames"] >= 0 and r["buffer_overflows"] == 0
+    assert r["frame_period_measured_s"] >= r["exposure_s"] * 0.95  # DCam waits each exposure
+    assert 0 <= r["latency_median_ms"] <= r["latency_p99_ms"]
+    rc = r["roi_change"]
+    assert rc["mode"] == "software" and rc["software"]["hardware_roi"] == [0, 0, 512, 512]
+    assert rc["hardware"]["hardware_roi"] in rc["rois"]  # the camera itself was set
+    assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
+    assert rc["software"]["gap_periods"] < 1.6  # no frame lost to the change
+    human = CliRunner().invoke(hardware, ["check", "demo", "--duration", "0.3",
+                                          "--roi-changes", "1"])
+    assert human.exit_code == 0, human.output
+    assert "frame gap" in human.output and "software: set_roi blocks" in human.output
+    monkeypatch.setenv("MICROMANAGER_PATH", str(mm_demo_dir / "nothing-here"))
+    res = CliRunner().invoke(hardware, ["check", "demo", "--json"])
+    assert res.exit_code == 1 and "MICROMANAGER_PATH" in json.loads(res.output)["error"]
 
 
 def test_hardware_check_reports_bad_profile(tmp_path: Path) -> None:

@@ -33,6 +33,7 @@ def dcam_core(adapter_dir: Path, pixel_type: str = "16bit", side: int = SIDE) ->
     core.setProperty("Cam", "OnCameraCCDYSize", side)
     core.setProperty("Cam", "PixelType", pixel_type)
     core.setCameraDevice("Cam")
+    core.setCircularBufferMemoryFootprint(16)  # MiB; (re)initialised at every sequence start
     return core
 
 

@@ -77,3 +77,47 @@ def test_missing_and_malformed(tmp_path: Path) -> None:
         load_profile(write(tmp_path, "name = \n"))
     with pytest.raises(ProfileError, match="config: a Micro-Manager configuration file"):
         load_profile(write(tmp_path, 'name = "x"\n[camera]\nkind = "micromanager"\n'))
+
+
+def test_demo_profile_and_micromanager_outputs(tmp_path: Path) -> None:
+    demo = load_profile("demo")
+    assert demo.camera.adapter == "DemoCamera" and demo.camera.device == "DCam"
+    assert demo.camera.roi_mode == "software" and demo.camera.config is None
+    assert demo.output.kind == "micromanager" and demo.output.adapter == "DemoCamera"
+    assert (demo.output.v1_channel, demo.output.v2_channel) == ("D-DA", "D-DA2")
+    assert load_profile("prime95b-ni").camera.roi_mode == "software"  # the default
+    mm = EXAMPLE.replace('kind = "nidaqmx"', 'kind = "micromanager"\nadapter = "Arduino"')
+    prof = load_profile(write(tmp_path, mm))
+    assert prof.output.kind == "micromanager" and prof.output.voltage_property == "Voltage"
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (('v1_channel = "Dev2/ao0"\n', ""), "v1_channel: name the Micro-Manager DA device"),
+        (('adapter = "Arduino"', 'adapter = "Arduino"\nconfig = "da.cfg"'),
+         "either config or adapter, not both"),
+        (('adapter = "Arduino"\n', ""), "config: a Micro-Manager configuration file"),
+        (('label = "Camera-1"', 'label = "Camera-1"\nroi_mode = "crop"'),
+         "camera.roi_mode = 'crop'"),
+        (('label = "Camera-1"', 'label = "Camera-1"\nsearch_roi = [0, 0, 0, 10]'),
+         "search_roi=[0, 0, 0, 10] must be"),
+        (('config = "scope.cfg"', 'adapter = "DemoCamera"'), "adapter and device go together"),
+        (('v_max_V = 150.0', 'v_max_V = 150.0\nvoltage_property = ""'),
+         "output.voltage_property"),
+    ],
+)
+def test_invalid_micromanager_values_are_named(tmp_path: Path, change: tuple[str, str],
+                                               needle: str) -> None:
+    mm = EXAMPLE.replace('kind = "nidaqmx"', 'kind = "micromanager"\nadapter = "Arduino"')
+    text = mm.replace(*change)
+    assert text != mm
+    with pytest.raises(ProfileError) as err:
+        load_profile(write(tmp_path, text))
+    assert needle in str(err.value)
+
+
+def test_nidaq_output_takes_no_micromanager_devices(tmp_path: Path) -> None:
+    text = EXAMPLE.replace('kind = "nidaqmx"', 'kind = "nidaqmx"\nadapter = "DemoCamera"')
+    with pytest.raises(ProfileError, match="kind='nidaqmx' takes none"):
+        load_profile(write(tmp_path, text))

@@ -1,4 +1,5 @@
-"""``ekstretch hardware check PROFILE``: open each device, dry-run at 0 V, measure latency."""
+"""``ekstretch hardware check PROFILE``: open each device, dry-run at 0 V, measure latency and
+the cost of an ROI change on the running camera (hardware ROI vs software crop)."""
 
 from __future__ import annotations
 
@@ -24,14 +25,20 @@ def hardware() -> None:
               show_default=True, help="Length of the 0 V dry run, s.")
 @click.option("--roi-px", type=click.IntRange(min=8), default=None,
               help="Side of the centred camera ROI for the dry run (default: tracking ROI).")
+@click.option("--roi-changes", type=click.IntRange(min=0, max=100), default=4,
+              show_default=True,
+              help="ROI changes timed per ROI mode (hardware, software) on the running "
+                   "camera; 0 skips the measurement.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON.")
 def check(profile: str, preset: str | None, config_path: str | None, seed: int | None,
-          duration: float, roi_px: int | None, as_json: bool) -> None:
-    """Check a hardware profile (a TOML file, or the built-in 'twin').
+          duration: float, roi_px: int | None, roi_changes: int, as_json: bool) -> None:
+    """Check a hardware profile (a TOML file, or a built-in: 'twin', 'demo').
 
     Opens the voltage outputs (0 V) and the camera, runs the frame loop for --duration with
     both outputs held at 0 V, and reports the camera-to-output latency: from a frame reaching
-    the host to the write of the voltages computed from it (median, p99, histogram).
+    the host to the write of the voltages computed from it (median, p99, histogram). Then
+    times ROI changes on the running camera in both ROI modes: a hardware ROI (sequence
+    stop, set, restart) and a software crop of a fixed hardware ROI.
     Exit status 1 if a device fails or the dry run does not complete.
     """
     from ekstretch.hardware.base import HardwareError
@@ -53,11 +60,18 @@ def check(profile: str, preset: str | None, config_path: str | None, seed: int |
         raise SystemExit(1) from None
     try:
         result.update(_dry_run(ins, s, duration, roi_px))
+        if roi_changes and hasattr(ins.camera, "set_roi_mode"):
+            try:
+                result["roi_change"] = _roi_change_cost(ins.camera, result["roi"],
+                                                        roi_changes)
+            except (HardwareError, ValueError) as exc:
+                result["roi_change"] = {"error": str(exc)}
     finally:
         ins.close()
     result["outputs_zeroed"] = tuple(getattr(ins.output, "v", (0.0, 0.0))) == (0.0, 0.0)
     result["ok"] = bool(result["stop_reason"] == "duration" and result["frames"] > 0
-                        and result["outputs_zeroed"])
+                        and result["outputs_zeroed"]
+                        and "error" not in result.get("roi_change", {}))
     lines += _describe(result)
     _report(result, lines, as_json)
     if not result["ok"]:
@@ -118,6 +132,64 @@ def _dry_run(ins: Any, settings: Any, duration: float, roi_px: int | None) -> di
     }
 
 
+def _roi_change_cost(cam: Any, roi: list[int], n: int) -> dict[str, Any]:
+    """Time ROI changes on the running camera in both ROI modes.
+
+    Alternates between the dry run's ROI and the same ROI moved by half its width, each
+    change requested right after a frame arrived (as a control loop would). Per change:
+    how long ``set_roi`` blocks the caller (``call_ms``), and the gap in the frame stream
+    (``gap_ms``: last frame before the request → first frame carrying the new ROI, both at
+    the host; ``gap_periods``: that gap in undisturbed frame periods, 1 = no frame lost).
+    The software mode keeps the camera's search field (or, on a camera set to hardware
+    mode, the bounding box of the two ROIs) as the fixed hardware ROI.
+    """
+    x0, y0, w, h = (int(v) for v in roi)
+    width = cam.sensor_shape[1]
+    x1 = x0 + w // 2 if x0 + w // 2 + w <= width else max(x0 - w // 2, 0)
+    rois = [(x1, y0, w, h), (x0, y0, w, h)]
+    mode0 = cam.roi_mode
+    field = None if mode0 == "software" else (min(x0, x1), y0, w + abs(x1 - x0), h)
+    clock = cam.clock
+    out: dict[str, Any] = {"mode": mode0, "rois": [list(r) for r in rois]}
+    try:
+        for mode in ("hardware", "software"):
+            cam.set_roi_mode(mode, field if mode == "software" else None)
+            cam.set_roi(*rois[1])
+            if not cam.running:
+                cam.start_sequence()
+            warm = [cam.next_frame(2.0) for _ in range(5)]
+            steps = np.diff([f.t_available_s for f in warm[1:]])
+            nums = np.diff([f.frame_number for f in warm[1:]])
+            period = float(np.median(steps / np.maximum(nums, 1)))
+            call_ms, gap_ms = [], []
+            for i in range(n):
+                target = rois[i % 2]
+                last = cam.next_frame(2.0)
+                t0 = clock.now()
+                cam.set_roi(*target)
+                call_ms.append((clock.now() - t0) * 1e3)
+                while True:
+                    f = cam.next_frame(2.0)
+                    if tuple(f.roi) == target:
+                        break
+                gap_ms.append((f.t_available_s - last.t_available_s) * 1e3)
+            gap = float(np.median(gap_ms))
+            out[mode] = {
+                "call_ms": float(np.median(call_ms)),
+                "call_max_ms": float(np.max(call_ms)),
+                "gap_ms": gap,
+                "gap_max_ms": float(np.max(gap_ms)),
+                "frame_period_ms": period * 1e3,
+                "gap_periods": gap / (period * 1e3) if period > 0 else math.nan,
+                "hardware_roi": list(cam.hardware_roi),
+            }
+    finally:
+        cam.set_roi_mode(mode0)
+        cam.set_roi(x0, y0, w, h)
+        cam.stop_sequence()
+    return out
+
+
 def _describe(r: dict[str, Any]) -> list[str]:
     ok = "ok  " if r["ok"] else "FAIL"
     out = [
@@ -140,6 +212,20 @@ def _describe(r: dict[str, Any]) -> list[str]:
     for lo, hi, c in zip(edges[:-1], edges[1:], counts, strict=True):
         label = f"{lo:g}–{hi:g} ms" if math.isfinite(hi) else f"≥ {lo:g} ms"
         out.append(f"    {label:>12} {c:6d} {'█' * round(40 * c / top)}")
+    rc = r.get("roi_change")
+    if rc is not None and "error" in rc:
+        out.append(f"  FAIL  ROI change: {rc['error']}")
+    elif rc is not None:
+        out.append(f"  ok    ROI change on the running camera (profile mode: {rc['mode']}), "
+                   "median of the changes (1 frame period = no frame lost):")
+        for mode in ("hardware", "software"):
+            m = rc[mode]
+            out.append(
+                f"    {mode:>8}: set_roi blocks {m['call_ms']:.3f} ms (max "
+                f"{m['call_max_ms']:.3f}); frame gap {m['gap_ms']:.2f} ms (max "
+                f"{m['gap_max_ms']:.2f}) = {m['gap_periods']:.2f} frame periods of "
+                f"{m['frame_period_ms']:.2f} ms"
+            )
     if not r["outputs_zeroed"]:
         out.append("  FAIL  outputs not confirmed at 0 V after the run")
     return out

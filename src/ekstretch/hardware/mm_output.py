@@ -212,15 +212,16 @@ class MMVoltageOutput:
             for lab, u in zip(self.labels, da, strict=True):
                 self.core.setProperty(lab, self._prop, _fmt(u))
         except Exception as exc:
-            if v1 != 0.0 or v2 != 0.0:
-                self._try_zero()
+            zeroed = self._try_zero()
             raise HardwareError(
-                f"Micro-Manager DA write of V1={v1:g} V, V2={v2:g} V failed: {exc}; outputs "
-                "sent to 0 V"
+                f"Micro-Manager DA write of V1={v1:g} V, V2={v2:g} V failed: {exc}; "
+                + ("outputs sent to 0 V" if zeroed else
+                   "zeroing failed too: switch the amplifier off")
             ) from exc
         self.v = (v1, v2)
 
-    def _try_zero(self) -> None:
+    def _try_zero(self) -> bool:
+        """Every device to 0 V, each tried; whether all took it."""
         ok = True
         for lab in self.labels:
             try:
@@ -231,6 +232,7 @@ class MMVoltageOutput:
                           exc_info=True)
         if ok:
             self.v = (0.0, 0.0)
+        return ok
 
     def _release(self) -> None:
         self._closed = True

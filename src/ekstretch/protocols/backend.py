@@ -56,7 +56,8 @@ def make_instrument(settings: Settings, backend: str = "sim", **kwargs: Any) -> 
 
 
 def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = None) -> Instrument:
-    """Camera over pymmcore-plus and outputs over nidaqmx (or the twin through both paths).
+    """Camera over pymmcore-plus and outputs over nidaqmx or Micro-Manager DA devices (or
+    the twin through both paths).
 
     The outputs open first (at 0 V), so a camera that fails to open leaves them safe.
     """
@@ -86,7 +87,7 @@ def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = N
             out.close()
             raise
     else:
-        from ekstretch.hardware.nidaq import NIDaqVoltageOutput
+        from ekstretch.hardware.profile import open_output
 
         v_set = settings.device.electronics.v_max_V
         if v_set > prof.output.v_max_V:
@@ -95,7 +96,7 @@ def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = N
                 f"output.v_max_V={prof.output.v_max_V} V of profile {prof.name!r}; set "
                 f"device.electronics.v_max_V <= {prof.output.v_max_V} in --config"
             )
-        out = NIDaqVoltageOutput(prof.output)
+        out = open_output(prof.output)
         try:
             cam = open_camera(prof.camera, clock)
         except BaseException:
