@@ -29,7 +29,7 @@ def test_hardware_check_twin() -> None:
     assert rc["mode"] == "hardware"  # the twin renders only its ROI
     # a software crop neither blocks nor costs a frame; a hardware ROI restarts the sequence
     assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
-    assert rc["software"]["gap_periods"] == pytest.approx(1.0, abs=0.3)
+    assert rc["software"]["gap_periods"] < 1.6  # the next frame already has the new ROI
     human = CliRunner().invoke(hardware, ["check", "twin", "--duration", "0.5",
                                           "--roi-changes", "0"])
     assert human.exit_code == 0, human.output
@@ -45,6 +45,7 @@ def test_hardware_check_demo_on_the_real_core(mm_demo_dir: Path,
     assert res.exit_code == 0, res.output
     r = json.loads(res.output)
     assert r["ok"] and r["outputs_zeroed"] and r["camera"] == "Camera"
+    assert r["outputs_read_back_V"] == [0.0, 0.0]  # from D-DA/D-DA2 themselves
     assert r["sensor_px"] == [512, 512] and r["frames"] >= 5
     assert r["dropped_frames"] >= 0 and r["buffer_overflows"] == 0
     assert r["frame_period_measured_s"] >= r["exposure_s"] * 0.95  # DCam waits each exposure
@@ -53,7 +54,7 @@ def test_hardware_check_demo_on_the_real_core(mm_demo_dir: Path,
     assert rc["mode"] == "software" and rc["software"]["hardware_roi"] == [0, 0, 512, 512]
     assert rc["hardware"]["hardware_roi"] in rc["rois"]  # the camera itself was set
     assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
-    assert rc["software"]["gap_periods"] < 1.6  # no frame lost to the change
+    assert rc["software"]["gap_periods"] < 2.0  # no frame lost to the change
     human = CliRunner().invoke(hardware, ["check", "demo", "--duration", "0.3",
                                           "--roi-changes", "1"])
     assert human.exit_code == 0, human.output

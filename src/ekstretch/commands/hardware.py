@@ -66,9 +66,14 @@ def check(profile: str, preset: str | None, config_path: str | None, seed: int |
                                                         roi_changes)
             except (HardwareError, ValueError) as exc:
                 result["roi_change"] = {"error": str(exc)}
+        read_back = getattr(ins.output, "read_back_V", None)
+        if callable(read_back):  # what the devices themselves report after the dry run
+            result["outputs_read_back_V"] = [float(v) for v in read_back()]
     finally:
         ins.close()
-    result["outputs_zeroed"] = tuple(getattr(ins.output, "v", (0.0, 0.0))) == (0.0, 0.0)
+    result["outputs_zeroed"] = (
+        tuple(getattr(ins.output, "v", (0.0, 0.0))) == (0.0, 0.0)
+        and all(v == 0.0 for v in result.get("outputs_read_back_V", [])))
     result["ok"] = bool(result["stop_reason"] == "duration" and result["frames"] > 0
                         and result["outputs_zeroed"]
                         and "error" not in result.get("roi_change", {}))
@@ -192,8 +197,11 @@ def _roi_change_cost(cam: Any, roi: list[int], n: int) -> dict[str, Any]:
 
 def _describe(r: dict[str, Any]) -> list[str]:
     ok = "ok  " if r["ok"] else "FAIL"
+    back = r.get("outputs_read_back_V")
     out = [
-        f"  ok    outputs: open, zeroed, limit 0…{r['v_max_V']:g} V",
+        f"  ok    outputs: open, zeroed, limit 0…{r['v_max_V']:g} V"
+        + (f"; read back after the dry run: V1={back[0]:g} V, V2={back[1]:g} V"
+           if back else ""),
         f"  ok    camera {r['camera']!r}: sensor {r['sensor_px'][1]}×{r['sensor_px'][0]} px, "
         f"{r['pixel_um']:.4g} µm/px, ROI {r['roi']}, exposure {r['exposure_s'] * 1e3:g} ms, "
         f"readout {r['readout_latency_s'] * 1e3:.3g} ms",
@@ -233,8 +241,17 @@ def _describe(r: dict[str, Any]) -> list[str]:
 
 def _report(result: dict[str, Any], lines: list[str], as_json: bool) -> None:
     if as_json:
-        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                 for k, v in result.items()}
-        click.echo(json.dumps(clean, indent=2, sort_keys=True))
+        click.echo(json.dumps(_finite(result), indent=2, sort_keys=True, allow_nan=False))
     else:
         click.echo("\n".join(lines))
+
+
+def _finite(v: Any) -> Any:
+    """v with every non-finite float (nested too) replaced by None (valid JSON)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    return v
