@@ -1,16 +1,16 @@
-"""The frame loop's own overhead per frame, without simulator or tracker.
+"""The run engine's own overhead per frame, without simulator or tracker.
 
     python benchmarks/bench_loop.py [--frames N] [--repeats R] [--json]
 
-:class:`ekstretch.control.loop.FrameLoop` runs on a virtual clock with trivial parts (as the
-fakes of tests/control/test_loop.py): a camera that hands out one pre-made 4×4 frame every
-10 ms, a tracker that returns a fixed Observation, a policy that returns a fixed Command and
-an output that checks the limits and stores the last write. What is left is the loop itself:
-watchdog and overrun bookkeeping, clock handling, the voltage write, the nearest-truth lookup
-and one record row. Per-frame times are the intervals between successive camera calls
-(``time.perf_counter``), so they include the loop's work between two frames; reported as
-median and p99, for the default columnar :class:`~ekstretch.control.loop.Recorder` and for
-the stretch protocol's no-op recorder.
+:class:`ekstretch.engine.RunEngine` runs on a virtual clock with trivial parts (as the fakes
+of tests/engine/test_engine.py): a camera that hands out one pre-made 4×4 frame every 10 ms, a
+machine whose observe returns a fixed Observation and whose decide returns a fixed Command,
+and an output that checks the limits and stores the last write. What is left is the engine
+itself: watchdog and overrun bookkeeping, clock handling, the voltage write, the nearest-truth
+lookup and one frame document handed to the sinks. Per-frame times are the intervals between
+successive camera calls (``time.perf_counter``), so they include the loop's work between two
+frames; reported as median and p99, with an in-memory sink (``MemorySink``, on its own thread)
+and with no sink.
 
 Baseline measured in the same run (same fakes, interleaved repeats): a bare Python loop that
 gets the frame, calls tracker and policy, writes the output and appends the same 14-column
@@ -21,6 +21,7 @@ machine are noisy, the ratio much less so. Target: median ≤ 100 µs.
 from __future__ import annotations
 
 import argparse
+import enum
 import json
 import platform
 import time
@@ -28,7 +29,8 @@ import time
 import numpy as np
 
 from ekstretch.clock import VirtualClock
-from ekstretch.control.loop import Command, FrameLoop, LoopSettings, Observation, Recorder
+from ekstretch.engine import Command, EngineSettings, Machine, Observation, RunEngine
+from ekstretch.engine.sinks import MemorySink, SinkRunner
 from ekstretch.hardware.base import Frame, check_voltage
 
 FRAME_S = 0.01
@@ -80,7 +82,7 @@ class _Output:
 
 
 _OBS = Observation(True, 0.1, -0.2, 5.0, 1000.0)
-_CMD = Command(21.0, 19.0, "trap")
+_CMD = Command(voltages=(21.0, 19.0))
 
 
 def _tracker(frame: Frame) -> Observation:
@@ -91,12 +93,20 @@ def _policy(frame: Frame, obs: Observation) -> Command:
     return _CMD
 
 
-class _NullRecorder:
-    def __len__(self) -> int:
-        return 0
+class _S(enum.StrEnum):
+    TRAP = "trap"
 
-    def append(self, **row) -> None:
-        pass
+
+class _Fixed(Machine):
+    State = _S
+    TRANSITIONS = {_S.TRAP: frozenset()}
+    initial = _S.TRAP
+
+    def observe(self, frame: Frame) -> Observation:
+        return _OBS
+
+    def decide(self, frame: Frame, obs: Observation) -> Command:
+        return _CMD
 
 
 def _intervals_us(cam: _Camera, frames: int) -> np.ndarray:
@@ -109,11 +119,12 @@ def _intervals_us(cam: _Camera, frames: int) -> np.ndarray:
 def run_loop(frames: int, recorder: str) -> np.ndarray:
     clock = VirtualClock()
     cam = _Camera(clock, frames + 1)
-    loop = FrameLoop(cam, _Output(), clock, LoopSettings(frame_s=FRAME_S, processing_s=5e-5),
-                     _tracker)
-    rec = Recorder() if recorder == "columnar" else _NullRecorder()
+    sinks = SinkRunner([MemorySink()] if recorder == "columnar" else [])
+    eng = RunEngine(cam, _Output(), clock, EngineSettings(frame_s=FRAME_S, processing_s=5e-5),
+                    None, sinks)
     # max_frames + 1 so that the stamp after the last counted frame exists
-    loop.run(_policy, max_frames=frames + 1, recorder=rec)  # type: ignore[arg-type]
+    eng.run(_Fixed(), max_frames=frames + 1)
+    sinks.close()
     return _intervals_us(cam, frames)
 
 
@@ -127,11 +138,12 @@ def run_baseline(frames: int) -> np.ndarray:
         frame = cam.next_frame(0.05)
         obs = _tracker(frame)
         cmd = _policy(frame, obs)
-        out.write(cmd.v1, cmd.v2)
+        out.write(*cmd.voltages)
         rows.append({
             "t_s": frame.t_exposure_end_s, "frame": frame.frame_number, "x_um": obs.x_um,
-            "y_um": obs.y_um, "extension_um": obs.extension_um, "intensity": obs.intensity,
-            "V1": cmd.v1, "V2": cmd.v2, "phase": cmd.phase, "processing_us": 0.0,
+            "y_um": obs.y_um, "extension_um": obs.extension_um, "intensity": obs.intensity_adu,
+            "V1": cmd.voltages[0], "V2": cmd.voltages[1], "phase": "trap",
+            "processing_us": 0.0,
             "true_id": -1, "true_x_um": np.nan, "true_y_um": np.nan,
             "true_extension_um": np.nan,
         })
@@ -170,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"frame loop overhead per frame ({res['frames']} frames per variant, "
           f"{args.repeats} interleaved repeats); target median ≤ {TARGET_MEDIAN_US:.0f} µs")
     print(f"{'variant':28} {'median µs':>10} {'p99 µs':>9} {'mean µs':>9} {'ratio':>7}")
-    names = {"columnar": "FrameLoop + Recorder", "null": "FrameLoop + no-op recorder",
+    names = {"columnar": "RunEngine + memory sink", "null": "RunEngine, no sink",
              "baseline": "bare loop + dict append"}
     for k in ("columnar", "null", "baseline"):
         r = res[k]

@@ -3,6 +3,7 @@ the cost of an ROI change on the running camera (hardware ROI vs software crop).
 
 from __future__ import annotations
 
+import enum
 import json
 import math
 from typing import Any
@@ -11,6 +12,8 @@ import click
 import numpy as np
 
 from ekstretch.commands.common import build_settings, settings_options
+from ekstretch.engine.commands import Command, Observation
+from ekstretch.engine.machine import Machine
 
 
 @click.group()
@@ -83,9 +86,31 @@ def check(profile: str, preset: str | None, config_path: str | None, seed: int |
         raise SystemExit(1)
 
 
+class _DryState(enum.StrEnum):
+    DRY_RUN = "dry_run"
+
+
+class DryRun(Machine):
+    """The hardware check's protocol: every frame at 0 V, nothing tracked."""
+
+    State = _DryState
+    TRANSITIONS = {_DryState.DRY_RUN: frozenset()}
+    initial = _DryState.DRY_RUN
+    IDLE_STATES = frozenset({_DryState.DRY_RUN})
+
+    def observe(self, frame: Any) -> Observation:
+        """Nothing is tracked."""
+        return Observation(False, status="dry_run")
+
+    def decide(self, frame: Any, obs: Observation) -> Command:
+        """0 V."""
+        return Command(voltages=(0.0, 0.0))
+
+
 def _dry_run(ins: Any, settings: Any, duration: float, roi_px: int | None) -> dict[str, Any]:
     """Run the frame loop at 0 V; per-frame latencies and camera statistics."""
-    from ekstretch.control.loop import Command, FrameLoop, LoopSettings, Observation
+    from ekstretch.engine.engine import EngineSettings, RunEngine
+    from ekstretch.engine.sinks import MemorySink, SinkRunner
 
     cam, out, clock = ins.camera, ins.output, ins.clock
     h, w = cam.sensor_shape
@@ -93,22 +118,19 @@ def _dry_run(ins: Any, settings: Any, duration: float, roi_px: int | None) -> di
     cam.set_roi((w - side) // 2, (h - side) // 2, side, side)
     ts = settings.timing
     cam.set_exposure(ts.exposure_s, ts.frame_s)
-    host_ms: list[float] = []
-    total_ms: list[float] = []
-    t_avail: list[float] = []
-
-    def on_frame(frame: Any, obs: Any, cmd: Any) -> None:
-        t = clock.now()
-        host_ms.append((t - frame.t_available_s) * 1e3)
-        total_ms.append((t - frame.t_exposure_end_s) * 1e3)
-        t_avail.append(frame.t_available_s)
-
-    loop = FrameLoop(cam, out, clock,
-                     LoopSettings(frame_s=ts.frame_s, watchdog_frames=max(
-                         settings.control.watchdog_frames, 1.0 / ts.frame_s)),
-                     tracker=lambda frame: Observation(found=False), on_frame=on_frame)
-    res = loop.run(lambda frame, obs: Command(0.0, 0.0, "dry-run"),
-                   until_s=clock.now() + duration)
+    mem = MemorySink()
+    sinks = SinkRunner([mem])
+    engine = RunEngine(cam, out, clock, EngineSettings(
+        frame_s=ts.frame_s, watchdog_frames=max(settings.control.watchdog_frames,
+                                                1.0 / ts.frame_s)), None, sinks)
+    try:
+        res = engine.run(DryRun(), until_s=clock.now() + duration)
+    finally:
+        sinks.close()
+    rec = mem.columns()
+    t_avail = rec.get("t_available_s", np.zeros(0))
+    host_ms = (rec["t_written_s"] - t_avail) * 1e3 if len(t_avail) else np.zeros(0)
+    total_ms = (rec["t_written_s"] - rec["t_s"]) * 1e3 if len(t_avail) else np.zeros(0)
     host = np.asarray(host_ms)
     period = float(np.median(np.diff(t_avail))) if len(t_avail) > 2 else math.nan
     edges = np.array([0, 0.25, 0.5, 1, 2, 5, 10, 20, 50, np.inf])
@@ -131,7 +153,9 @@ def _dry_run(ins: Any, settings: Any, duration: float, roi_px: int | None) -> di
         "latency_median_ms": float(np.median(host)) if host.size else math.nan,
         "latency_p99_ms": float(np.percentile(host, 99)) if host.size else math.nan,
         "latency_max_ms": float(host.max()) if host.size else math.nan,
-        "exposure_end_to_write_median_ms": float(np.median(total_ms)) if total_ms else math.nan,
+        "exposure_end_to_write_median_ms": float(np.median(total_ms)) if total_ms.size
+        else math.nan,
+        "control_path_p999_ms": res.timing_stats()["control_path_p999_ms"],
         "latency_histogram_edges_ms": [float(e) for e in edges[:-1]],
         "latency_histogram_counts": [int(c) for c in counts],
     }

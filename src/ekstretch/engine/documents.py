@@ -29,6 +29,8 @@ WALL_CLOCK_KEYS = frozenset({"wall_time_iso", "wall_s", "processing_us", "contro
 
 FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
     "t_s": ("float64", "s"),
+    "t_available_s": ("float64", "s"),
+    "t_written_s": ("float64", "s"),
     "frame": ("int64", None),
     "segment": ("int64", None),
     "state": ("str", None),
@@ -53,7 +55,9 @@ FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
     "true_y_um": ("float64", "um"),
     "true_extension_um": ("float64", "um"),
 }
-"""Per-frame record columns every run writes: (dtype, unit). ``state`` is the protocol state the
+"""Per-frame record columns every run writes: (dtype, unit). ``t_s`` is the end of the frame's
+exposure, ``t_available_s`` when it reached the host, ``t_written_s`` when its voltages were
+written (on the run's clock). ``state`` is the protocol state the
 frame was taken in (its decision may move to the next state; V1_V/V2_V are the voltages that
 decision wrote). ``true_*`` hold the twin's ground truth of the object nearest to the
 measurement (−1 / NaN on hardware)."""

@@ -321,6 +321,7 @@ class RunEngine:
                         w1 = time.perf_counter()
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()
+                    t_written = self.clock.now()
                     path_us = (proc_s + (w2 - w1)) * 1e6
                     if n == cp.size:
                         cp = np.concatenate([cp, np.empty_like(cp)])
@@ -328,7 +329,7 @@ class RunEngine:
                     n += 1
                     # ---------------- off the control path from here on
                     ok = self._emit_frame(frame, obs, cmd, state, v1, v2, proc_s, path_us,
-                                          machine)
+                                          machine, t_written)
                     if cmd.roi is not None and cmd.roi != frame.roi:
                         self.camera.set_roi(*cmd.roi)
                     if not ok:
@@ -373,12 +374,14 @@ class RunEngine:
         return res
 
     def _emit_frame(self, frame: Frame, obs: Observation, cmd: Command, state: str, v1: float,
-                    v2: float, proc_s: float, path_us: float, machine: Machine) -> bool:
+                    v2: float, proc_s: float, path_us: float, machine: Machine,
+                    t_written_s: float) -> bool:
         tid, tx, ty, te = _nearest_truth(frame.truth, obs)
         x0, y0, w, h = frame.roi
         doc = {
             "doc": "frame", "schema_version": documents.SCHEMA_VERSION,
             "t_s": frame.t_exposure_end_s, "frame": int(frame.frame_number),
+            "t_available_s": frame.t_available_s, "t_written_s": t_written_s,
             "segment": self.segment, "state": state, "found": bool(obs.found),
             "track_status": obs.status, "track_flags": obs.flags,
             "x_um": obs.x_um, "y_um": obs.y_um, "extension_um": obs.extension_um,
