@@ -25,6 +25,23 @@ from ekstretch.commands.view import view
 def main() -> None:
     """ekstretch: automated electrokinetic trapping, stretching and sorting of single
     molecules, on a physics digital twin (default) or a real microscope."""
+    from ekstretch.engine import signals
+
+    # SIGTERM/SIGHUP/SIGQUIT (and SIGINT, even when started in the background) raise at any
+    # stage — calibration, tuning, writing — so every ``finally`` puts the outputs at 0 V
+    signals.install()
+
+
+def run(argv: list[str] | None = None) -> None:
+    """The ``ekstretch`` program: :func:`main`, with a termination signal ending the process
+    with one line (outputs already at 0 V by then) and exit code 128 + the signal's number."""
+    from ekstretch.engine.signals import Terminated
+
+    try:
+        main.main(args=argv, prog_name="ekstretch")
+    except Terminated as exc:
+        click.echo(f"ekstretch: {exc}; outputs at 0 V", err=True)
+        raise SystemExit(128 + exc.signum) from None
 
 
 main.add_command(config)
@@ -43,4 +60,4 @@ main.add_command(report)
 main.add_command(view)
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    run()

@@ -38,7 +38,7 @@ def _frame_doc(t_s, frame, x, y, state, segment=0, **extra):
 def _open(root: Path, kind: str, settings: dict, plan: dict, calibration: dict | None = None
           ) -> DatasetWriter:
     root.mkdir(parents=True, exist_ok=True)
-    w = DatasetWriter(root, PIXEL_UM, settings["timing"]["frame_s"])
+    w = DatasetWriter(root, PIXEL_UM, settings["timing"]["frame_s"], realtime=False)
     w(documents.make("start", 0.0, run_kind=kind, settings=settings, calibration=calibration,
                      software_version="test", seed=0, backend="sim", hardware_profile=None,
                      plan=plan, session=1, wall_time_iso="now"))

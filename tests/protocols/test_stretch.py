@@ -122,6 +122,11 @@ def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp
             return "molecule_end" in kinds and kinds[-1] == "molecule_start"
 
         assert _wait_for(recording_after_one_molecule, 240), "no molecule recorded in time"
+        # a second writer of the same folder is refused, naming the one that holds it
+        second = subprocess.run([sys.executable, "-m", "ekstretch", "stretch", "--resume",
+                                 str(run_dir)], capture_output=True, text=True, env=env,
+                                timeout=120)
+        assert second.returncode == 2 and f"in use by pid {proc.pid}" in second.stderr
         proc.send_signal(signal.SIGKILL)  # mid-recording (checked from the log below)
         proc.wait(timeout=10)
     finally:
@@ -140,6 +145,13 @@ def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp
     r = subprocess.run([sys.executable, "-m", "ekstretch.cli", "stretch", "--resume",
                         str(run_dir), "--duration", "4min"], capture_output=True, text=True,
                        env=env, timeout=400)
+    # every finished molecule's video is intact: as many frames as its trajectory
+    import tifffile
+
+    for mid in finished:
+        folder = run_dir / "molecules" / f"mol_{mid:05d}"
+        with tifffile.TiffFile(folder / "video.ome.tif") as tif:
+            assert len(tif.pages) == len(pd.read_parquet(folder / "trajectory.parquet"))
     assert r.returncode == 0, r.stderr[-2000:]
     after = pd.read_parquet(run_dir / "molecules.parquet")
     ids = list(after["molecule_id"])

@@ -189,17 +189,24 @@ class DatasetWriter:
         root: the run folder (locked by the command; see :mod:`ekstretch.data.runfolder`).
         pixel_um, frame_s: for the molecule videos' metadata.
         molecules: rows already finished (a resumed run).
-        chunk_s: longest stretch of frames held in memory before a chunk is written.
+        chunk_s: a chunk of frame records is written once its frames span this much time of
+            the run's clock (``realtime``: a run on wall time) or this much wall time has
+            passed since its first frame (the twin, faster than real time), or it holds
+            ``chunk_rows`` frames — whichever comes first.
     """
 
     name = "dataset"
     critical = True
 
     def __init__(self, root: str | Path, pixel_um: float, frame_s: float,
-                 molecules: list[dict[str, Any]] | None = None, chunk_s: float = 1.0) -> None:
+                 molecules: list[dict[str, Any]] | None = None, chunk_s: float = 1.0,
+                 realtime: bool = True, chunk_rows: int = 8192) -> None:
         self.root = Path(root)
         self.pixel_um, self.frame_s = pixel_um, frame_s
-        self.chunk_frames = max(1, int(round(chunk_s / frame_s)))
+        self.chunk_frames = (max(1, int(round(chunk_s / frame_s))) if realtime
+                             else int(chunk_rows))
+        self.chunk_wall_s = chunk_s
+        self._t_first = 0.0
         (self.root / "frames").mkdir(parents=True, exist_ok=True)
         (self.root / "molecules").mkdir(exist_ok=True)
         self._part = 1 + max((int(p.stem.split("-")[1]) for p in
@@ -222,8 +229,6 @@ class DatasetWriter:
         self._write_line(doc, sync=kind in ("start", "molecule_end", "stop"))
         if kind == "start":
             self._start(doc)
-        elif kind == "molecule_end":
-            pass  # handled in _write_line's ordering below
         elif kind == "stop":
             self._flush_frames()
             if self._rec is not None:
@@ -244,6 +249,8 @@ class DatasetWriter:
         for k, v in doc.items():  # protocol columns
             if k not in row and k not in _FRAME_SKIP:
                 row[k] = v
+        if not self._rows:
+            self._t_first = time.monotonic()
         self._rows.append(row)
         if doc.get("recording"):
             mid = int(doc["molecule_id"])
@@ -255,7 +262,8 @@ class DatasetWriter:
                     mid, self.root / "molecules" / f"mol_{mid:05d}", img.shape, self.pixel_um,
                     self.frame_s)
             self._rec.add(doc["image"], row)
-        if len(self._rows) >= self.chunk_frames:
+        if len(self._rows) >= self.chunk_frames or \
+                time.monotonic() - self._t_first >= self.chunk_wall_s:
             self._flush_frames()
 
     def _flush_frames(self) -> None:

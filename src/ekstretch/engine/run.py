@@ -51,8 +51,11 @@ class ExperimentRun:
         self.start_doc = start_doc
         self.instrument = instrument
         self.settings = settings
+        from ekstretch.clock import VirtualClock
+
         self.writer = DatasetWriter(root, instrument.camera.pixel_um, settings.timing.frame_s,
-                                    molecules)
+                                    molecules,
+                                    realtime=not isinstance(instrument.clock, VirtualClock))
         self.sinks = SinkRunner([self.writer, *sinks])
         self.engine = RunEngine(instrument.camera, instrument.output, instrument.clock,
                                 engine_settings(settings, timing), controller, self.sinks)

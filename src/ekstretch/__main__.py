@@ -1,0 +1,5 @@
+"""``python -m ekstretch`` = the ``ekstretch`` command."""
+
+from ekstretch.cli import run
+
+run()
