@@ -49,7 +49,7 @@ def _error(overrides=None, preset=None, toml=None) -> str:
     ("overrides", "needles"),
     [
         # negative exposure: field, value, the bound
-        ({"timing": {"exposure_s": -0.01}}, ["timing.exposure_s", "-0.01", "greater than 0"]),
+        ({"timing": {"exposure_s": -0.01}}, ["timing.exposure_s", "-0.01", "1e-07 <= exposure_s"]),
         # voltage above the amplifier limit
         (
             {"control": {"stretch_voltage_V": 250.0}},
@@ -60,19 +60,23 @@ def _error(overrides=None, preset=None, toml=None) -> str:
             ["v_max_V", "300", "daq_max_V*amplifier_gain_V_per_V = 200"],
         ),
         # unphysical time steps
-        ({"timing": {"dt_s": 0.02}}, ["dt_s", "0.02", "unphysical", "frame_s/4"]),
+        ({"timing": {"dt_s": 0.02}}, ["dt_s", "0.02", "dt_s <= 0.005"]),
+        (
+            {"timing": {"dt_s": 0.004, "frame_s": 0.01, "exposure_s": 0.01}},
+            ["dt_s=0.004", "unphysical", "frame_s/4"],
+        ),
         (
             {"timing": {"dt_s": 0.006, "frame_s": 0.1, "exposure_s": 0.1}},
-            ["dt_s", "0.006", "<= 0.005"],
+            ["dt_s", "0.006", "dt_s <= 0.005"],
         ),
-        ({"timing": {"dt_s": 0.0}}, ["timing.dt_s", "0.0", "greater than 0"]),
+        ({"timing": {"dt_s": 0.0}}, ["timing.dt_s", "0.0", "1e-06 <= dt_s"]),
         # exposure longer than the frame
         ({"timing": {"frame_s": 0.035, "exposure_s": 0.05}}, ["exposure_s=0.05", "frame_s=0.035"]),
         # unknown key
         ({"timing": {"frame_ms": 10}}, ["timing.frame_ms", "10", "unknown setting"]),
         ({"objekt": {"name": "x"}}, ["objekt", "unknown setting"]),
         # other bounds
-        ({"device": {"camera": {"qe": 1.5}}}, ["device.camera.qe", "1.5", "less than or equal"]),
+        ({"device": {"camera": {"qe": 1.5}}}, ["device.camera.qe", "1.5", "0 < qe <= 1"]),
         ({"tracking": {"neighborhood": 4}}, ["neighborhood=4", "odd"]),
         ({"sample": {"mixture": {"phage": 1.0}}}, ["phage", "known", "t4"]),
         ({"object": {"kind": "cell"}}, ["object.kind", "cell", "'bead' or 'dna'"]),

@@ -9,7 +9,14 @@ from typing import Any
 
 import click
 
-from ekstretch.config import ConfigError, Settings, load_settings, preset_names
+from ekstretch.config import (
+    ConfigError,
+    Settings,
+    load_settings,
+    one_line,
+    preset_names,
+    validate_for_run,
+)
 
 
 def settings_options(f: Callable) -> Callable:
@@ -27,9 +34,15 @@ def settings_options(f: Callable) -> Callable:
 
 
 def build_settings(
-    preset: str | None, config_path: str | None, seed: int | None, **overrides: Any
+    preset: str | None, config_path: str | None, seed: int | None, *, check_run: bool = True,
+    **overrides: Any,
 ) -> Settings:
-    """Settings from CLI values; ``overrides`` keys are 'section.field' (None = unset)."""
+    """Settings from CLI values; ``overrides`` keys are 'section.field' (None = unset).
+
+    With ``check_run`` (the default) the settings also pass
+    :func:`~ekstretch.config.validate_for_run` (the P gain against the predicted instability
+    gain for ``control.timing``). Any problem is a one-line usage error (exit code 2), raised
+    before anything is opened."""
     nested: dict[str, Any] = {}
     for key, value in overrides.items():
         if value is None:
@@ -42,9 +55,27 @@ def build_settings(
     if seed is not None:
         nested["seed"] = seed
     try:
-        return load_settings(preset, config_path, nested)
+        s = load_settings(preset, config_path, nested)
+        if check_run:
+            validate_for_run(s)
     except ConfigError as exc:
-        raise click.UsageError(str(exc)) from None
+        raise settings_refused(exc) from None
+    return s
+
+
+class SettingsRefused(click.ClickException):
+    """Refused settings on the command line: one line ``Error: …`` on stderr (no usage text,
+    no traceback when raised ``from None``), exit code 2 like any usage error."""
+
+    exit_code = 2
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
+
+
+def settings_refused(exc: ConfigError) -> SettingsRefused:
+    """The CLI error for a :class:`~ekstretch.config.ConfigError` (raise it ``from None``)."""
+    return SettingsRefused(str(exc))
 
 
 def prepare_out_dir(out: str) -> Path:
