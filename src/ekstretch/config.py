@@ -539,6 +539,8 @@ def one_line(text: str) -> str:
 
 
 def _show_value(value: Any) -> str:
+    if isinstance(value, float) and math.isfinite(value):
+        value = float(f"{value:.12g}")  # 1e-09, not 9.999999999999999e-10 from 1e-6 ms
     text = repr(value)
     if len(text) > _MAX_VALUE_CHARS:
         text = text[: _MAX_VALUE_CHARS - 1] + "…"
