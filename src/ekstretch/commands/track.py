@@ -4,109 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import xml.etree.ElementTree as ET
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
-_LENGTH_TO_UM = {
-    "µm": 1.0,
-    "um": 1.0,
-    "micron": 1.0,
-    "microns": 1.0,
-    "nm": 1e-3,
-    "mm": 1e3,
-    "cm": 1e4,
-    "m": 1e6,
-}
-_TIME_TO_S = {"s": 1.0, "ms": 1e-3, "µs": 1e-6, "us": 1e-6, "ns": 1e-9, "min": 60.0, "h": 3600.0}
+from ekstretch.tracking.stack_io import StackError, StackFile, check_calibration, read_stack
 
-
-@dataclass(frozen=True)
-class StackFile:
-    """A stack read from disk with the calibration found in its metadata (None if absent)."""
-
-    data: np.ndarray  # (T, rows, cols)
-    pixel_um: float | None
-    frame_s: float | None
-
-
-def _local(tag: str) -> str:
-    return tag.rsplit("}", 1)[-1]
-
-
-def _ome_calibration(xml: str) -> tuple[float | None, float | None]:
-    """Pixel size (µm) and frame interval (s) from OME-XML, None where absent."""
-    root = ET.fromstring(xml)
-    pixels = next((el for el in root.iter() if _local(el.tag) == "Pixels"), None)
-    if pixels is None:
-        return None, None
-    pixel_um = frame_s = None
-    size = pixels.get("PhysicalSizeX")
-    unit = pixels.get("PhysicalSizeXUnit", "µm")
-    if size is not None and unit in _LENGTH_TO_UM:
-        pixel_um = float(size) * _LENGTH_TO_UM[unit]
-    inc = pixels.get("TimeIncrement")
-    tunit = pixels.get("TimeIncrementUnit", "s")
-    if inc is not None and tunit in _TIME_TO_S and float(inc) > 0:
-        frame_s = float(inc) * _TIME_TO_S[tunit]
-    else:  # fall back to the plane time stamps
-        stamps = []
-        for el in pixels:
-            if _local(el.tag) == "Plane" and el.get("DeltaT") is not None:
-                u = el.get("DeltaTUnit", "s")
-                if u in _TIME_TO_S and el.get("TheC", "0") == "0" and el.get("TheZ", "0") == "0":
-                    stamps.append(float(el.get("DeltaT")) * _TIME_TO_S[u])
-        if len(stamps) >= 2:
-            dt = float(np.median(np.diff(sorted(stamps))))
-            frame_s = dt if dt > 0 else None
-    return pixel_um, frame_s
-
-
-def read_stack(path: Path) -> StackFile:
-    """Read a single-channel time series ``(T, rows, cols)`` from a TIFF/OME-TIFF file.
-
-    Pixel size and frame interval come from OME-XML (``PhysicalSizeX``, ``TimeIncrement`` or
-    plane ``DeltaT``) or ImageJ metadata (``finterval``, resolution in microns) when present.
-
-    Raises:
-        ValueError: if the file holds more than one non-singleton axis besides T, Y, X.
-    """
-    import tifffile
-
-    with tifffile.TiffFile(path) as tif:
-        series = tif.series[0]
-        data = series.asarray()
-        axes = series.axes
-        pixel_um = frame_s = None
-        if tif.is_ome and tif.ome_metadata:
-            pixel_um, frame_s = _ome_calibration(tif.ome_metadata)
-        elif tif.is_imagej and tif.imagej_metadata:
-            ij = tif.imagej_metadata
-            if ij.get("finterval"):
-                frame_s = float(ij["finterval"])
-            unit = str(ij.get("unit", "")).replace("\\u00B5", "µ")
-            tag = tif.pages[0].tags.get("XResolution")
-            if tag is not None and unit in _LENGTH_TO_UM:
-                num, den = tag.value
-                if num > 0:
-                    pixel_um = den / num * _LENGTH_TO_UM[unit]
-    keep = [i for i, a in enumerate(axes) if a in "YX" or data.shape[i] > 1]
-    data = data.reshape([data.shape[i] for i in keep])
-    kept_axes = "".join(axes[i] for i in keep)
-    if data.ndim == 2:
-        data = data[np.newaxis]
-    elif data.ndim != 3:
-        raise ValueError(
-            f"expected a single-channel time series (T, Y, X), got axes {axes} with shape "
-            f"{series.shape}"
-        )
-    elif kept_axes[-2:] != "YX":
-        raise ValueError(f"expected the last two axes to be Y, X, got {axes}")
-    return StackFile(data, pixel_um, frame_s)
+__all__ = ["StackFile", "read_stack", "track"]
 
 
 class PointType(click.ParamType):
@@ -236,24 +141,22 @@ def track(
             f"at most {neighborhood**2 - 1} for a {neighborhood}x{neighborhood} neighbourhood",
             param_hint="--min-density",
         )
-    import tifffile
-
     try:
         stack = read_stack(stack_path)
-    except tifffile.TiffFileError as exc:
-        raise click.ClickException(f"cannot read {stack_path} as a TIFF stack: {exc}") from None
-    except ValueError as exc:
-        raise click.ClickException(f"{stack_path}: {exc}") from None
-    except Exception as exc:  # tifffile raises various types for non-TIFF input
-        raise click.ClickException(f"cannot read {stack_path} as a TIFF stack: {exc}") from None
-    pixel_um = pixel_um if pixel_um is not None else stack.pixel_um
+        pixel_um = pixel_um if pixel_um is not None else stack.pixel_um
+        frame_s = frame_ms * 1e-3 if frame_ms is not None else stack.frame_s
+        check_calibration(pixel_um, frame_s, str(stack_path))
+    except StackError as exc:
+        raise click.ClickException(str(exc)) from None
     if pixel_um is None:
         raise click.UsageError("pixel size unknown: pass --pixel-um (no OME/ImageJ metadata)")
-    frame_s = frame_ms * 1e-3 if frame_ms is not None else stack.frame_s
     if frame_s is None:
         raise click.UsageError("frame interval unknown: pass --frame-ms (no OME/ImageJ metadata)")
-    if stack.data.dtype.kind not in "uif":
-        raise click.ClickException(f"{stack_path}: unsupported pixel type {stack.data.dtype}")
+    if stack.nonfinite_frames:
+        bad = stack.nonfinite_frames
+        shown = ", ".join(str(i) for i in bad[:10]) + (", …" if len(bad) > 10 else "")
+        click.echo(f"warning: {len(bad)} of {stack.data.shape[0]} frames have non-finite pixels "
+                   f"(NaN or ±inf) and are reported untracked: frames {shown}", err=True)
     n_frames = stack.data.shape[0]
     df = track_stack(
         stack.data,
@@ -271,6 +174,7 @@ def track(
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_parquet(out, index=False)
     summary = _summary(df, out, pixel_um, frame_s)
+    summary["frames_nonfinite"] = len(stack.nonfinite_frames)
     if as_json:
         clean = {
             k: None if isinstance(v, float) and math.isnan(v) else v for k, v in summary.items()

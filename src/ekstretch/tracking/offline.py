@@ -22,6 +22,7 @@ from ekstretch.tracking.cluster import (
     check_start,
 )
 from ekstretch.tracking.measure import track_frame
+from ekstretch.tracking.stack_io import finite_frames
 from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, resolve_threshold
 
 __all__ = ["TRACK_COLUMNS", "track_stack"]
@@ -74,10 +75,12 @@ def track_stack(
 
     Returns:
         DataFrame with :data:`TRACK_COLUMNS`; rows without object have ``found = False``,
-        NaN positions/extensions and ``n_pixels = 0``.
+        NaN positions/extensions and ``n_pixels = 0``. Frames with non-finite pixels (NaN,
+        ±inf) are not tracked (``found = False``, NaN threshold and background).
 
     Raises:
-        TypeError, ValueError: for a bad stack or parameters.
+        TypeError, ValueError: for a bad stack or parameters, or a stack without any finite
+            frame.
     """
     if not isinstance(stack, np.ndarray):
         raise TypeError(f"stack must be a numpy.ndarray, got {type(stack).__name__}")
@@ -98,6 +101,9 @@ def track_stack(
     check_cluster_params(neighborhood, min_density, max_start_tries, max_start_radius_px)
 
     n_frames = stack.shape[0]
+    finite = finite_frames(stack)
+    if n_frames and not finite.any():
+        raise ValueError(f"every frame ({n_frames}) has non-finite pixels (NaN or ±inf)")
     cols: dict[str, np.ndarray] = {
         "frame": np.arange(n_frames, dtype=np.int64),
         "t_s": np.arange(n_frames, dtype=np.float64) * frame_s,
@@ -113,6 +119,8 @@ def track_stack(
     if progress is not None:
         frames = progress(frames)
     for i in frames:
+        if not finite[i]:
+            continue
         frame = stack[i]
         thr = resolve_threshold(frame, threshold, k_sigma)
         m = track_frame(
