@@ -2,8 +2,12 @@
 
 Settings are pydantic models, loaded from TOML and overlaid in this order: built-in defaults,
 an object preset (``bead190``, ``bead800``, ``bead930``, ``lambda``, ``t4``), the user's TOML
-file, then command-line overrides. Every value is validated before anything runs; a bad value
-raises :class:`ConfigError` naming the field, the value and what is allowed.
+file, then command-line overrides. Every value is validated before anything runs: every
+number finite and within physical bounds declared with its field, the camera able to deliver
+the frame and exposure, the watchdog on; a bad value raises :class:`ConfigError` whose message
+is one line naming the field, the value and the allowed range. :func:`validate_for_run` adds
+the checks that need physics (the P gain against the predicted instability gain) or the
+hardware profile; bounds and rationale are in ``docs/device.md`` ("Settings bounds").
 
 Where each default comes from is documented in ``docs/device.md``. Tags used there:
 [paper] the specification paper, [lit] literature, [est] our estimate/derivation.
@@ -222,7 +226,7 @@ class ObjectConfig(_Model):
     kind: Literal["bead", "dna"] = "bead"
     diameter_um: float = Field(0.19, ge=0.001, le=50, description="bead diameter [paper]")
     diffusion_um2_per_s: float = Field(
-        2.0, ge=1e-6, le=1000, description="in-plane (CoM) D [est]"
+        2.0, gt=0, le=1000, description="in-plane (CoM) D [est]"
     )
     mobility_um2_per_V_s: float = Field(
         -17900.0,
@@ -559,9 +563,9 @@ def _loc_text(loc: tuple[Any, ...]) -> str:
     return one_line("".join(parts)) or "settings"
 
 
-def _field_info(loc: tuple[Any, ...], model: type[BaseModel] = None) -> Any:  # type: ignore
+def _field_info(loc: tuple[Any, ...]) -> Any:
     """The pydantic FieldInfo of the settings field at ``loc`` (None if not a scalar field)."""
-    cls: type[BaseModel] = model or Settings
+    cls: type[BaseModel] = Settings
     for i, part in enumerate(loc):
         if not isinstance(part, str):
             return None
