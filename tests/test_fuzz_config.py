@@ -211,3 +211,29 @@ def _roundtrip_file(raw: bytes) -> None:
         assert s is None or isinstance(s, Settings)
     finally:
         os.unlink(name)
+
+
+@settings(derandomize=True, deadline=4000, database=None, max_examples=40,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(toml_text())
+def test_config_show_on_fuzzed_files(text) -> None:
+    """The command line: exit 0 with the settings, or exit 2 with one ``Error:`` line."""
+    from click.testing import CliRunner
+
+    from ekstretch.cli import main
+
+    fd, name = tempfile.mkstemp(suffix=".toml")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text.encode("utf-8", "surrogatepass"))
+        with alarm(10):
+            res = CliRunner().invoke(main, ["config", "show", "--config", name])
+    finally:
+        os.unlink(name)
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    if res.exit_code == 0:
+        assert "[control]" in res.stdout
+    else:
+        assert res.exit_code == 2
+        err = res.stderr.strip()
+        assert err.startswith("Error: ") and "\n" not in err, err
