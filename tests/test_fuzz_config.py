@@ -15,9 +15,11 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ekstretch.cli import main
 from ekstretch.config import (
     ConfigError,
     Settings,
@@ -218,10 +220,6 @@ def _roundtrip_file(raw: bytes) -> None:
 @given(toml_text())
 def test_config_show_on_fuzzed_files(text) -> None:
     """The command line: exit 0 with the settings, or exit 2 with one ``Error:`` line."""
-    from click.testing import CliRunner
-
-    from ekstretch.cli import main
-
     fd, name = tempfile.mkstemp(suffix=".toml")
     try:
         with os.fdopen(fd, "wb") as fh:
