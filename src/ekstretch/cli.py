@@ -2,25 +2,39 @@
 
 from __future__ import annotations
 
+import importlib
+
 import click
 
 from ekstretch import __version__
-from ekstretch.commands.analyze import analyze, report
-from ekstretch.commands.bench import bench
-from ekstretch.commands.calibrate import calibrate
-from ekstretch.commands.config_show import config
-from ekstretch.commands.hardware import hardware
-from ekstretch.commands.simulate import simulate
-from ekstretch.commands.sort import sort
-from ekstretch.commands.stretch import stretch
-from ekstretch.commands.sweep import sweep
-from ekstretch.commands.track import track
-from ekstretch.commands.trap import trap
-from ekstretch.commands.tune import tune
-from ekstretch.commands.view import view
+
+COMMANDS = {
+    "config": "config_show:config", "simulate": "simulate:simulate", "trap": "trap:trap",
+    "sweep": "sweep:sweep", "stretch": "stretch:stretch", "sort": "sort:sort",
+    "track": "track:track", "bench": "bench:bench", "calibrate": "calibrate:calibrate",
+    "hardware": "hardware:hardware", "tune": "tune:tune", "analyze": "analyze:analyze",
+    "report": "analyze:report", "view": "view:view",
+}
+"""Command name → ``module:attribute`` under ``ekstretch.commands`` (imported when used, so a
+refused option costs no import of numba, pandas or the dashboard)."""
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class LazyGroup(click.Group):
+    """A group whose commands are imported on first use."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        """Every command name."""
+        return list(COMMANDS) + sorted(super().list_commands(ctx))
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        """Import the command's module."""
+        if name in COMMANDS:
+            mod, attr = COMMANDS[name].split(":")
+            return getattr(importlib.import_module(f"ekstretch.commands.{mod}"), attr)
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="ekstretch")
 def main() -> None:
     """ekstretch: automated electrokinetic trapping, stretching and sorting of single
@@ -43,21 +57,6 @@ def run(argv: list[str] | None = None) -> None:
         click.echo(f"ekstretch: {exc}; outputs at 0 V", err=True)
         raise SystemExit(128 + exc.signum) from None
 
-
-main.add_command(config)
-main.add_command(simulate)
-main.add_command(trap)
-main.add_command(sweep)
-main.add_command(stretch)
-main.add_command(sort)
-main.add_command(track)
-main.add_command(bench)
-main.add_command(calibrate)
-main.add_command(hardware)
-main.add_command(tune)
-main.add_command(analyze)
-main.add_command(report)
-main.add_command(view)
 
 if __name__ == "__main__":  # pragma: no cover
     run()

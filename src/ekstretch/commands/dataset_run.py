@@ -52,7 +52,10 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     except (KeyError, TypeError, ValueError) as exc:
-        raise click.UsageError(f"{resume_dir}/run.json cannot be resumed: {exc}") from None
+        from ekstretch.config import one_line
+
+        raise click.UsageError(one_line(f"{resume_dir}/run.json cannot be resumed: {exc}")
+                               ) from None
     plan = dict(old.meta["plan"])
     if duration_s is not None:
         plan["duration_s"] = duration_s

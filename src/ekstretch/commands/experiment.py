@@ -23,6 +23,10 @@ def experiment_options(f: Callable) -> Callable:
     --hardware, --force, --json."""
     opts = [
         click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON."),
+        click.option("--allow-unstable-gain", "allow_unstable_gain", is_flag=True,
+                     callback=_allow_unstable, expose_value=False,
+                     help="Accept a P gain above 1.5x the predicted instability gain (up to "
+                          "10x): for demonstrating the loss of stability."),
         click.option("--force", is_flag=True,
                      help="Write into a non-empty --out folder, replacing its run files "
                           "(other files, e.g. a calibration.json, are kept)."),
@@ -52,6 +56,19 @@ def experiment_options(f: Callable) -> Callable:
     return f
 
 
+def _allow_unstable(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+    """--allow-unstable-gain: read by :func:`unstable_override` (keeps the commands' signatures)."""
+    ctx.meta["ekstretch.allow_unstable_gain"] = bool(value)
+    return value
+
+
+def unstable_override() -> dict[str, Any]:
+    """The settings override of --allow-unstable-gain for the current command."""
+    ctx = click.get_current_context(silent=True)
+    on = bool(ctx is not None and ctx.meta.get("ekstretch.allow_unstable_gain"))
+    return {"control.allow_unstable_gain": True if on else None}
+
+
 def dashboard_options(f: Callable) -> Callable:
     """--dashboard, --host, --port, --realtime, passed on as one ``dashboard`` argument (a
     :class:`~ekstretch.dashboard.session.DashboardOptions`); use it with
@@ -60,9 +77,11 @@ def dashboard_options(f: Callable) -> Callable:
     @functools.wraps(f)
     def wrapper(*args: Any, dashboard_on: bool, dash_host: str, dash_port: int,
                 realtime: bool, **kwargs: Any) -> Any:
-        from ekstretch.dashboard.session import DashboardOptions
+        opts = None
+        if dashboard_on or realtime:  # the dashboard's modules only when asked for
+            from ekstretch.dashboard.session import DashboardOptions
 
-        opts = DashboardOptions(dashboard_on, dash_host, dash_port, realtime)
+            opts = DashboardOptions(dashboard_on, dash_host, dash_port, realtime)
         return f(*args, dashboard=opts, **kwargs)
 
     opts = [
@@ -125,8 +144,12 @@ def timing_overrides(frame_ms: float | None, exposure_ms: float | None) -> dict[
 
 def fit_time_step(overrides: dict[str, Any], base: Settings) -> dict[str, Any]:
     """Adapt to a short --frame-ms: shrink the Brownian step (dt ≤ frame/4) and the search
-    and tracking ROIs so their rolling readout fits in the frame (noted on stderr)."""
+    and tracking ROIs so their rolling readout fits in the frame (noted on stderr). Also
+    applies --allow-unstable-gain."""
+    overrides.update(unstable_override())
     fs = overrides.get("timing.frame_s")
+    if fs is not None and not 1e-3 <= fs <= 1.0:
+        return overrides  # refused by the settings' bounds, in one line
     if fs is not None and base.timing.dt_s > fs / 4:
         overrides["timing.dt_s"] = fs / 8
     else:

@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any, Literal
 
 import click
@@ -25,6 +23,7 @@ from ekstretch.commands.experiment import (
     finish,
     fit_time_step,
     timing_overrides,
+    unstable_override,
 )
 
 DEFAULT_MIXTURE = "lambda:t4=1:1"
@@ -68,22 +67,27 @@ def load_sort_settings(
     """Settings and the [sort] table: preset ← TOML file (minus [sort]) ← ``cli`` overrides
     ('section.field' keys, None = unset). ``sample.mixture`` picks the default preset (the
     mixture's longest molecule, whose tracking ROI fits every class)."""
-    from ekstretch.config import ConfigError, load_settings, settings_for_preset
+    from ekstretch.commands.common import settings_refused
+    from ekstretch.config import (
+        ConfigError,
+        load_settings,
+        read_settings_file,
+        settings_for_preset,
+        validate_for_run,
+    )
 
     file_data: dict[str, Any] = {}
     if config_path is not None:
         try:
-            file_data = tomllib.loads(Path(config_path).read_text())
-        except FileNotFoundError:
-            raise click.UsageError(f"settings file not found: {config_path}") from None
-        except (tomllib.TOMLDecodeError, OSError) as exc:
-            raise click.UsageError(f"cannot read settings file {config_path}: {exc}") from None
+            file_data = read_settings_file(config_path)
+        except ConfigError as exc:
+            raise settings_refused(exc) from None
     try:
         sort_cfg = SortConfig.model_validate(file_data.pop("sort", {}))
     except ValidationError as exc:
         lines = [f"sort.{'.'.join(map(str, e['loc']))} = {e.get('input')!r}: {e['msg']}"
                  for e in exc.errors()]
-        raise click.UsageError("invalid [sort] settings:\n  " + "\n  ".join(lines)) from None
+        raise click.UsageError("invalid [sort] settings: " + "; ".join(lines)) from None
     nested: dict[str, Any] = {}
     for key, value in cli.items():
         if value is None:
@@ -103,9 +107,11 @@ def load_sort_settings(
         except ConfigError as exc:
             raise click.UsageError(str(exc)) from None
     try:
-        return load_settings(name or "t4", None, data), sort_cfg
+        s = load_settings(name or "t4", None, data)
+        validate_for_run(s)
     except ConfigError as exc:
-        raise click.UsageError(str(exc)) from None
+        raise settings_refused(exc) from None
+    return s, sort_cfg
 
 
 def _mixture_option(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
@@ -204,7 +210,8 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
         side_of_class = meta["side_of_class"]
     else:
         cli = {"sample.mixture": mixture, "seed": seed, "control.gain_V_per_um": gain,
-               "control.timing": timing, "control.controller": controller}
+               "control.timing": timing, "control.controller": controller,
+               **unstable_override()}
         base, sc = load_sort_settings(preset, config_path, cli)
         ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
         s, sc = load_sort_settings(preset, config_path, {**cli, **ov})

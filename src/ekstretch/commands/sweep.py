@@ -96,6 +96,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
             ov.update({"control.stretch_voltage_V": voltage, "control.timing": timings[0],
                        "control.controller": controller})
             s = build_settings(preset, config_path, seed, **ov)
+            _check_gains(s, gain_list, timings, voltage)
             out_dir = prepare_new(out, force)
             plan = {"voltage_V": voltage, "timings": timings, "gains_V_per_um": gain_list,
                     "hold_s": duration, "controller": s.control.controller,
@@ -151,6 +152,18 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
                      f"{_n(r['sigma_y_um'])}  {_n(r['ringing_hz'], 12)}  {r['stop_reason']}")
     lines.append(f"wrote {out_dir}/sweep.parquet")
     finish(summary, out_dir, as_json, "\n".join(lines))
+
+
+def _check_gains(s, gains, timings, voltage) -> None:
+    """Every gain of the sweep against the predicted instability gain of each timing."""
+    from ekstretch.commands.common import settings_refused
+    from ekstretch.config import ConfigError, check_gain
+
+    try:
+        for tm in timings:
+            check_gain(s, max(gains), tm, vs_V=voltage)
+    except ConfigError as exc:
+        raise settings_refused(exc) from None
 
 
 def _n(v, width: int = 7) -> str:

@@ -54,6 +54,12 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
          calibration_path, controller, exposure_ms, frame_ms, timing, out, dashboard) -> None:
     """Trap one object at the stagnation point and hold it; writes the run's dataset (run.json,
     events.jsonl, frames/) and summary.json into --out."""
+    base = build_settings(preset, config_path, seed)
+    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
+    ov.update({"control.stretch_voltage_V": voltage, "control.gain_V_per_um": gain,
+               "control.timing": timing, "control.controller": controller})
+    s = build_settings(preset, config_path, seed, **ov)
+    # the heavy modules only once the settings passed
     from ekstretch.analysis.run_summary import summarize_run
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
@@ -61,11 +67,6 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
     from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
     from ekstretch.engine.run import ExperimentRun
 
-    base = build_settings(preset, config_path, seed)
-    ov = fit_time_step(timing_overrides(frame_ms, exposure_ms), base)
-    ov.update({"control.stretch_voltage_V": voltage, "control.gain_V_per_um": gain,
-               "control.timing": timing, "control.controller": controller})
-    s = build_settings(preset, config_path, seed, **ov)
     try:
         out_dir = prepare_new(out, force)
     except RunFolderError as exc:
@@ -84,6 +85,8 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
         tuned = None if gain is not None else tuned_gain_V_per_um(
             cal, s, s.control.stretch_voltage_V, s.control.timing)
         g = tuned or s.control.gain_V_per_um
+        if tuned is not None:
+            _check_tuned(s, tuned, cal)
         ctrl = make_controller(s.control.controller, g, s.control.stretch_voltage_V,
                                s.device.electronics.v_max_V,
                                **controller_params(s.control.controller, s, cal))
@@ -114,6 +117,18 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
         f"wrote {out_dir}/ (run.json, events.jsonl, frames/, summary.json)"
     )
     finish(sm, out_dir, as_json, human)
+
+
+def _check_tuned(s, gain: float, cal) -> None:
+    """A tuned gain from the calibration against the predicted instability gain."""
+    from ekstretch.commands.common import settings_refused
+    from ekstretch.config import ConfigError, check_gain
+
+    try:
+        check_gain(s, gain, drift_um_per_s_per_V=cal.drift_um_per_s_per_V,
+                   strain_rate_per_s_per_V=cal.strain_rate_per_s_per_V)
+    except ConfigError as exc:
+        raise settings_refused(exc) from None
 
 
 def _g(v) -> str:
