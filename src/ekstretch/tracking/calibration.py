@@ -358,9 +358,26 @@ def link_tracks(
     trackpy.quiet()
     linked = trackpy.link(detections.reset_index(drop=True), search_range_px, memory=memory,
                           adaptive_stop=max(0.5, 0.2 * search_range_px), adaptive_step=0.9)
+    linked["particle"] = _canonical_labels(linked["particle"].to_numpy(),
+                                           linked.index.to_numpy())
     sizes = linked.groupby("particle")["frame"].transform("size")
     out = linked[sizes >= min_length]
     return out.sort_values(["particle", "frame"]).reset_index(drop=True)
+
+
+def _canonical_labels(labels: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Track labels renumbered 0, 1, … in the order of each track's first row.
+
+    trackpy numbers new tracks while iterating over sets of its point objects, which are
+    hashed by memory address, so the same links get different numbers from run to run; the
+    numbers order the velocity vectors and hence the float sums of the flow fit. Renumbered,
+    the labels depend only on which detections were linked."""
+    uniq, inv = np.unique(labels, return_inverse=True)
+    first = np.full(uniq.size, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(first, inv, rows.astype(np.int64))
+    rank = np.empty(uniq.size, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(uniq.size)
+    return rank[inv]
 
 
 @dataclass(frozen=True)
