@@ -33,7 +33,8 @@ import pytest
 #: keys whose values are wall-clock times or durations of the host
 WALL_CLOCK_KEYS = frozenset({
     "wall_s", "start_time", "wall_time_iso", "processing_us", "control_path_us", "timestamp",
-    "realtime_factor",
+    "realtime_factor", "control_path_median_ms", "control_path_p999_ms", "control_path_max_ms",
+    "max_backlog_documents", "overruns",
 })
 #: keys whose whole value is timing statistics of the host (dropped with everything in them)
 WALL_CLOCK_SECTIONS = frozenset({"timing_stats", "processing_stats", "control_path_stats"})
@@ -112,10 +113,25 @@ def _column_differences(name: str, a: Any, b: Any, where: str, out: list[str]) -
         out.append(f"{where}:{name}: values differ")
 
 
+def frame_record_differences(parts_a: list[Path], parts_b: list[Path]) -> list[str]:
+    """Differences between two runs' per-frame records (each a list of chunk files)."""
+    import pyarrow as pa
+
+    if not parts_a or not parts_b:
+        return ["frames/: only in one run"]
+    ta = pa.concat_tables([pq.read_table(p) for p in parts_a])
+    tb = pa.concat_tables([pq.read_table(p) for p in parts_b])
+    return table_differences(ta, tb, "frames/")
+
+
 def parquet_differences(a: Path, b: Path, where: str = "") -> list[str]:
     """Differences between two Parquet files (wall-clock columns ignored)."""
+    return table_differences(pq.read_table(a), pq.read_table(b), where)
+
+
+def table_differences(ta: Any, tb: Any, where: str = "") -> list[str]:
+    """Differences between two Arrow tables (wall-clock columns ignored)."""
     out: list[str] = []
-    ta, tb = pq.read_table(a), pq.read_table(b)
     if ta.num_rows != tb.num_rows:
         return [f"{where}: {ta.num_rows} vs {tb.num_rows} rows"]
     cols_a = [c for c in ta.column_names if not is_wall_clock_key(c)]
@@ -153,9 +169,19 @@ def dataset_differences(a: str | Path, b: str | Path) -> list[str]:
     ``*.jsonl`` as JSON without wall-clock keys, ``*.tif``/``*.tiff`` by pixels, anything else
     byte for byte. Returns [] when the datasets are identical."""
     a, b = Path(a), Path(b)
-    files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
-    files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
+
+    def files(root: Path) -> set[Path]:
+        # the lock names the writing process; the frame records are compared as one table
+        # (their chunking follows the host's speed on the twin)
+        return {p.relative_to(root) for p in root.rglob("*") if p.is_file()
+                and p.name != ".lock" and p.parent.name != "frames"}
+
+    files_a, files_b = files(a), files(b)
     out = [f"{p}: only in {a if p in files_a else b}" for p in sorted(files_a ^ files_b)]
+    parts_a = sorted((a / "frames").glob("part-*.parquet"))
+    parts_b = sorted((b / "frames").glob("part-*.parquet"))
+    if parts_a or parts_b:
+        out += frame_record_differences(parts_a, parts_b)
     for rel in sorted(files_a & files_b):
         pa, pb, where = a / rel, b / rel, str(rel)
         name = rel.name.lower()
@@ -352,3 +378,36 @@ def test_link_tracks_labels_are_the_same_every_time():
                  .groupby("particle")["row"].min())
     assert (first_row.index.to_numpy() == np.arange(len(first_row))).all()
     assert (np.diff(first_row.to_numpy()) > 0).all()
+
+
+# ============================================================================ every run kind
+@pytest.fixture(scope="module")
+def cal_files(tmp_path_factory):
+    """Truth calibrations (no calibration run: the runs compared are the experiments)."""
+    from ekstretch.protocols.calibrate import write_truth_calibration
+
+    d = tmp_path_factory.mktemp("cal")
+    return {"bead190": write_truth_calibration(d / "b.json", "bead190", seed=4),
+            "t4": write_truth_calibration(d / "t.json", "t4", seed=3),
+            "sort": write_truth_calibration(d / "s.json", "t4", seed=5,
+                                            sample={"mixture": {"lambda": 1.0, "t4": 1.0}})}
+
+
+@pytest.mark.parametrize("kind", ["trap", "sweep", "stretch", "sort"])
+def test_every_run_kind_twice_gives_the_same_dataset(kind, cal_files, tmp_path):
+    """trap, sweep, stretch and sort, each run twice with the same seed: the same events,
+    frame records, molecule tables, trajectories and video pixels (wall-clock fields aside)."""
+    args = {
+        "trap": ["trap", "--object", "bead190", "--duration", "8s", "--seed", "4",
+                 "--calibration", str(cal_files["bead190"])],
+        "sweep": ["sweep", "--object", "bead190", "--gains", "3,6", "--duration", "4s",
+                  "--seed", "4", "--calibration", str(cal_files["bead190"])],
+        "stretch": ["stretch", "--preset", "t4", "--duration", "100s", "--equilibrate", "2",
+                    "--seed", "3", "--calibration", str(cal_files["t4"])],
+        "sort": ["sort", "--mixture", "lambda:t4=1:1", "--duration", "100s", "--seed", "5",
+                 "--calibration", str(cal_files["sort"])],
+    }[kind]
+    a, b = run_cli_twice(args, tmp_path, subprocess_run=kind == "stretch")
+    assert_same_datasets(a, b)
+    if kind in ("stretch", "sort"):
+        assert (a / "molecules.parquet").exists()
