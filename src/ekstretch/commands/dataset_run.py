@@ -36,6 +36,17 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     """Reopen an interrupted run (its stored settings, calibration and plan); the seed moves on
     with each session so a resumed twin does not replay the first one. Refuses a run of
     another protocol, a folder in use and a run whose planned time is done."""
+    from ekstretch.data.runfolder import release_lock
+
+    try:
+        return _resume(resume_dir, hardware, protocol, duration_s)
+    except BaseException:
+        release_lock(resume_dir)
+        raise
+
+
+def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | None
+            ) -> OpenRun:
     from ekstretch.analysis.run_summary import experiment_time_s
     from ekstretch.config import Settings
     from ekstretch.data.reader import open_run

@@ -205,7 +205,10 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
         try:
             clf = _classifier_from_meta(meta)
         except ClassifierError as exc:
+            from ekstretch.data.runfolder import release_lock
+
             run.instrument.close()
+            release_lock(run.root)
             raise click.UsageError(str(exc)) from None
         side_of_class = meta["side_of_class"]
     else:

@@ -64,7 +64,12 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
     from ekstretch.config import Settings
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.data.reader import open_run
-    from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new
+    from ekstretch.data.runfolder import (
+        RunFolderError,
+        acquire_lock,
+        prepare_new,
+        release_lock,
+    )
     from ekstretch.data.writer import write_parquet_atomic
     from ekstretch.engine.run import ExperimentRun, start_document
     from ekstretch.tracking.calibration import Calibration
@@ -103,7 +108,13 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
                     "segments": [[tm, g] for tm in timings for g in gain_list]}
             sessions = 1
     except RunFolderError as exc:
+        if resume_dir is not None:
+            release_lock(resume_dir)
         raise click.UsageError(str(exc)) from None
+    except BaseException:
+        if resume_dir is not None:
+            release_lock(resume_dir)
+        raise
     ins = open_instrument(s, backend if resume_dir is None else old.meta.get("backend", "sim"),
                           hardware)
     try:

@@ -288,10 +288,12 @@ def run_trap(instrument: Any, settings: Any, calibration: Any, params: TrapParam
     rec = sink.columns()
     frames = pd.DataFrame(rec) if rec else pd.DataFrame(columns=["state"])
     ts = settings.timing
-    sm = hold_statistics(frames, ts.frame_s, ts.exposure_s,
-                         calibration.strain_rate_per_s_per_V * params.vs_V,
+    strain = calibration.strain_rate_per_s_per_V * params.vs_V
+    sm = hold_statistics(frames, ts.frame_s, ts.exposure_s, strain,
                          calibration.drift_um_per_s_per_V, settings.device.temperature_K,
                          1 if timing == "frame" else 0)
+    sm.update(strain_rate_per_s=strain, drift_um_per_s_per_V=calibration.drift_um_per_s_per_V,
+              timing=timing, voltage_V=params.vs_V)
     sm = {k: (math.nan if v is None else v) for k, v in sm.items()}
     sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
               dropped_frames=res.dropped_frames, lost=machine.lost,
