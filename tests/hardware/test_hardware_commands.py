@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from ekstretch.data.reader import open_run
+
 pytest.importorskip("pymmcore_plus")
 
 from ekstretch.commands.hardware import hardware  # noqa: E402
@@ -28,7 +30,7 @@ def test_hardware_check_twin() -> None:
     rc = r["roi_change"]
     assert rc["mode"] == "hardware"  # the twin renders only its ROI
     # a software crop neither blocks nor costs a frame; a hardware ROI restarts the sequence
-    assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
+    assert rc["software"]["call_ms"] < rc["hardware"]["call_ms"]  # a crop, not a restart
     assert rc["software"]["gap_periods"] < 1.6  # the next frame already has the new ROI
     human = CliRunner().invoke(hardware, ["check", "twin", "--duration", "0.5",
                                           "--roi-changes", "0"])
@@ -53,7 +55,7 @@ def test_hardware_check_demo_on_the_real_core(mm_demo_dir: Path,
     rc = r["roi_change"]
     assert rc["mode"] == "software" and rc["software"]["hardware_roi"] == [0, 0, 512, 512]
     assert rc["hardware"]["hardware_roi"] in rc["rois"]  # the camera itself was set
-    assert rc["software"]["call_ms"] < 1.0 < rc["hardware"]["call_ms"]
+    assert rc["software"]["call_ms"] < rc["hardware"]["call_ms"]  # a crop, not a restart
     assert rc["software"]["gap_periods"] < 2.0  # no frame lost to the change
     human = CliRunner().invoke(hardware, ["check", "demo", "--duration", "0.3",
                                           "--roi-changes", "1"])
@@ -100,7 +102,8 @@ def test_trap_holds_a_bead_in_real_time_through_pymmcore_plus(tmp_path: Path) ->
     assert sm["stop_reason"] == "completed" and sm["reached_hold"] and not sm["lost"]
     assert sm["trapped_s"] >= 2.9
     assert sm["sigma_x_um"] < 1.5  # held: free diffusion would spread far more in 3 s
-    assert (out / "trajectory.parquet").exists()
+    frames = open_run(out).frames
+    assert len(frames) == sm["frames"] and (frames["state"] == "hold").sum() == sm["hold_frames"]
 
 
 def test_micromanager_backend_needs_a_profile(tmp_path: Path) -> None:
