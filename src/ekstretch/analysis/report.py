@@ -236,7 +236,13 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
     sections = [("stretch", "Stretching (Fig. 5)", text + "".join(figs))]
     sort_col = next((c for c in SORT_COLUMNS if c in ds.molecules.columns), None)
     if sort_col is not None:
-        sections.append(("sort", "Sorting (Fig. 6)", _sort_inner(ds, sort_col)))
+        sm = ds.summary or {}
+        keys = [k for k in ("sorted", "sent_left", "sent_right", "purity", "purity_left",
+                            "purity_right", "recovery", "misclassified", "unsorted",
+                            "move_rms_error_um_median", "molecules_per_hour") if k in sm]
+        recov = sorted(k for k in sm if k.startswith("recovery_"))
+        table = _kv_table({k: sm[k] for k in keys + recov}) if keys else ""
+        sections.append(("sort", "Sorting (Fig. 6)", table + _sort_inner(ds, sort_col)))
     return sections
 
 
@@ -259,7 +265,8 @@ def _sort_inner(ds: StretchDataset, sort_col: str) -> str:
 def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSummary) -> str:
     """The HTML text of the report of ``ds`` with its ``summary``."""
     d = summary.to_dict()
-    title = f"ekstretch report — {ds.kind}: {Path(ds.path).name}"
+    kind = (getattr(ds, "run", None) or {}).get("run_kind", ds.kind)
+    title = f"ekstretch report — {kind}: {Path(ds.path).name}"
     intro = (f'<p class="note">Source: {html.escape(str(Path(ds.path).resolve()))}; generated '
              f"{time.strftime('%Y-%m-%d %H:%M:%S')} by ekstretch {__version__}.</p>")
     if isinstance(ds, TrapDataset | TableDataset):
@@ -282,7 +289,11 @@ def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSumma
         table = _kv_table(d)
     else:
         raise TypeError(f"not a dataset: {type(ds).__name__}")
-    sections.insert(0, ("summary", "Summary", table))
+    sections.insert(0, ("summary", "Analysis", table))
+    run_summary = getattr(ds, "summary", None)
+    if run_summary:  # the run's one summary (summary.json), the same names everywhere
+        sections.insert(0, ("run-summary", "Run summary (summary.json)",
+                            _kv_table(run_summary)))
     raw = json.dumps(d, indent=1, default=str)
     sections.append(("numbers", "Numbers (JSON)", f"<pre>{html.escape(raw)}</pre>"))
     return render_html(title, intro, sections)

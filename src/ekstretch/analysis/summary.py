@@ -663,17 +663,22 @@ class StretchSummary:
         outcomes: dict[str, int] = {}
         for m in self.molecules:
             outcomes[m.outcome] = outcomes.get(m.outcome, 0) + 1
+        done = [m for m in self.molecules if m.outcome == "stretched"]
+        n_done = len(done)
+        me = np.array([m.max_extension_um for m in done], dtype=float)
         out: dict[str, Any] = {
             "kind": "stretch",
             "molecules_in_table": self.n_in_table,
             "molecules_recorded": len(self.molecules),
             "molecules_clean": len(clean),
-            "clean_fraction": _f(len(clean) / len(self.molecules)) if self.molecules else None,
+            "intact_unperturbed_fraction": _f(len(clean) / n_done) if n_done else None,
             "outcomes": outcomes,
             "median_extension_time_s": _f(np.nanmedian(et)) if np.isfinite(et).any() else None,
             "mean_extension_time_s": _f(np.nanmean(et)) if np.isfinite(et).any() else None,
             "extension_time_never_reached": int((~np.isfinite(et)).sum()),
             "median_final_extension_um": _f(np.nanmedian(fe)) if np.isfinite(fe).any()
+            else None,
+            "median_max_extension_um": _f(np.nanmedian(me)) if np.isfinite(me).any()
             else None,
             "run_duration_s": _f(self.run_duration_s),
             "seconds_per_molecule": _f(self.run_duration_s / (len(self.molecules) - 1))
