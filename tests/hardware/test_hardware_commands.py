@@ -115,3 +115,39 @@ def test_micromanager_backend_needs_a_profile(tmp_path: Path) -> None:
                                     "--out", str(tmp_path / "r3")])
     assert res.exit_code == 2 and "not found" in res.output
     assert not (tmp_path / "r3").exists()  # failed before anything ran
+
+
+def test_sigkill_of_a_real_time_trap_keeps_records_up_to_a_second_before(tmp_path: Path):
+    """A trap over the pymmcore-plus twin (wall clock) SIGKILLed mid-hold: the dataset reads
+    back with frame records up to at least 1 s before the kill."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cal = truth_calibration(tmp_path / "cal.json", seed=3)
+    cfg = tmp_path / "sample.toml"
+    cfg.write_text("[sample]\nconcentration_pM = 0.1\n")
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ekstretch", "trap", "--backend", "micromanager", "--hardware",
+         "twin", "--config", str(cfg), "--seed", "3", "--duration", "60", "--calibration",
+         str(cal), "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and len(list((out / "frames").glob("part-*"))) < 4:
+            time.sleep(0.1)
+        assert len(list((out / "frames").glob("part-*"))) >= 4, "no records written in time"
+        t_kill = time.perf_counter()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    run = open_run(out)
+    assert run.stop is None  # killed: no stop document
+    origin = run.meta["clock_origin_monotonic_s"]
+    last = float(run.frames["t_written_s"].max()) + origin
+    assert last >= t_kill - 1.0, f"records end {t_kill - last:.2f} s before the kill"

@@ -25,6 +25,7 @@ NOT_SERIALISED = ("image", "measurement")
 WALL_CLOCK_KEYS = frozenset({"wall_time_iso", "wall_s", "processing_us", "control_path_us",
                              "control_path_p999_ms", "control_path_max_ms",
                              "control_path_median_ms", "start_time", "overruns",
+                             "clock_origin_monotonic_s",
                              "max_backlog_documents"})
 """Fields that depend on the host's speed or the date: left out when runs are compared."""
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ekstretch import __version__
+from ekstretch.clock import VirtualClock
 from ekstretch.data.runfolder import acquire_lock, prepare_new, release_lock
 from ekstretch.data.writer import DatasetWriter
 from ekstretch.engine import documents
@@ -51,8 +52,6 @@ class ExperimentRun:
         self.start_doc = start_doc
         self.instrument = instrument
         self.settings = settings
-        from ekstretch.clock import VirtualClock
-
         self.writer = DatasetWriter(root, instrument.camera.pixel_um, settings.timing.frame_s,
                                     molecules,
                                     realtime=not isinstance(instrument.clock, VirtualClock))
@@ -86,7 +85,11 @@ class ExperimentRun:
                    molecules, timing, t_offset_s)
 
     def __enter__(self) -> ExperimentRun:
-        self.engine.emit(dict(self.start_doc))
+        doc = dict(self.start_doc)
+        clock = self.instrument.clock
+        if not isinstance(clock, VirtualClock):  # relate the run's times to the host's
+            doc["clock_origin_monotonic_s"] = time.perf_counter() - clock.now()
+        self.engine.emit(doc)
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
