@@ -11,8 +11,8 @@ Helpers for the lead to extend to every run kind:
   removed, TIFF pixels, any other file byte for byte.
 
 Wall-clock fields (what the host's speed, not the seed, decides) are left out of the
-comparison: :data:`WALL_CLOCK_KEYS`, any key ending in ``_overhead_us``, and any key under
-:data:`WALL_CLOCK_SECTIONS`.
+comparison: :data:`WALL_CLOCK_KEYS`, any key containing one of :data:`WALL_CLOCK_PARTS`, and
+everything under a key of :data:`WALL_CLOCK_SECTIONS`.
 """
 
 from __future__ import annotations
@@ -37,8 +37,9 @@ WALL_CLOCK_KEYS = frozenset({
 })
 #: keys whose whole value is timing statistics of the host (dropped with everything in them)
 WALL_CLOCK_SECTIONS = frozenset({"timing_stats", "processing_stats", "control_path_stats"})
-#: key suffixes of wall-clock quantities
-WALL_CLOCK_SUFFIXES = ("_overhead_us",)
+#: parts of keys of wall-clock quantities (``mean_processing_us``, ``median_loop_overhead_us``,
+#: ``control_path_p999_ms``, …)
+WALL_CLOCK_PARTS = ("processing_us", "overhead_us", "control_path_")
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -46,7 +47,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 def is_wall_clock_key(key: str) -> bool:
     """Whether a JSON key or Parquet column holds a wall-clock value."""
     return (key in WALL_CLOCK_KEYS or key in WALL_CLOCK_SECTIONS
-            or key.endswith(WALL_CLOCK_SUFFIXES))
+            or any(part in key for part in WALL_CLOCK_PARTS))
 
 
 def strip_wall_clock(value: Any) -> Any:
@@ -244,7 +245,8 @@ def test_dataset_differences_finds_one_flipped_bit_and_ignores_wall_clock(tmp_pa
         tifffile.imwrite(d / "molecules" / "mol_00001" / "video.ome.tif", video)
         (d / "summary.json").write_text(json.dumps(
             {"molecules": 3, "wall_s": wall, "stats": {"start_time": str(wall), "f": 0.1},
-             "loop_overhead_us": [wall]}))
+             "loop_overhead_us": [wall], "mean_processing_us": wall,
+             "control_path_p999_ms": wall}))
         (d / "events.jsonl").write_text(
             json.dumps({"event": "a", "t_s": 0.5, "wall_time_iso": str(wall)}) + "\n")
     assert dataset_differences(tmp_path / "a", tmp_path / "b") == []

@@ -48,6 +48,7 @@ class CameraTiming:
         self.frame_base = 0  # frames of earlier sequences (the image counter's offset)
         self.frames_delivered = 0
         self.dropped_frames = 0
+        self._latency: tuple[tuple[int, ...] | None, float] = (None, 0.0)
 
     @property
     def sensor_shape(self) -> tuple[int, int]:
@@ -146,4 +147,6 @@ class CameraTiming:
     @property
     def latency_s(self) -> float:
         """End of exposure → frame at the host: readout + transfer of the ROI, s."""
-        return self.readout_s + self.transfer_s
+        if self._latency[0] != self.roi:
+            self._latency = (self.roi, self.readout_s + self.transfer_s)
+        return self._latency[1]

@@ -182,7 +182,8 @@ def solve_field(geom: CrossSlotGeometry) -> FieldGrid:
         except (OSError, KeyError, ValueError):
             pass  # unreadable cache: solve again and overwrite
     psi, mask, x0 = _solve(geom)
-    e = _field_from_potential(psi, mask, geom.grid_um)
+    # C order, as a loaded cache file has it (the kernels then see one array layout)
+    e = np.ascontiguousarray(_field_from_potential(psi, mask, geom.grid_um))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")

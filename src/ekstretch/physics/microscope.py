@@ -120,6 +120,7 @@ class SimulatedMicroscope:
         sz = min(settings.tracking.search_px, cam.sensor_width_px, cam.sensor_height_px)
         self.timing = CameraTiming(cam, settings.timing.exposure_s, settings.timing.frame_s,
                                    centred_roi((cam.sensor_height_px, cam.sensor_width_px), sz))
+        self._pixels: tuple[tuple[int, int, int, int], PixelMap] | None = None
         if inflow if prefill is None else prefill:
             self.world.prefill()
 
@@ -218,11 +219,15 @@ class SimulatedMicroscope:
         return float(c), float(r)
 
     def _pixel_map(self) -> PixelMap:
-        cam = self.settings.device.camera
-        ox, oy = cam.view_offset_um
-        x0, y0, _, _ = self.roi
-        return PixelMap(float(ox), float(oy), self.pixel_um, cam.sensor_width_px / 2,
-                        cam.sensor_height_px / 2, float(x0), float(y0))
+        """Device µm → ROI px for the current ROI (made again when the ROI changes)."""
+        roi = self.timing.roi
+        if self._pixels is None or self._pixels[0] != roi:
+            cam = self.settings.device.camera
+            ox, oy = cam.view_offset_um
+            self._pixels = (roi, PixelMap(float(ox), float(oy), self.pixel_um,
+                                          cam.sensor_width_px / 2, cam.sensor_height_px / 2,
+                                          float(roi[0]), float(roi[1])))
+        return self._pixels[1]
 
     # ------------------------------------------------------------------ camera control
     def set_roi(self, x0: int, y0: int, width: int, height: int) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -64,8 +65,7 @@ class PixelMap:
     roi_y0_px: float
 
 
-@dataclass(frozen=True)
-class Scene:
+class Scene(NamedTuple):
     """One exposure seen by the camera: emitters (all blur samples, ROI px) and the truth."""
 
     emitters_xy_px: np.ndarray  # (m, 2) ROI (col, row)
