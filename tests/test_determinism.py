@@ -282,11 +282,14 @@ def numba_warm():
     mic.next_frame()
 
 
-def test_simulate_twice_in_two_processes_gives_identical_output(tmp_path):
-    """``ekstretch simulate`` (no feedback: the twin alone) twice in two fresh processes."""
-    a, b = run_cli_twice(["simulate", "--preset", "t4", "--duration", "1", "--seed", "5",
-                          "--place", "2", "--roi", "256"], tmp_path)
-    assert_same_datasets(a, b)
+def test_simulate_here_and_in_a_fresh_process_gives_identical_output(tmp_path, numba_warm):
+    """``ekstretch simulate`` (no feedback: the twin alone) in this process and in a fresh
+    one (other string hashes, other addresses): the same stack, truth and summary."""
+    args = ["simulate", "--preset", "t4", "--duration", "1", "--seed", "5", "--place", "2",
+            "--roi", "256", "--out"]
+    run_cli([*args, str(tmp_path / "a")], subprocess_run=False)
+    run_cli([*args, str(tmp_path / "b")])
+    assert_same_datasets(tmp_path / "a", tmp_path / "b")
 
 
 def test_calibration_twice_gives_identical_records(numba_warm):
