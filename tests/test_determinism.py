@@ -11,8 +11,8 @@ Helpers for the lead to extend to every run kind:
   removed, TIFF pixels, any other file byte for byte.
 
 Wall-clock fields (what the host's speed, not the seed, decides) are left out of the
-comparison: :data:`WALL_CLOCK_KEYS`, any key ending in ``_overhead_us``, and any key under
-:data:`WALL_CLOCK_SECTIONS`.
+comparison: :data:`WALL_CLOCK_KEYS`, any key containing one of :data:`WALL_CLOCK_PARTS`, and
+everything under a key of :data:`WALL_CLOCK_SECTIONS`.
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ WALL_CLOCK_KEYS = frozenset({
 })
 #: keys whose whole value is timing statistics of the host (dropped with everything in them)
 WALL_CLOCK_SECTIONS = frozenset({"timing_stats", "processing_stats", "control_path_stats"})
-#: key suffixes of wall-clock quantities
-WALL_CLOCK_SUFFIXES = ("_overhead_us",)
+#: parts of keys of wall-clock quantities (``mean_processing_us``, ``median_loop_overhead_us``,
+#: ``control_path_p999_ms``, …)
+WALL_CLOCK_PARTS = ("processing_us", "overhead_us", "control_path_")
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -47,7 +48,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 def is_wall_clock_key(key: str) -> bool:
     """Whether a JSON key or Parquet column holds a wall-clock value."""
     return (key in WALL_CLOCK_KEYS or key in WALL_CLOCK_SECTIONS
-            or key.endswith(WALL_CLOCK_SUFFIXES))
+            or any(part in key for part in WALL_CLOCK_PARTS))
 
 
 def strip_wall_clock(value: Any) -> Any:
@@ -270,7 +271,8 @@ def test_dataset_differences_finds_one_flipped_bit_and_ignores_wall_clock(tmp_pa
         tifffile.imwrite(d / "molecules" / "mol_00001" / "video.ome.tif", video)
         (d / "summary.json").write_text(json.dumps(
             {"molecules": 3, "wall_s": wall, "stats": {"start_time": str(wall), "f": 0.1},
-             "loop_overhead_us": [wall]}))
+             "loop_overhead_us": [wall], "mean_processing_us": wall,
+             "control_path_p999_ms": wall}))
         (d / "events.jsonl").write_text(
             json.dumps({"event": "a", "t_s": 0.5, "wall_time_iso": str(wall)}) + "\n")
     assert dataset_differences(tmp_path / "a", tmp_path / "b") == []
@@ -306,11 +308,14 @@ def numba_warm():
     mic.next_frame()
 
 
-def test_simulate_twice_in_two_processes_gives_identical_output(tmp_path):
-    """``ekstretch simulate`` (no feedback: the twin alone) twice in two fresh processes."""
-    a, b = run_cli_twice(["simulate", "--preset", "t4", "--duration", "1", "--seed", "5",
-                          "--place", "2", "--roi", "256"], tmp_path)
-    assert_same_datasets(a, b)
+def test_simulate_here_and_in_a_fresh_process_gives_identical_output(tmp_path, numba_warm):
+    """``ekstretch simulate`` (no feedback: the twin alone) in this process and in a fresh
+    one (other string hashes, other addresses): the same stack, truth and summary."""
+    args = ["simulate", "--preset", "t4", "--duration", "1", "--seed", "5", "--place", "2",
+            "--roi", "256", "--out"]
+    run_cli([*args, str(tmp_path / "a")], subprocess_run=False)
+    run_cli([*args, str(tmp_path / "b")])
+    assert_same_datasets(tmp_path / "a", tmp_path / "b")
 
 
 def test_calibration_twice_gives_identical_records(numba_warm):
