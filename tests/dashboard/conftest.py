@@ -201,3 +201,209 @@ def page(browser):
         yield pg
     finally:
         ctx.close()
+
+
+# ====================================================================== a fake run engine
+class _FakeRefusal(ValueError):
+    """What the fake protocol's apply_control raises (as the engine's ControlError would)."""
+
+
+class FakeEngine:
+    """A stand-in for the run engine (ENGINE_API.md) on the wall clock, for the hub's tests.
+
+    A loop thread produces one frame every ``frame_s`` of wall time (a bead at a known place
+    in a 64×64 image, V = Vs ± G·x), emits engine documents to the sinks through one bounded
+    queue and thread per sink (frame documents are dropped for a non-critical sink whose
+    queue is full, the others always delivered), applies ``request``s at the start of a frame
+    (the Future resolved in the loop thread) and counts frames it was too late for, as a
+    camera that keeps only the newest frame would drop them.
+    """
+
+    def __init__(self, sinks, frame_s=0.02, n_frames=None, gain=1.0, vs=20.0, v_max=200.0,
+                 run_kind="trap", max_queue=64):
+        import queue as _queue
+
+        self.sinks, self.frame_s, self.n_frames = list(sinks), frame_s, n_frames
+        self.gain, self.vs, self.v_max, self.run_kind = gain, vs, v_max, run_kind
+        self.requests = _queue.SimpleQueue()
+        self.queues = [_queue.Queue(max_queue) for _ in self.sinks]
+        self.sink_dropped = [0] * len(self.sinks)
+        self.dropped_frames = 0
+        self.frames = 0
+        self.paused = False
+        self.state = "search"
+        self.stop_reason = None
+        self.seq = 0
+        self.docs_out = []
+        self._threads = []
+        self.loop_thread = None
+        self.loop_thread_id = None
+        self.late_s = []
+
+    # --------------------------------------------------------------- API
+    def request(self, action, value=None):
+        from concurrent.futures import Future
+
+        fut = Future()
+        self.requests.put((action, value, fut))
+        return fut
+
+    def start(self):
+        for sink, q in zip(self.sinks, self.queues, strict=True):
+            t = threading.Thread(target=self._sink_loop, args=(sink, q), daemon=True)
+            t.start()
+            self._threads.append(t)
+        self.loop_thread = threading.Thread(target=self._run, daemon=True)
+        self.loop_thread.start()
+        return self
+
+    def join(self, timeout_s=30.0):
+        self.loop_thread.join(timeout_s)
+        assert not self.loop_thread.is_alive(), "the fake run did not end"
+        for t in self._threads:
+            t.join(timeout_s)
+
+    # --------------------------------------------------------------- internals
+    def _emit(self, doc):
+        import queue as _queue
+
+        self.seq += 1
+        doc = {"schema_version": 1, "seq": self.seq, **doc}
+        if doc["doc"] != "frame":
+            self.docs_out.append(doc)
+        for i, (sink, q) in enumerate(zip(self.sinks, self.queues, strict=True)):
+            try:
+                q.put_nowait(doc)
+            except _queue.Full:
+                if doc["doc"] == "frame" and not sink.critical:
+                    self.sink_dropped[i] += 1
+                else:
+                    q.put(doc)
+
+    @staticmethod
+    def _sink_loop(sink, q):
+        while True:
+            doc = q.get()
+            if doc is None:
+                sink.close()
+                return
+            sink(doc)
+
+    def _apply(self, action, value):
+        if action == "pause":
+            self.paused = True
+        elif action == "resume":
+            self.paused = False
+        elif action == "gain":
+            if not 0 <= value <= 100:
+                raise _FakeRefusal(f"gain {value:g} V/µm is outside [0, 100] V/µm")
+            self.gain = value
+        elif action == "voltage":
+            if not 0 <= value <= self.v_max:
+                raise _FakeRefusal(f"voltage {value:g} V is outside [0, {self.v_max:g}] V "
+                                   "(the amplifier limit)")
+            self.vs = value
+        elif action != "stop":
+            raise _FakeRefusal(f"unknown action {action!r}")
+
+    def _controls(self, t_s):
+        import queue as _queue
+
+        while True:
+            try:
+                action, value, fut = self.requests.get_nowait()
+            except _queue.Empty:
+                return
+            try:
+                self._apply(action, value)
+            except _FakeRefusal as exc:
+                self._emit({"doc": "control", "t_s": t_s, "action": action, "value": value,
+                            "source": "dashboard", "accepted": False, "message": str(exc)})
+                fut.set_exception(exc)
+                continue
+            self._emit({"doc": "control", "t_s": t_s, "action": action, "value": value,
+                        "source": "dashboard", "accepted": True, "message": ""})
+            fut.set_result(None)
+            if action == "stop":
+                self.stop_reason = "stopped by user"
+
+    def _frame_doc(self, k, t_s):
+        from types import SimpleNamespace
+
+        x_um = 0.3 * np.sin(2 * np.pi * t_s)
+        cx = 32.0 + x_um / 0.5
+        yy, xx = np.mgrid[0:64, 0:64]
+        img = (100 + 900 * np.exp(-((xx - cx) ** 2 + (yy - 30.0) ** 2) / 4.0)).astype(np.uint16)
+        m = SimpleNamespace(found=True, x_px=100 + cx, y_px=50 + 30.0,
+                            bbox=(100 + int(cx) - 3, 50 + 27, 7, 7), threshold=500.0)
+        v1 = min(max(self.vs + self.gain * x_um, 0.0), self.v_max)
+        v2 = min(max(self.vs - self.gain * x_um, 0.0), self.v_max)
+        return {"doc": "frame", "stream": "frames", "t_s": t_s, "frame": k, "x_um": x_um,
+                "y_um": 0.0, "extension_um": float("nan"), "intensity_adu": 5e4,
+                "V1_V": v1, "V2_V": v2, "state": self.state, "molecule_id": -1,
+                "found": True, "track_status": "found", "processing_us": 150.0,
+                "control_path_us": 200.0, "roi_x0_px": 100, "roi_y0_px": 50,
+                "roi_w_px": 64, "roi_h_px": 64, "image": img, "measurement": m}
+
+    def _run(self):
+        import time as _time
+
+        self.loop_thread_id = threading.get_ident()
+        self._emit({"doc": "start", "t_s": 0.0, "run_kind": self.run_kind, "seed": 1,
+                    "settings": {"device": {"electronics": {"v_max_V": self.v_max},
+                                            "optics": {"pixel_um": 0.5}},
+                                 "control": {"gain_V_per_um": self.gain,
+                                             "stretch_voltage_V": self.vs,
+                                             "controller": "proportional"}},
+                    "calibration": {"pixel_um": 0.5, "stagnation_px": [132.5, 80.5]},
+                    "plan": {}, "session": 1, "backend": "fake"})
+        t0 = _time.perf_counter()
+        k = 0
+        while self.stop_reason is None:
+            due = t0 + k * self.frame_s
+            now = _time.perf_counter()
+            if now < due:
+                _time.sleep(due - now)
+                now = _time.perf_counter()
+            late = now - due
+            self.late_s.append(late)
+            if late > self.frame_s:  # newer frames arrived meanwhile: keep the newest
+                skip = int(late / self.frame_s)
+                self.dropped_frames += skip
+                k += skip
+            t_s = k * self.frame_s
+            self._controls(t_s)
+            if self.stop_reason is not None:
+                break
+            if self.frames == 5 and not self.paused:
+                self.state = "hold"
+                self._emit({"doc": "transition", "t_s": t_s, "from_state": "search",
+                            "to_state": "hold", "reason": "found", "molecule_id": -1})
+            self._emit(self._frame_doc(k, t_s))
+            self.frames += 1
+            k += 1
+            if self.n_frames is not None and self.frames >= self.n_frames:
+                self.stop_reason = "completed"
+        self._emit({"doc": "stop", "t_s": k * self.frame_s, "stop_reason": self.stop_reason,
+                    "error": None, "frames": self.frames, "dropped_frames": self.dropped_frames,
+                    "overruns": 0, "rearms": 0, "control_path_p999_ms": 0.2,
+                    "control_path_max_ms": 0.3, "wall_s": _time.perf_counter() - t0})
+        for q in self.queues:
+            q.put(None)
+
+
+@pytest.fixture
+def fake_engine():
+    """Factory: FakeEngine(sinks, ...) — stopped at teardown if still running."""
+    made = []
+
+    def make(*args, **kwargs):
+        eng = FakeEngine(*args, **kwargs)
+        made.append(eng)
+        return eng
+
+    yield make
+    for eng in made:
+        if eng.loop_thread is not None and eng.loop_thread.is_alive():
+            eng.request("stop")
+            eng.join(10)

@@ -1,8 +1,10 @@
 """Live web dashboard of a running experiment, and a browser for recorded datasets.
 
-* :class:`LiveHub` — hooks into the frame loop (``observer=`` of the protocols' run
-  functions): live state for the page, controls applied by the loop thread.
-* :class:`DashboardServer` — the local HTTP server and its static page (no CDN).
+* :class:`LiveHub` — a run-engine sink (``"dashboard"``, not critical) that turns the run's
+  documents into updates for the web server, and sends controls through
+  ``engine.request(action, value)``.
+* :class:`DashboardServer` — the web server (Starlette on uvicorn; for a live run in its own
+  process) and its static page (no CDN).
 * :class:`DatasetViewer` — ``ekstretch view DIR``.
 * :func:`dashboard_session` / :class:`DashboardOptions` — what the commands use.
 

@@ -34,11 +34,20 @@ def dashboard_session(options: DashboardOptions | None, title: str, instrument: 
                       speed: float = 1.0) -> Iterator[Any]:
     """Serve the live dashboard for the run inside the ``with`` block.
 
-    Yields the run's :class:`~ekstretch.dashboard.hub.LiveHub` (pass it as ``observer=`` to
-    ``run_trap``/``run_stretch``/…), or None without ``--dashboard``. With ``--realtime`` the
-    instrument's camera is paced to wall time first. The URL (and, off loopback, the control
-    token) is printed on stderr, so ``--json`` output stays clean. On leaving, open pages get
-    a final message and the server stops.
+    Yields the run's :class:`~ekstretch.dashboard.hub.LiveHub`, or None without
+    ``--dashboard``. The command passes the hub to the engine as one of its sinks and
+    connects it once the engine exists::
+
+        with dashboard_session(dashboard, f"trap {name}", ins) as hub:
+            engine = RunEngine(..., sinks=[writer, *([hub] if hub else [])])
+            if hub is not None:
+                hub.connect(engine)
+            result = engine.run(machine, start_doc)
+
+    With ``--realtime`` the instrument's camera is paced to wall time first. The server runs
+    in its own process; the URL (and, off loopback, the token) is printed on stderr, so
+    ``--json`` output stays clean. On leaving, open pages get a final message and the server
+    stops.
     """
     if options is None:
         yield None
@@ -63,11 +72,11 @@ def dashboard_session(options: DashboardOptions | None, title: str, instrument: 
                                    "free one)") from None
     click.echo(f"dashboard: {server.url}", err=True)
     if server.token_required:
-        click.echo(f"dashboard: bound to {options.host} (not loopback): controls need the "
-                   f"token {server.token}", err=True)
+        click.echo(f"dashboard: bound to {options.host} (not loopback): reads and controls "
+                   f"need the token {server.token}", err=True)
     try:
         yield hub
     finally:
         if not hub.finished:
-            hub.run_finished(hub.stop_reason or "ended")
+            hub.finish(hub.stop_reason or "ended")
         server.close(linger_s=1.0)

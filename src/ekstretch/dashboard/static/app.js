@@ -106,8 +106,12 @@ function drawFrame(canvas, bitmap, meta) {
   }
 }
 
+function authHeaders() {
+  return live.token ? { "X-Ekstretch-Token": live.token } : {};
+}
+
 async function fetchImage(url) {
-  const r = await fetch(url, { cache: "no-store" });
+  const r = await fetch(url, { cache: "no-store", headers: authHeaders() });
   if (!r.ok) return null;
   const meta = JSON.parse(r.headers.get("X-Image-Meta") || "{}");
   const bitmap = await createImageBitmap(await r.blob());
@@ -117,7 +121,7 @@ async function fetchImage(url) {
 // ---------------------------------------------------------------- live mode
 const live = {
   token: new URLSearchParams(location.hash.slice(1)).get("token") || "",
-  trace: { t_s: [], x_um: [], y_um: [], extension_um: [], V1: [], V2: [] },
+  trace: { t_s: [], x_um: [], y_um: [], extension_um: [], V1_V: [], V2_V: [] },
   imageSeq: 0, imageBusy: false, ended: false, last: null, molecules: [],
 };
 
@@ -152,7 +156,7 @@ function renderLive(m) {
   $("stat-rate").textContent = m.molecules_per_hour === null ? "–"
     : `${m.molecules_per_hour.toFixed(0)} / h`;
   $("stat-xy").textContent = `${fmt(m.x_um)}, ${fmt(m.y_um)} µm`;
-  $("stat-v").textContent = `${fmt(m.V1, 1)}, ${fmt(m.V2, 1)} V`;
+  $("stat-v").textContent = `${fmt(m.V1_V, 1)}, ${fmt(m.V2_V, 1)} V`;
   $("stat-gain").textContent = fmt(m.gain_V_per_um, 3, "V/µm");
   $("stat-voltage").textContent = fmt(m.voltage_V, 1, "V");
   $("stat-paused").textContent = fmt(m.paused_s, 1, "s");
@@ -190,8 +194,8 @@ function renderLive(m) {
     { y: T.y_um, color: COLORS.y, label: "y (µm)" }], { tmin, tmax });
   plot($("plot-ext"), t, [{ y: T.extension_um, color: COLORS.ext, label: "extension (µm)" }],
     { tmin, tmax });
-  plot($("plot-v"), t, [{ y: T.V1, color: COLORS.v1, label: "V1 (V)" },
-    { y: T.V2, color: COLORS.v2, label: "V2 (V)" }], { tmin, tmax });
+  plot($("plot-v"), t, [{ y: T.V1_V, color: COLORS.v1, label: "V1 (V)" },
+    { y: T.V2_V, color: COLORS.v2, label: "V2 (V)" }], { tmin, tmax });
   histogram($("hist"), m.hist_edges_us, m.hist_counts);
   if (m.image_seq > live.imageSeq && !live.imageBusy) updateImage();
 }
@@ -218,8 +222,7 @@ async function updateImage() {
 async function control(action, value) {
   const msg = $("msg");
   msg.className = "msg"; msg.textContent = `${action}…`;
-  const headers = { "Content-Type": "application/json" };
-  if (live.token) headers["X-Ekstretch-Token"] = live.token;
+  const headers = { "Content-Type": "application/json", ...authHeaders() };
   try {
     const body = value === undefined ? { action } : { action, value };
     const r = await fetch("/api/control", { method: "POST", headers, body: JSON.stringify(body) });
@@ -250,7 +253,8 @@ function startLive() {
   };
   $("gain-form").addEventListener("submit", submitNumber("gain", "gain"));
   $("voltage-form").addEventListener("submit", submitNumber("voltage", "voltage"));
-  const es = new EventSource("/api/stream");
+  const es = new EventSource(
+    live.token ? `/api/stream?token=${encodeURIComponent(live.token)}` : "/api/stream");
   let first = true;
   es.addEventListener("open", () => {
     $("conn").textContent = "live"; $("conn").className = "badge ok"; first = true;
@@ -280,7 +284,7 @@ function startLive() {
 const view = { mol: null, k: 0, timer: null, busy: false, pending: null };
 
 async function getJSON(url) {
-  const r = await fetch(url, { cache: "no-store" });
+  const r = await fetch(url, { cache: "no-store", headers: authHeaders() });
   const data = await r.json();
   if (!r.ok) throw new Error(data.error || r.statusText);
   return data;
@@ -333,13 +337,13 @@ async function selectMolecule(id) {
 function drawViewPlots(tMark) {
   const tr = view.mol ? view.mol.trajectory : {};
   const t = tr.t_s || [];
-  const col = (k) => tr[k] || t.map(() => null);
+  const col = (k) => tr[k] || tr[k.replace(/_V$/, "")] || t.map(() => null);
   plot($("vplot-xy"), t, [{ y: col("x_um"), color: COLORS.x, label: "x (µm)" },
     { y: col("y_um"), color: COLORS.y, label: "y (µm)" }], { marker: tMark });
   plot($("vplot-ext"), t, [{ y: col("extension_um"), color: COLORS.ext, label: "extension (µm)" }],
     { marker: tMark });
-  plot($("vplot-v"), t, [{ y: col("V1"), color: COLORS.v1, label: "V1 (V)" },
-    { y: col("V2"), color: COLORS.v2, label: "V2 (V)" }], { marker: tMark });
+  plot($("vplot-v"), t, [{ y: col("V1_V"), color: COLORS.v1, label: "V1 (V)" },
+    { y: col("V2_V"), color: COLORS.v2, label: "V2 (V)" }], { marker: tMark });
 }
 
 async function showFrame(k) {
@@ -382,6 +386,11 @@ function stopPlay() {
 (async () => {
   try {
     const info = await getJSON("/api/info");
+    if (info.token_required && !live.token) {
+      $("conn").textContent = "open the URL printed at start (it carries the token)";
+      $("conn").className = "badge bad";
+      return;
+    }
     $("title").textContent = info.title;
     $("mode").textContent = info.mode === "live" ? "live run" : "dataset";
     document.title = `${info.title} — ekstretch`;
