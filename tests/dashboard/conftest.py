@@ -13,10 +13,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ekstretch import __version__
 from ekstretch.config import load_settings
 from ekstretch.control.controllers import ProportionalController
 from ekstretch.protocols.backend import make_instrument
-from ekstretch.protocols.trap import TrapParams, run_trap
+from ekstretch.tracking.calibration import Calibration
 
 CHROMIUM = os.environ.get("EKSTRETCH_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -24,48 +25,79 @@ CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first
                   "--disable-sync"]
 
 
-@dataclass(frozen=True)
-class TruthCalibration:
+def truth_calibration(instrument, settings) -> Calibration:
     """The twin's true stagnation point and coefficients (no calibration run needed)."""
+    from ekstretch.physics.microscope import SimulatedMicroscope
 
-    stagnation_px: tuple[float, float]
-    strain_rate_per_s_per_V: float
-    drift_um_per_s_per_V: float
+    mic = instrument.microscope or SimulatedMicroscope(settings, inflow=False)
+    mu = abs(settings.object.mobility_um2_per_V_s)
+    c = mic.field_coefficients
+    return Calibration(
+        stagnation_px=tuple(mic.stagnation_px), stagnation_sigma_px=(0.0, 0.0),
+        pixel_um=mic.pixel_um, strain_rate_per_s_per_V=c.strain_rate_per_V * mu,
+        drift_um_per_s_per_V=c.drift_per_V * mu, voltage_V=0.0, method="truth", n_tracks=0,
+        timestamp="2026-01-01T00:00:00+00:00", software_version=__version__)
 
 
 @dataclass
 class TrapRig:
-    """A twin trap ready to run: settings, instrument, calibration, controller, params."""
+    """A trap run on the run engine, as the trap command runs it (an ExperimentRun writing a
+    run folder), with any extra sinks; ``memory`` keeps the frame records and documents."""
 
     settings: Any
     instrument: Any
-    calibration: TruthCalibration
+    calibration: Calibration
     controller: ProportionalController
-    params: TrapParams
+    params: Any
+    gain: float
+    root: Path
+    memory: Any = None
+    engine: Any = None
     result: Any = None
     error: BaseException | None = None
     thread: threading.Thread | None = field(default=None, repr=False)
+    bound: threading.Event = field(default_factory=threading.Event, repr=False)
 
-    def run(self, observer: Any = None, progress: Any = None) -> Any:
-        """Run the trap here (blocking)."""
-        return run_trap(self.instrument, self.settings, self.calibration, self.params,
-                        self.controller, "asap", progress, observer=observer)
+    def run(self, *sinks: Any) -> Any:
+        """Run the trap here (blocking); hubs among ``sinks`` are bound to the engine."""
+        from ekstretch.commands.trap import trap_machine
+        from ekstretch.engine.run import ExperimentRun
+        from ekstretch.engine.sinks import MemorySink
 
-    def start(self, observer: Any = None) -> TrapRig:
-        """Run the trap in a background thread."""
+        self.memory = MemorySink()
+        s = self.settings
+        plan = {"voltage_V": self.params.vs_V, "gain_V_per_um": self.gain,
+                "hold_s": self.params.hold_s, "timing": "asap", "controller": "proportional"}
+        with ExperimentRun.new(self.root, "trap", s, self.calibration, self.instrument,
+                               self.controller, plan, "twin-test", None,
+                               [self.memory, *sinks], force=True) as run:
+            self.engine = run.engine
+            for sink in sinks:
+                if hasattr(sink, "bind"):
+                    sink.bind(run.engine)
+            self.bound.set()
+            machine = trap_machine(self.instrument, s, self.calibration, self.params,
+                                   self.gain)
+            return run.run(machine)
+
+    def start(self, *sinks: Any) -> TrapRig:
+        """Run the trap in a background thread (returns once the engine exists)."""
 
         def target() -> None:
             try:
-                self.result = self.run(observer)
+                self.result = self.run(*sinks)
             except BaseException as exc:  # noqa: BLE001 - reported by join()
                 self.error = exc
+            finally:
+                self.bound.set()
 
         self.thread = threading.Thread(target=target, daemon=True)
         self.thread.start()
+        assert self.bound.wait(60), "the run did not start"
         return self
 
     def join(self, timeout_s: float) -> Any:
-        """Wait for the background run; its TrapRun."""
+        """Wait for the background run; its RunResult."""
         assert self.thread is not None
         self.thread.join(timeout_s)
         assert not self.thread.is_alive(), f"the run did not end within {timeout_s} s"
@@ -73,51 +105,54 @@ class TrapRig:
             raise self.error
         return self.result
 
+    def records(self) -> dict[str, np.ndarray]:
+        """The frame records by column (from the memory sink)."""
+        return self.memory.columns()
+
+    def controls(self) -> list[dict[str, Any]]:
+        """The run's control documents."""
+        return [d for d in self.memory.docs if d["doc"] == "control"]
+
+
+def _make_rig(root: Path, hold_s=3.0, gain=1.1, vs=20.0, preset="bead190", seed=1,
+              backend="sim") -> TrapRig:
+    from ekstretch.commands.trap import trap_params
+
+    s = load_settings(preset, overrides={"seed": seed})
+    ins = (make_instrument(s) if backend == "sim"
+           else make_instrument(s, "micromanager", hardware="twin"))
+    cal = truth_calibration(ins, s)
+    ctrl = ProportionalController(gain, vs, s.device.electronics.v_max_V)
+    return TrapRig(s, ins, cal, ctrl, trap_params(s, vs, hold_s), gain, root)
+
 
 @pytest.fixture(scope="session")
-def _warm_jit() -> None:
+def _warm_jit(tmp_path_factory) -> None:
     """One short twin trap first, so numba's compilation (seconds with a cold cache) does not
-    land in a timed run as a processing overrun."""
-    s = load_settings("bead190", overrides={"seed": 2})
-    ins = make_instrument(s)
+    land in a timed run."""
+    rig = _make_rig(tmp_path_factory.mktemp("warm") / "run", hold_s=0.2, seed=2)
     try:
-        mic = ins.microscope
-        mu = abs(s.object.mobility_um2_per_V_s)
-        c = mic.field_coefficients
-        cal = TruthCalibration(mic.stagnation_px, c.strain_rate_per_V * mu, c.drift_per_V * mu)
-        ctrl = ProportionalController(1.1, 20.0, s.device.electronics.v_max_V)
-        params = TrapParams(vs_V=20.0, hold_s=0.2, roi_px=s.tracking.roi_px,
-                            search_px=s.tracking.search_px, max_jump_um=s.tracking.jump_um)
-        for _ in range(4):  # each overrun-stopped attempt compiles a little more
-            if run_trap(ins, s, cal, params, ctrl, "asap").summary["reached_hold"]:
-                break
+        rig.run()
     finally:
-        ins.close()
+        rig.instrument.close()
 
 
 @pytest.fixture
-def trap_rig(_warm_jit):
-    """Factory: (hold_s, gain, vs, preset, seed) → TrapRig on the twin (virtual time)."""
+def trap_rig(_warm_jit, tmp_path):
+    """Factory: (hold_s, gain, vs, preset, seed, backend) → TrapRig (sim: virtual time;
+    micromanager: the twin through pymmcore-plus on the wall clock)."""
     made: list[TrapRig] = []
 
-    def make(hold_s: float = 3.0, gain: float = 1.1, vs: float = 20.0,
-             preset: str = "bead190", seed: int = 1) -> TrapRig:
-        s = load_settings(preset, overrides={"seed": seed})
-        ins = make_instrument(s)
-        mic = ins.microscope
-        mu = abs(s.object.mobility_um2_per_V_s)
-        c = mic.field_coefficients
-        cal = TruthCalibration(mic.stagnation_px, c.strain_rate_per_V * mu, c.drift_per_V * mu)
-        ctrl = ProportionalController(gain, vs, s.device.electronics.v_max_V)
-        params = TrapParams(vs_V=vs, hold_s=hold_s, roi_px=s.tracking.roi_px,
-                            search_px=s.tracking.search_px, max_jump_um=s.tracking.jump_um)
-        rig = TrapRig(s, ins, cal, ctrl, params)
+    def make(**kwargs: Any) -> TrapRig:
+        rig = _make_rig(tmp_path / f"run{len(made)}", **kwargs)
         made.append(rig)
         return rig
 
     yield make
     for rig in made:
         if rig.thread is not None and rig.thread.is_alive():
+            if rig.engine is not None:
+                rig.engine.request("stop")
             rig.thread.join(30.0)
         rig.instrument.close()
 
@@ -144,7 +179,7 @@ def make_dataset(root: Path, n_molecules: int = 2, n_frames: int = 12) -> Path:
                 "t_s": 10.0 * mid + 0.05 * k, "frame": k, "x_um": (x0 + cx - 100.0) * pixel_um,
                 "y_um": (y0 + cy - 80.0) * pixel_um, "extension_um": 2 * half * pixel_um,
                 "intensity": 5e4, "V1": 50.0 + k, "V2": 50.0 - k, "phase": "stretch",
-                "roi_x0": x0, "roi_y0": y0})
+                "roi_x0": x0, "roi_y0": y0, "roi_x0_px": x0, "roi_y0_px": y0})
         ds.finish_molecule(rec, {
             "molecule_id": mid, "t_start_s": 10.0 * mid, "t_end_s": 10.0 * mid + 0.6,
             "max_extension_um": 2 * (2 + (n_frames - 1) * 1.5) * pixel_um,

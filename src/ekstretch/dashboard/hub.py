@@ -129,11 +129,14 @@ def limits_from_start(start: dict[str, Any]) -> Limits | None:
 
 
 def _initial_settings(start: dict[str, Any]) -> tuple[float | None, float | None]:
-    """(gain V/µm, voltage V) the run starts with: the plan's, else the settings'."""
+    """(gain V/µm, voltage V) the run starts with: the plan's, else the settings'.
+
+    The voltage is the stretching voltage for stretch and sort, Vs otherwise."""
     plan = start.get("plan") or {}
     control = (start.get("settings") or {}).get("control") or {}
-    gain = plan.get("gain_V_per_um", control.get("gain_V_per_um"))
-    volt = plan.get("stretch_voltage_V", plan.get("vs_V", control.get("stretch_voltage_V")))
+    gain = plan["gain_V_per_um"] if "gain_V_per_um" in plan else control.get("gain_V_per_um")
+    key = "stretch_V" if start.get("run_kind") in ("stretch", "sort") else "voltage_V"
+    volt = plan[key] if key in plan else control.get("stretch_voltage_V")
     return num(gain), num(volt)
 
 
@@ -179,6 +182,8 @@ class LiveHub:
         self._wall = clock
         self._publish: Callable[[dict[str, Any]], None] | None = None
         self._request: Callable[[str, float | None], Future] | None = None
+        self._engine: Any = None
+        self._limits_from_machine = False
         self._rows: list[tuple[float, ...]] = []
         self._events: list[dict[str, Any]] = []
         self._molecules: list[dict[str, Any]] = []
@@ -215,8 +220,10 @@ class LiveHub:
         self._frame0: int | None = None
 
     # ================================================================= wiring
-    def connect(self, engine: Any) -> None:
-        """Send controls to this engine (``engine.request(action, value)`` → Future)."""
+    def bind(self, engine: Any) -> None:
+        """Send controls to this engine (``engine.request(action, value)`` → Future; the
+        engine resolves it in its loop thread with a message, or raises ControlError)."""
+        self._engine = engine
         self._request = engine.request
 
     def set_publisher(self, publish: Callable[[dict[str, Any]], None] | None) -> None:
@@ -270,6 +277,9 @@ class LiveHub:
 
     def _frame(self, doc: dict[str, Any]) -> None:
         self.running = True
+        if not self._limits_from_machine:
+            self._limits_from_machine = True
+            self._machine_limits()
         t = num(doc.get("t_s"))
         if t is not None and self.t0_s is None:
             self.t0_s = t
@@ -290,6 +300,21 @@ class LiveHub:
         if now >= self._next_image and doc.get("image") is not None:
             self._next_image = now + self.image_period_s
             self._keep_image(doc)
+
+    def _machine_limits(self) -> None:
+        """The running protocol's own limits (``Machine.limits()``: constants of the protocol,
+        read once, at the first frame), over those guessed from the start document."""
+        limits = getattr(getattr(self._engine, "machine", None), "limits", None)
+        if not callable(limits):
+            return
+        try:
+            d = limits()
+            self.limits = Limits(float(d["v_max_V"]), float(d["gain_max_V_per_um"]),
+                                 bool(d["has_gain"]), str(d["voltage_name"]))
+        except (KeyError, TypeError, ValueError):
+            return
+        if not self.limits.has_gain:
+            self.gain_V_per_um = None
 
     def _keep_image(self, doc: dict[str, Any]) -> None:
         img = np.asarray(doc["image"])
@@ -339,16 +364,19 @@ class LiveHub:
             self.voltage_V = value
         if action in ("pause", "resume", "gain", "voltage"):
             entry = {"t_s": t, "action": action, "value": value,
-                     "source": doc.get("source", "dashboard")}
+                     "source": doc.get("source", "request")}
             self.actions.append(entry)
             self._new_actions.append(entry)
 
     def _stop(self, doc: dict[str, Any]) -> None:
         if isinstance(doc.get("dropped_frames"), int | np.integer):
             self.dropped_frames = int(doc["dropped_frames"])
-        if self.paused and self._t_pause is not None and num(doc.get("t_s")) is not None:
+        if num(doc.get("paused_s")) is not None:  # the engine's own count
+            self.paused_s = float(doc["paused_s"])
+        elif self.paused and self._t_pause is not None and num(doc.get("t_s")) is not None:
             self.paused_s += max(float(doc["t_s"]) - self._t_pause, 0.0)
-            self._t_pause = None
+        self._t_pause = None
+        self.paused = False
         self.finish(str(doc.get("stop_reason") or "ended"))
 
     def finish(self, stop_reason: str) -> None:
@@ -407,9 +435,10 @@ class LiveHub:
         """Check a control's shape and hand it to the engine; waits up to ``wait_s`` for the
         engine's answer (any thread but the engine's loop thread).
 
-        Returns ``{"ok": True, "action", "value", "applied"}`` (applied False: still queued
-        after ``wait_s``). Raises :class:`ControlError` when refused (by the shape check, or
-        by the protocol: its message).
+        Returns ``{"ok": True, "action", "value", "applied", "message"}`` (applied False: still
+        queued after ``wait_s``; message: the engine's, e.g. ``"gain 2.5 V/µm"``). Raises
+        :class:`ControlError` when refused (by the shape check, or by the protocol: its
+        message).
         """
         v = check_control(action, value)
         request = self._request
@@ -424,12 +453,11 @@ class LiveHub:
         try:
             answer = fut.result(timeout=wait_s)
         except FutureTimeout:
-            return {"ok": True, "action": action, "value": v, "applied": False}
-        except (ValueError, RuntimeError) as exc:  # the protocol's refusal
+            return {"ok": True, "action": action, "value": v, "applied": False, "message": ""}
+        except (ValueError, RuntimeError) as exc:  # the protocol's refusal (ControlError)
             raise ControlError(str(exc)) from None
-        if isinstance(answer, str) and answer:  # a refusal message returned, not raised
-            raise ControlError(answer)
-        return {"ok": True, "action": action, "value": v, "applied": True}
+        return {"ok": True, "action": action, "value": v, "applied": True,
+                "message": "" if answer is None else str(answer)}
 
     def summary_fields(self) -> dict[str, Any]:
         """Flat keys for summary.json."""

@@ -3,9 +3,11 @@
 Live mode serves a run through its :class:`~ekstretch.dashboard.hub.LiveHub`; by default the
 server runs in **its own process** (``mode="process"``: a fresh interpreter, at a lower CPU
 priority, that inherits the listening socket and two pipes): it has its own interpreter
-lock, so no request, however many, can hold up the run's threads. The hub sends it updates over a pipe (at most a few per second) and it
-sends controls back, which the hub hands to the engine. ``mode="thread"`` runs the same
-server in a thread of this process with its own event loop (tests, ``ekstretch view``).
+lock, so no request, however many, can hold up the run's threads. The hub sends it updates
+over a pipe (at most a few per second) and it sends controls back, which the hub hands to
+the engine. ``mode="thread"`` runs the same server in a thread of this process with its own
+event loop (``ekstretch view``, tests); measured under a 200-client flood, a thread still
+starves the loop (docs/dashboard.md), a process does not.
 
 Every request is answered from a cached, already encoded snapshot
 (:class:`~ekstretch.dashboard.live.LiveStore`); nothing a request does touches the run.

@@ -41,7 +41,7 @@ def dashboard_session(options: DashboardOptions | None, title: str, instrument: 
         with dashboard_session(dashboard, f"trap {name}", ins) as hub:
             engine = RunEngine(..., sinks=[writer, *([hub] if hub else [])])
             if hub is not None:
-                hub.connect(engine)
+                hub.bind(engine)
             result = engine.run(machine, start_doc)
 
     With ``--realtime`` the instrument's camera is paced to wall time first. The server runs
