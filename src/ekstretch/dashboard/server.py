@@ -292,8 +292,9 @@ class _Context:
     def __init__(self, *, mode: str, title: str, host: str, port: int, token: str,
                  token_required: bool, store: LiveStore | None, viewer: Any,
                  control: Callable[[str, Any], Awaitable[dict[str, Any]]] | None,
-                 write_timeout_s: float) -> None:
+                 write_timeout_s: float, request_timeout_s: float = REQUEST_TIMEOUT_S) -> None:
         self.mode, self.title, self.host, self.port = mode, title, host, port
+        self.request_timeout_s = request_timeout_s
         self.token, self.token_required = token, token_required
         self.store, self.viewer, self.control = store, viewer, control
         self.write_timeout_s = write_timeout_s
@@ -551,7 +552,8 @@ class _Server(uvicorn.Server):
 
 
 def _uvicorn(ctx: _Context, sock: socket.socket, limiter: RateLimiter) -> _Server:
-    protocol = type("GuardedH11", (_GuardedH11,), {"limiter": limiter, "stats": ctx.stats})
+    protocol = type("GuardedH11", (_GuardedH11,), {"limiter": limiter, "stats": ctx.stats,
+                                                   "request_timeout_s": ctx.request_timeout_s})
     app = _Guard(Starlette(routes=_routes(ctx)), ctx)
     config = uvicorn.Config(app, http=protocol, lifespan="off", log_config=None,
                             access_log=False, log_level="warning", backlog=BACKLOG,
@@ -620,7 +622,8 @@ def _child_main(sock: socket.socket, updates: Any, controls: Any, options: dict[
         ctx = _Context(mode="live", title=options["title"], host=options["host"],
                        port=options["port"], token=options["token"],
                        token_required=options["token_required"], store=store, viewer=None,
-                       control=control, write_timeout_s=options["write_timeout_s"])
+                       control=control, write_timeout_s=options["write_timeout_s"],
+                       request_timeout_s=options["request_timeout_s"])
         box["ctx"] = ctx
         limiter = RateLimiter(*options["rate"])
         loop = asyncio.get_running_loop()
@@ -698,13 +701,15 @@ class DashboardServer:
         token: the access token (default: a fresh random one).
         require_token: whether ``/api/`` reads and controls need it (default: off loopback).
         rate: (requests/s, burst, longest wait s) per client address.
+        request_timeout_s: a connection must deliver a complete request head this soon.
+        nice: CPU priority decrease of the server process (``mode="process"``).
     """
 
     def __init__(self, hub: LiveHub | None = None, viewer: Any = None, host: str = "127.0.0.1",
                  port: int = 0, mode: str | None = None, write_timeout_s: float = 5.0,
                  token: str | None = None, require_token: bool | None = None,
                  rate: tuple[float, float, float] = (RATE_PER_S, BURST, MAX_WAIT_S),
-                 nice: int = 10) -> None:
+                 request_timeout_s: float = REQUEST_TIMEOUT_S, nice: int = 10) -> None:
         if (hub is None) == (viewer is None):
             raise ValueError("give exactly one of hub (live) or viewer (view)")
         mode = mode or ("process" if hub is not None else "thread")
@@ -715,7 +720,7 @@ class DashboardServer:
         self.token = token or secrets.token_urlsafe(16)
         self.token_required = (not is_loopback(host)) if require_token is None \
             else bool(require_token)
-        self.rate, self.nice = rate, nice
+        self.rate, self.nice, self.request_timeout_s = rate, nice, request_timeout_s
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         try:
@@ -758,7 +763,8 @@ class DashboardServer:
     def _options(self) -> dict[str, Any]:
         return {"title": self.title, "host": self.host, "port": self.port, "token": self.token,
                 "token_required": self.token_required, "write_timeout_s": self.write_timeout_s,
-                "rate": self.rate, "nice": self.nice, "linger_s": self.linger_s}
+                "rate": self.rate, "nice": self.nice, "linger_s": self.linger_s,
+                "request_timeout_s": self.request_timeout_s}
 
     # ------------------------------------------------------------------ start
     def start(self) -> DashboardServer:
@@ -783,7 +789,8 @@ class DashboardServer:
                                host=self.host, port=self.port, token=self.token,
                                token_required=self.token_required, store=store,
                                viewer=self.viewer, control=control if hub else None,
-                               write_timeout_s=self.write_timeout_s)
+                               write_timeout_s=self.write_timeout_s,
+                               request_timeout_s=self.request_timeout_s)
                 self._ctx = ctx
                 limiter = RateLimiter(*self.rate)
                 self._limiter = limiter
