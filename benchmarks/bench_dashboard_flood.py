@@ -50,13 +50,14 @@ Calibration(stagnation_px=mic.stagnation_px, stagnation_sigma_px=(0.0, 0.0),
 def flood(host: str, port: int, n_clients: int, seconds: float, stop: threading.Event,
           path: str = "/api/state") -> dict[str, int]:
     """N threads polling ``path`` as fast as they can until ``seconds`` pass or ``stop``."""
-    counts = {"ok": 0, "limited": 0, "errors": 0}
+    counts: dict[str, int] = {"ok": 0, "limited": 0, "errors": 0}
     lock = threading.Lock()
     deadline = time.monotonic() + seconds
 
     def worker() -> None:
         conn = None
         ok = limited = errors = 0
+        statuses: dict[str, int] = {}
         while time.monotonic() < deadline and not stop.is_set():
             try:
                 if conn is None:
@@ -68,6 +69,7 @@ def flood(host: str, port: int, n_clients: int, seconds: float, stop: threading.
                     ok += 1
                 else:
                     limited += 1
+                    statuses[str(r.status)] = statuses.get(str(r.status), 0) + 1
                 if r.getheader("Connection", "").lower() == "close":
                     conn.close()
                     conn = None
@@ -83,6 +85,8 @@ def flood(host: str, port: int, n_clients: int, seconds: float, stop: threading.
             counts["ok"] += ok
             counts["limited"] += limited
             counts["errors"] += errors
+            for k, v in statuses.items():
+                counts[f"status_{k}"] = counts.get(f"status_{k}", 0) + v
 
     threads = [threading.Thread(target=worker, daemon=True) for _ in range(n_clients)]
     for t in threads:

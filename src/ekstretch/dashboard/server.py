@@ -37,9 +37,9 @@ Protection (docs/dashboard.md, "Security" and "The page never slows the loop"):
   :data:`MAX_CONNECTIONS` connections and :data:`MAX_STREAMS` streams;
 * requests are rate limited per client address (a token bucket, :data:`RATE_PER_S`,
   :data:`BURST`): a client over its rate is not answered with an error it could retry at
-  once, its connection is simply not read until its turn comes; when the queue of waiting
-  requests would exceed :data:`MAX_WAIT_S` the connection is parked unread and asks again
-  after that long (a client that gives up meanwhile costs nothing);
+  once, its request is simply left waiting until its turn comes; when the queue of waiting
+  requests would exceed :data:`MAX_WAIT_S` the request is parked and asks again after that
+  long (a client that gives up meanwhile is noticed at once and costs nothing);
 * bound to a loopback address by default; bound to any other address, every ``/api/`` read
   and every control needs the token printed at start (header ``X-Ekstretch-Token`` or query
   ``token=``; the page takes it from the URL fragment ``#token=…``). Always: POSTs must be
@@ -109,6 +109,8 @@ BURST = 60.0
 MAX_WAIT_S = 2.0
 """Longest queue of rate-limited requests per client address, s; beyond, a connection is
 parked (not read) for this long and asks again."""
+MAX_PENDING = 64 * 1024
+"""Bytes a throttled connection may send ahead before it is dropped."""
 SNDBUF = 256 * 1024
 """Kernel send buffer per connection, bytes (bounded, so a stalled reader is noticed)."""
 CSP = ("default-src 'self'; img-src 'self' blob: data:; connect-src 'self'; "
@@ -192,7 +194,7 @@ class RateLimiter:
 
 class _GuardedH11(H11Protocol):
     """uvicorn's HTTP/1.1 protocol with a request-head deadline and per-client throttling
-    (a throttled connection is not read until its token is due)."""
+    (a throttled connection's request is not parsed until its token is due)."""
 
     limiter: RateLimiter
     request_timeout_s: float = REQUEST_TIMEOUT_S
@@ -254,10 +256,10 @@ class _GuardedH11(H11Protocol):
             self.cycle.scope["ekstretch.abort"] = self.transport.abort  # type: ignore[typeddict-unknown-key]
 
     def _throttle(self, wait_s: float) -> None:
-        """Stop reading this connection for ``wait_s`` (its client waits, spending nothing)."""
+        """Leave this connection's request unanswered for ``wait_s`` (its client waits,
+        spending nothing). It is still read, so a client that gives up is noticed at once."""
         self._throttled = True
         self._disarm()
-        self.transport.pause_reading()
         self._wake = self.loop.call_later(wait_s, self._unthrottle)
 
     def _unthrottle(self) -> None:
@@ -265,9 +267,13 @@ class _GuardedH11(H11Protocol):
         self._throttled = False
         if self.transport.is_closing():
             return
-        self.transport.resume_reading()
         self._arm()
         self.handle_events()
+
+    def data_received(self, data: bytes) -> None:  # noqa: D102
+        super().data_received(data)  # (buffered only, while throttled: see handle_events)
+        if self._throttled and len(self.conn.trailing_data[0]) > MAX_PENDING:
+            self.transport.abort()  # piling up requests while it waits: not a browser
 
     def on_response_complete(self) -> None:  # noqa: D102
         if not self.transport.is_closing():
