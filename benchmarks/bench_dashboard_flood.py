@@ -48,17 +48,20 @@ Calibration(stagnation_px=mic.stagnation_px, stagnation_sigma_px=(0.0, 0.0),
 
 
 def flood(host: str, port: int, n_clients: int, seconds: float, stop: threading.Event,
-          path: str = "/api/state") -> dict[str, int]:
-    """N threads polling ``path`` as fast as they can until ``seconds`` pass or ``stop``."""
+          path: str = "/api/state", go: threading.Event | None = None) -> dict[str, int]:
+    """N threads polling ``path`` as fast as they can for ``seconds`` or until ``stop``. With
+    ``go``, the threads are started first and the window opens when ``go`` is set."""
     counts: dict[str, int] = {"ok": 0, "limited": 0, "errors": 0}
     lock = threading.Lock()
-    deadline = time.monotonic() + seconds
+    begin = threading.Event()
+    window = {"end": 0.0}
 
     def worker() -> None:
+        begin.wait()
         conn = None
         ok = limited = errors = 0
         statuses: dict[str, int] = {}
-        while time.monotonic() < deadline and not stop.is_set():
+        while time.monotonic() < window["end"] and not stop.is_set():
             try:
                 if conn is None:
                     conn = http.client.HTTPConnection(host, port, timeout=2.0)
@@ -91,6 +94,10 @@ def flood(host: str, port: int, n_clients: int, seconds: float, stop: threading.
     threads = [threading.Thread(target=worker, daemon=True) for _ in range(n_clients)]
     for t in threads:
         t.start()
+    if go is not None:
+        go.wait()
+    window["end"] = time.monotonic() + seconds
+    begin.set()
     for t in threads:
         t.join(seconds + 10.0)
     return counts
@@ -190,6 +197,9 @@ def main() -> None:
     ap.add_argument("--hold-s", type=float, default=7.0)
     ap.add_argument("--no-flood", action="store_true", help="first run without clients")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--wait-stdin", action="store_true",
+                    help="with --port: start the client threads, print 'ready', and flood once "
+                         "a line arrives on stdin")
     ap.add_argument("--port", type=int, default=None,
                     help="only flood the dashboard already serving on 127.0.0.1:PORT and print "
                          "the response counts as JSON (the tests use this)")
@@ -197,8 +207,21 @@ def main() -> None:
     if not 0 < args.clients <= 500 or not 0 < args.flood_s <= 30:
         ap.error("bounded: 1…500 clients, ≤ 30 s")
     if args.port is not None:
-        print(json.dumps(flood("127.0.0.1", args.port, args.clients, args.flood_s,
-                               threading.Event())))
+        go = threading.Event()
+        if args.wait_stdin:  # start the threads now, flood when a line arrives on stdin
+            window_s = args.flood_s
+
+            def wait_line() -> None:
+                sys.stdin.readline()
+                go.set()
+
+            threading.Thread(target=wait_line, daemon=True).start()
+            print("ready", flush=True)
+            out = flood("127.0.0.1", args.port, args.clients, window_s, threading.Event(),
+                        go=go)
+        else:
+            out = flood("127.0.0.1", args.port, args.clients, args.flood_s, threading.Event())
+        print(json.dumps(out), flush=True)
         return
     srcs = args.src or ["src"]
     py = sys.executable

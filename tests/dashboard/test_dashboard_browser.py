@@ -21,7 +21,7 @@ def test_live_page_watches_and_steers_a_twin_trap(trap_rig, page, artifacts_dir)
     rig = trap_rig(hold_s=120.0, gain=1.1)  # ended by the Stop button
     pace_instrument(rig.instrument, speed=2.0)
     hub = LiveHub("trap bead190 (test)")
-    server = DashboardServer(hub, port=0).start()
+    server = DashboardServer(hub, port=0).start()  # its own process, as in the commands
     try:
         rig.start(hub)
         page.goto(server.url)
@@ -41,18 +41,15 @@ def test_live_page_watches_and_steers_a_twin_trap(trap_rig, page, artifacts_dir)
         page.fill("#gain", "1000")
         page.click("#set-gain")
         page.wait_for_function("document.querySelector('#msg').textContent.includes('outside')")
-        assert rig.controller.gain_V_per_um == 1.1
         page.fill("#gain", "2.5")
         page.click("#set-gain")
         page.wait_for_function("document.querySelector('#msg').textContent.includes('applied')")
-        t_change = hub.t_s
-        assert rig.controller.gain_V_per_um == 2.5
         page.wait_for_function(
             "document.querySelector('#stat-gain').textContent.startsWith('2.500')")
         # pause and resume
         page.click("#pause")
         page.wait_for_function("document.querySelector('#state').textContent.includes('paused')")
-        assert hub.paused and page.locator("#pause").inner_text() == "Resume"
+        assert page.locator("#pause").inner_text() == "Resume"
         page.wait_for_timeout(400)
         page.click("#pause")
         page.wait_for_function(
@@ -61,8 +58,7 @@ def test_live_page_watches_and_steers_a_twin_trap(trap_rig, page, artifacts_dir)
         page.screenshot(path=str(artifacts_dir / "live-after-gain.png"), full_page=True)
         # stop: the run ends cleanly, outputs at 0 V
         page.click("#stop")
-        run = rig.join(15)
-        hub.run_finished(run.summary["stop_reason"])
+        res = rig.join(15)
         page.wait_for_function(
             "document.querySelector('#state').textContent === 'finished: stopped by user'",
             timeout=10_000)
@@ -70,20 +66,22 @@ def test_live_page_watches_and_steers_a_twin_trap(trap_rig, page, artifacts_dir)
         assert page.locator("#stop").is_disabled()
         assert page.js_errors == []
     finally:
-        if hub.running:
-            hub.request("stop")
         server.close()
-    sm, rec = run.summary, run.records
-    assert sm["stop_reason"] == "stopped by user"
-    assert sm["gain_V_per_um"] == 2.5
+    assert res.stop_reason == "stopped by user"
     assert rig.instrument.output.v == (0.0, 0.0)
+    ctl = [(d["action"], d["accepted"]) for d in rig.controls()]
+    assert ctl == [("gain", False), ("gain", True), ("pause", True), ("resume", True),
+                   ("stop", True)]
+    t_change = next(d["t_s"] for d in rig.controls() if d["accepted"])
     # the records show the new gain at work: (V1 − V2)/2 = 2.5·x after the change
-    after = (rec["phase"] == "hold") & (rec["t_s"] > t_change + 0.1)
-    x = rec["x_um"][after]
-    ok = np.isfinite(x) & (np.abs(x) > 0.05) & (rec["V2"][after] > 0) & (rec["V1"][after] > 0)
+    rec = rig.records()
+    after = (rec["state"].astype(str) == "hold") & (rec["t_s"] > t_change)
+    x = rec["x_um"][after].astype(float)
+    v1, v2 = rec["V1_V"][after], rec["V2_V"][after]
+    ok = np.isfinite(x) & (np.abs(x) > 0.05) & (v2 > 0) & (v1 > 0)
     assert ok.sum() > 10
-    assert np.allclose((rec["V1"][after] - rec["V2"][after])[ok] / 2 / x[ok], 2.5)
-    assert (rec["phase"] == "paused").sum() > 3
+    assert np.allclose((v1 - v2)[ok] / 2 / x[ok], 2.5)
+    assert (rec["state"].astype(str) == "paused").sum() > 3
     assert [a["action"] for a in hub.actions] == ["gain", "pause", "resume"]
 
 

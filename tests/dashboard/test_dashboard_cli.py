@@ -97,20 +97,27 @@ def _invoke(cmd, args, actions, monkeypatch):
     return res, client
 
 
+def _controls(out):
+    lines = (out / "events.jsonl").read_text().splitlines()
+    docs = [json.loads(line) for line in lines]
+    return docs, [(d["action"], d["value"], d["accepted"]) for d in docs
+                  if d["doc"] == "control"]
+
+
 def test_trap_dashboard_gain_and_stop_reach_the_run_files(tmp_path, monkeypatch):
     cal = _truth_calibration_file(tmp_path / "cal.json", "bead190")
     out = tmp_path / "trap"
     res, client = _invoke(trap, [
         "--object", "bead190", "--seed", "1", "--calibration", cal, "--gain", "1.1",
-        "--duration", "60", "--dashboard", "--port", "0", "--realtime", "--out", str(out),
+        "--duration", "60", "--dashboard", "--port", "0", "--out", str(out),
     ], [("hold", {"action": "gain", "value": 2.0}), ("hold", {"action": "stop"})], monkeypatch)
     assert res.exit_code == 0, res.output
     assert [r["ok"] for r in client.replies] == [True, True]
     sm = json.loads((out / "summary.json").read_text())
-    assert sm["stop_reason"] == "stopped by user" and sm["gain_V_per_um"] == 2.0
-    assert sm["dashboard_controls"] == 1  # the gain; stop is the stop_reason
-    controls = json.loads((out / "events.json").read_text())["controls"]
-    assert [(c["action"], c["value"]) for c in controls] == [("gain", 2.0)]
+    assert sm["stop_reason"] == "stopped by user"
+    docs, controls = _controls(out)
+    assert controls == [("gain", 2.0, True), ("stop", None, True)]
+    assert docs[-1]["doc"] == "stop" and docs[-1]["stop_reason"] == "stopped by user"
 
 
 def test_stretch_dashboard_voltage_change_is_logged(tmp_path, monkeypatch):
@@ -122,9 +129,6 @@ def test_stretch_dashboard_voltage_change_is_logged(tmp_path, monkeypatch):
     ], [("search", {"action": "voltage", "value": 60.0}), ("search", {"action": "stop"})],
         monkeypatch)
     assert res.exit_code == 0, res.output
-    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
-    ctl = [e for e in events if e["event"] == "control"]
-    assert [(e["action"], e["value"]) for e in ctl] == [("voltage", 60.0)]
-    assert events[-1]["event"] == "session_end"
-    assert events[-1]["stop_reason"] == "stopped by user"
-    assert json.loads((out / "summary.json").read_text())["dashboard_controls"] == 1
+    docs, controls = _controls(out)
+    assert controls == [("voltage", 60.0, True), ("stop", None, True)]
+    assert docs[-1]["doc"] == "stop" and docs[-1]["stop_reason"] == "stopped by user"

@@ -23,20 +23,31 @@ def test_a_200_client_flood_drops_at_most_one_percent_of_the_frames(trap_rig):
     rig = trap_rig(hold_s=6.5, backend="micromanager")
     hub = LiveHub("flooded trap")
     server = DashboardServer(hub, port=0).start()  # the default: a process of its own
+    # the clients' process is started (and its 200 threads) before the run, so that neither
+    # forking it nor its start-up lands in the hold; it floods when told to
+    flood = subprocess.Popen([sys.executable, str(FLOOD), "--port", str(server.port),
+                              "--clients", "200", "--flood-s", "5", "--wait-stdin"],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
+        assert flood.stdout.readline().strip() == "ready"
         rig.start(hub)
         deadline = time.monotonic() + 60
         while hub.state != "hold" and rig.thread.is_alive():
             assert time.monotonic() < deadline, "never reached hold"
             time.sleep(0.05)
         time.sleep(0.3)
-        flood = subprocess.run([sys.executable, str(FLOOD), "--port", str(server.port),
-                                "--clients", "200", "--flood-s", "5"],
-                               capture_output=True, text=True, timeout=60, check=True)
-        counts = json.loads(flood.stdout)
+        flood.stdin.write("go\n")
+        flood.stdin.flush()
+        counts = json.loads(flood.stdout.readline())
+        assert flood.wait(30) == 0
         res = rig.join(60)
         stats = server.stats()
     finally:
+        if flood.poll() is None:
+            flood.kill()
+            flood.wait()
+        flood.stdin.close()
+        flood.stdout.close()
         server.close()
     assert res.stop_reason == "completed"
     rec = rig.records()

@@ -459,10 +459,6 @@ class LiveHub:
         return {"ok": True, "action": action, "value": v, "applied": True,
                 "message": "" if answer is None else str(answer)}
 
-    def summary_fields(self) -> dict[str, Any]:
-        """Flat keys for summary.json."""
-        return {"dashboard_controls": len(self.actions), "dashboard_paused_s": self.paused_s}
-
 
 def _f(v: Any) -> float:
     """float, NaN for missing/non-numeric."""
