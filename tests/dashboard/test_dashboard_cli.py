@@ -8,6 +8,7 @@ import json
 import re
 import threading
 import time
+import urllib.error
 import urllib.request
 
 from click.testing import CliRunner
@@ -55,8 +56,11 @@ class _Client(threading.Thread):
                 time.sleep(0.05)
             req = urllib.request.Request(self.url + "api/control", json.dumps(body).encode(),
                                          {"Content-Type": "application/json"})
-            with urllib.request.urlopen(req, timeout=10) as r:
-                self.replies.append(json.load(r))
+            try:
+                with urllib.request.urlopen(req, timeout=10) as r:
+                    self.replies.append(json.load(r))
+            except urllib.error.HTTPError as exc:  # the test fails on the missing reply
+                self.replies.append({"ok": False, "status": exc.code, "body": exc.read()})
 
 
 class _Tee:
@@ -109,10 +113,10 @@ def test_trap_dashboard_gain_and_stop_reach_the_run_files(tmp_path, monkeypatch)
     out = tmp_path / "trap"
     res, client = _invoke(trap, [
         "--object", "bead190", "--seed", "1", "--calibration", cal, "--gain", "1.1",
-        "--duration", "60", "--dashboard", "--port", "0", "--out", str(out),
+        "--duration", "60", "--dashboard", "--port", "0", "--realtime", "--out", str(out),
     ], [("hold", {"action": "gain", "value": 2.0}), ("hold", {"action": "stop"})], monkeypatch)
     assert res.exit_code == 0, res.output
-    assert [r["ok"] for r in client.replies] == [True, True]
+    assert [r["ok"] for r in client.replies] == [True, True], client.replies
     sm = json.loads((out / "summary.json").read_text())
     assert sm["stop_reason"] == "stopped by user"
     docs, controls = _controls(out)
@@ -125,10 +129,11 @@ def test_stretch_dashboard_voltage_change_is_logged(tmp_path, monkeypatch):
     out = tmp_path / "run"
     res, client = _invoke(stretch, [
         "--seed", "1", "--calibration", cal, "--duration", "30s", "--dashboard", "--port", "0",
-        "--out", str(out),
+        "--realtime", "--out", str(out),
     ], [("search", {"action": "voltage", "value": 60.0}), ("search", {"action": "stop"})],
         monkeypatch)
     assert res.exit_code == 0, res.output
+    assert [r["ok"] for r in client.replies] == [True, True], client.replies
     docs, controls = _controls(out)
     assert controls == [("voltage", 60.0, True), ("stop", None, True)]
     assert docs[-1]["doc"] == "stop" and docs[-1]["stop_reason"] == "stopped by user"

@@ -20,7 +20,7 @@ FLOOD = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_dashboard_fl
 
 
 def test_a_200_client_flood_drops_at_most_one_percent_of_the_frames(trap_rig):
-    rig = trap_rig(hold_s=6.5, backend="micromanager")
+    rig = trap_rig(hold_s=9.0, backend="micromanager")  # the flood: 5 s of the 9 s hold
     hub = LiveHub("flooded trap")
     server = DashboardServer(hub, port=0).start()  # the default: a process of its own
     # the clients' process is started (and its 200 threads) before the run, so that neither
@@ -36,9 +36,12 @@ def test_a_200_client_flood_drops_at_most_one_percent_of_the_frames(trap_rig):
             assert time.monotonic() < deadline, "never reached hold"
             time.sleep(0.05)
         time.sleep(0.3)
+        clock = rig.instrument.clock  # the frames' clock
+        t_go = clock.now()
         flood.stdin.write("go\n")
         flood.stdin.flush()
         counts = json.loads(flood.stdout.readline())
+        t_end = clock.now()  # the clients have all finished
         assert flood.wait(30) == 0
         res = rig.join(60)
         stats = server.stats()
@@ -51,11 +54,15 @@ def test_a_200_client_flood_drops_at_most_one_percent_of_the_frames(trap_rig):
         server.close()
     assert res.stop_reason == "completed"
     rec = rig.records()
-    frames = rec["frame"][rec["state"].astype(str) == "hold"].astype(np.int64)
-    dropped = int((np.diff(frames) - 1).clip(min=0).sum())
-    print(f"hold: {dropped} of {frames.size + dropped} frames dropped under the flood; "
+    hold = rec["state"].astype(str) == "hold"
+    frames, t = rec["frame"][hold].astype(np.int64), rec["t_s"][hold].astype(float)
+    gaps = (np.diff(frames) - 1).clip(min=0)
+    during = (t[1:] > t_go) & (t[1:] <= t_end)  # frames that arrived while it flooded
+    dropped, seen = int(gaps[during].sum()), int(during.sum())
+    print(f"flood of {t_end - t_go:.1f} s: {dropped} of {seen + dropped} frames dropped; "
+          f"rest of the hold: {int(gaps[~during].sum())} of {int((~during).sum())}; "
           f"clients: {counts}; server: {stats}")
-    assert frames.size > 150
-    assert dropped <= 0.01 * (frames.size + dropped)
+    assert seen > 0.9 * (t_end - t_go) / rig.settings.timing.frame_s
+    assert dropped <= 0.01 * (seen + dropped)
     assert stats["requests"] > 50  # the flood reached the server …
     assert stats["delayed"] + stats["refused"] > 100  # … and was held back

@@ -5,6 +5,7 @@ twin (controls take effect in the loop, pause, stop, the protocol's refusals).""
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -139,7 +140,12 @@ def test_the_store_serves_what_the_hub_published(fake_engine):
             pieces.append(json.loads(body))
         return store, pieces, eng
 
-    store, pieces, eng = asyncio.run(scenario())
+    # in a thread of its own: the session's Playwright keeps an event loop in this one
+    out = {}
+    t = threading.Thread(target=lambda: out.update(r=asyncio.run(scenario())))
+    t.start()
+    t.join(30)
+    store, pieces, eng = out["r"]
     full = json.loads(store.state_bytes)
     assert full["frames"] == 400 and full["finished"]
     assert len(full["trace"]["t_s"]) == 400

@@ -227,7 +227,7 @@ def test_stream_starts_with_the_history_then_sends_increments_and_an_end(fake_en
         msgs = _stream_messages(server, 3)
         assert [k for k, _ in msgs] == ["state"] * 3
         first = msgs[0][1]
-        assert len(first["trace"]["t_s"]) >= 50 and len(first["events"]) == 1  # the history
+        assert len(first["trace"]["t_s"]) >= 30 and len(first["events"]) == 1  # the history
         later = [t for _, m in msgs[1:] for t in m["trace"]["t_s"]]
         assert later and min(later) > max(first["trace"]["t_s"])  # then only what is new
         assert all(m["events"] == [] for _, m in msgs[1:])

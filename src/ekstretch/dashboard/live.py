@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.dashboard.hub import TRACE_FIELDS, ImageSnapshot, jsonable
+from ekstretch.dashboard.hub import TRACE_FIELDS, ImageSnapshot, LiveHub, jsonable
 from ekstretch.dashboard.png import encode_png, render_frame
 
 MAX_EVENTS = 20_000
@@ -55,8 +55,7 @@ class LiveStore:
         self._molecules: deque[str] = deque(maxlen=MAX_MOLECULES)
         self._n_molecules = 0
         self.actions: list[dict[str, Any]] = []
-        self.scalars: dict[str, Any] = {"title": title, "running": False, "finished": False,
-                                        "state": "starting", "frames": 0, "image_seq": 0}
+        self.scalars: dict[str, Any] = LiveHub(title).scalars()  # every key, before any update
         self._scalars_json = dumps(self.scalars)
         self.image: ImageSnapshot | None = None
         self._png: tuple[int, bytes, bytes] | None = None
