@@ -52,7 +52,10 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     except (KeyError, TypeError, ValueError) as exc:
-        raise click.UsageError(f"{resume_dir}/run.json cannot be resumed: {exc}") from None
+        from ekstretch.config import one_line
+
+        raise click.UsageError(one_line(f"{resume_dir}/run.json cannot be resumed: {exc}")
+                               ) from None
     plan = dict(old.meta["plan"])
     if duration_s is not None:
         plan["duration_s"] = duration_s
@@ -76,17 +79,22 @@ def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_
               quiet: bool, force: bool, plan: dict[str, Any]) -> OpenRun:
     """Lock the new folder, open the instrument and calibrate (or load --calibration). The
     instrument is closed (outputs at 0 V) if anything here fails."""
-    from ekstretch.data.runfolder import RunFolderError, prepare_new
+    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
 
     try:
         root = prepare_new(out, force)
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
-    ins = open_instrument(settings, backend, hardware)
+    try:
+        ins = open_instrument(settings, backend, hardware)
+    except BaseException:
+        abandon_new(root)
+        raise
     try:
         cal = obtain_calibration(ins, settings, calibration_path, quiet)
     except BaseException:
         ins.close()
+        abandon_new(root)
         raise
     return OpenRun(root, settings, cal, ins, plan, backend, hardware, 1, 0.0, [], 1, [])
 

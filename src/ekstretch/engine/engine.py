@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -43,6 +44,10 @@ FAILURE_REASONS = frozenset({"error", "camera_timeout", "voltage_limit", "proces
 
 INTERRUPT_REASONS = frozenset({"interrupted", "terminated"})
 """Stop reasons of a signal (exit code 130 / 143)."""
+
+SWITCH_INTERVAL_S = 2e-4
+"""The interpreter's thread switch interval during a run (default 5 ms): the longest a sink
+thread holding the GIL can keep the loop waiting."""
 
 
 @dataclass(frozen=True)
@@ -228,8 +233,12 @@ class RunEngine:
         ctrl = self.controller
         started = False
         closed_loop = False
+        switch = sys.getswitchinterval()
         try:
+            # a sink thread holding the GIL delays the loop by at most this much
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
             with terminating_signals():
+                machine.warmup()
                 roi = machine.initial_roi()
                 if roi is not None:
                     self.camera.set_roi(*roi)
@@ -277,9 +286,9 @@ class RunEngine:
                             cmd = machine.hold(frame, obs)
                         state = "paused"
                     else:
+                        state = str(machine.state)  # the state the frame was taken in
                         obs = machine.observe(frame)
                         cmd = machine.decide(frame, obs)
-                        state = str(machine.state)
                     if cmd.feedback is not None:
                         fb = cmd.feedback
                         if not closed_loop:  # voltages it did not choose were applied
@@ -312,6 +321,7 @@ class RunEngine:
                         w1 = time.perf_counter()
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()
+                    t_written = self.clock.now()
                     path_us = (proc_s + (w2 - w1)) * 1e6
                     if n == cp.size:
                         cp = np.concatenate([cp, np.empty_like(cp)])
@@ -319,7 +329,7 @@ class RunEngine:
                     n += 1
                     # ---------------- off the control path from here on
                     ok = self._emit_frame(frame, obs, cmd, state, v1, v2, proc_s, path_us,
-                                          machine)
+                                          machine, t_written)
                     if cmd.roi is not None and cmd.roi != frame.roi:
                         self.camera.set_roi(*cmd.roi)
                     if not ok:
@@ -349,6 +359,7 @@ class RunEngine:
             res.stop_reason, res.error = "error", f"{type(exc).__name__}: {exc}"
         finally:
             _safe_zero(self.output)
+            sys.setswitchinterval(switch)
             try:
                 self.camera.stop_sequence()
             except Exception:  # noqa: BLE001 - already shutting down
@@ -363,12 +374,14 @@ class RunEngine:
         return res
 
     def _emit_frame(self, frame: Frame, obs: Observation, cmd: Command, state: str, v1: float,
-                    v2: float, proc_s: float, path_us: float, machine: Machine) -> bool:
+                    v2: float, proc_s: float, path_us: float, machine: Machine,
+                    t_written_s: float) -> bool:
         tid, tx, ty, te = _nearest_truth(frame.truth, obs)
         x0, y0, w, h = frame.roi
         doc = {
             "doc": "frame", "schema_version": documents.SCHEMA_VERSION,
             "t_s": frame.t_exposure_end_s, "frame": int(frame.frame_number),
+            "t_available_s": frame.t_available_s, "t_written_s": t_written_s,
             "segment": self.segment, "state": state, "found": bool(obs.found),
             "track_status": obs.status, "track_flags": obs.flags,
             "x_um": obs.x_um, "y_um": obs.y_um, "extension_um": obs.extension_um,
@@ -378,6 +391,9 @@ class RunEngine:
             "control_path_us": path_us, "true_id": tid, "true_x_um": tx, "true_y_um": ty,
             "true_extension_um": te, "recording": bool(getattr(machine, "recording", False)),
             "exposure_s": frame.exposure_s,
+            "delay_s": (self.settings.frame_s if self.settings.timing == "frame" else
+                        frame.t_available_s - frame.t_exposure_end_s
+                        + self.settings.processing_s),
             "image": frame.image, "measurement": obs.measurement,
         }
         if cmd.record:

@@ -132,6 +132,10 @@ class TrapProtocol(Machine):
         self._misses = 0
         self.follower.to_search()
 
+    def warmup(self) -> None:
+        """Load the tracker's compiled kernels before the first frame."""
+        self.follower.warmup()
+
     def initial_roi(self) -> tuple[int, int, int, int] | None:
         """The search frame."""
         return self.follower.take_roi()
@@ -290,5 +294,6 @@ def run_trap(instrument: Any, settings: Any, calibration: Any, params: TrapParam
                          1 if timing == "frame" else 0)
     sm = {k: (math.nan if v is None else v) for k, v in sm.items()}
     sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
-              dropped_frames=res.dropped_frames, **res.timing_stats())
+              dropped_frames=res.dropped_frames, lost=machine.lost,
+              escape_s=machine.escape_s, **res.timing_stats())
     return TrapRun(rec, sm, sink.docs)
