@@ -272,3 +272,11 @@ def test_a_stalled_or_vanished_stream_client_is_dropped(fake_engine, monkeypatch
     finally:
         stalled.close()
         server.close()
+
+
+def test_a_server_process_that_cannot_start_is_an_error_at_once(monkeypatch):
+    monkeypatch.setattr(server_mod.sys, "executable", "/bin/false")  # exits at once
+    hub = LiveHub("t")
+    with pytest.raises(OSError, match="did not start"):
+        DashboardServer(hub, port=0).start()
+    assert hub._publish is None  # nothing will be published into a dead pipe

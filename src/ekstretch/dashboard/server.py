@@ -109,6 +109,8 @@ BURST = 60.0
 MAX_WAIT_S = 2.0
 """Longest queue of rate-limited requests per client address, s; beyond, a connection is
 parked (not read) for this long and asks again."""
+STARTUP_S = 30.0
+"""Longest wait for the server process to start serving."""
 MAX_PENDING = 64 * 1024
 """Bytes a throttled connection may send ahead before it is dropped."""
 SNDBUF = 256 * 1024
@@ -620,17 +622,13 @@ def _child_main(sock: socket.socket, updates: Any, controls: Any, options: dict[
             raise ControlError(payload, status)
         return payload
 
-    store_holder: dict[str, LiveStore] = {}
-
     async def main() -> None:
         store = LiveStore(options["title"])
-        store_holder["s"] = store
         ctx = _Context(mode="live", title=options["title"], host=options["host"],
                        port=options["port"], token=options["token"],
                        token_required=options["token_required"], store=store, viewer=None,
                        control=control, write_timeout_s=options["write_timeout_s"],
                        request_timeout_s=options["request_timeout_s"])
-        box["ctx"] = ctx
         limiter = RateLimiter(*options["rate"])
         loop = asyncio.get_running_loop()
         ended = asyncio.Event()
@@ -674,6 +672,8 @@ def _child_main(sock: socket.socket, updates: Any, controls: Any, options: dict[
                 await ended.wait()
                 server.should_exit = True
             box["stopper"] = asyncio.ensure_future(stop_on_end())
+            with contextlib.suppress(OSError):
+                controls.send(("ready",))
 
         await _serve(ctx, sock, limiter, started,
                      lambda: _linger_streams(ctx, options["linger_s"]))
@@ -838,6 +838,24 @@ class DashboardServer:
             ctl_child.close()
         self._updates = Connection(up_w, readable=False)
         self._controls = Connection(ctl_parent.detach())
+        # wait until it serves: a server that cannot start is an error now, not a dead URL
+        deadline = time.monotonic() + STARTUP_S
+        ready = False
+        while not ready and time.monotonic() < deadline and self._proc.poll() is None:
+            try:
+                ready = self._controls.poll(0.1) and self._controls.recv() == ("ready",)
+            except (EOFError, OSError):
+                break
+        if not ready:
+            self._closed = True
+            self._updates.close()
+            self._controls.close()
+            if self._proc.poll() is None:
+                self._proc.kill()
+            self._proc.wait()
+            self._sock.close()
+            raise OSError(f"the dashboard's server process did not start within {STARTUP_S:g} s "
+                          f"(exit code {self._proc.returncode})")
         hub = self.hub
         assert hub is not None
         up_send = self._updates
