@@ -686,11 +686,11 @@ def child_entry() -> None:
     the listening socket and the two pipes as inherited file descriptors)."""
     from multiprocessing.connection import Connection
 
-    options = json.loads(sys.argv[1])
-    sock_fd, up_fd, ctl_fd = options.pop("fds")
-    options["rate"] = tuple(options["rate"])
+    sock_fd, up_fd, ctl_fd = json.loads(sys.argv[1])
+    controls = Connection(ctl_fd)
+    options = controls.recv()  # over the pipe, not argv: the token is no one else's to read
     sock = socket.socket(fileno=sock_fd)
-    _child_main(sock, Connection(up_fd, writable=False), Connection(ctl_fd), options)
+    _child_main(sock, Connection(up_fd, writable=False), controls, options)
 
 
 # ====================================================================== the front
@@ -831,7 +831,7 @@ class DashboardServer:
         code = "from ekstretch.dashboard.server import child_entry; child_entry()"
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-c", code, json.dumps({**self._options(), "fds": fds})],
+                [sys.executable, "-c", code, json.dumps(fds)],
                 pass_fds=fds, env=env, stdin=subprocess.DEVNULL)
         finally:
             os.close(up_r)
@@ -841,6 +841,10 @@ class DashboardServer:
         # wait until it serves: a server that cannot start is an error now, not a dead URL
         deadline = time.monotonic() + STARTUP_S
         ready = False
+        try:
+            self._controls.send(self._options())
+        except OSError:  # it is gone already
+            deadline = 0.0
         while not ready and time.monotonic() < deadline and self._proc.poll() is None:
             try:
                 ready = self._controls.poll(0.1) and self._controls.recv() == ("ready",)
