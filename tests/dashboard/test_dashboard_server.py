@@ -280,3 +280,11 @@ def test_a_server_process_that_cannot_start_is_an_error_at_once(monkeypatch):
     with pytest.raises(OSError, match="did not start"):
         DashboardServer(hub, port=0).start()
     assert hub._publish is None  # nothing will be published into a dead pipe
+
+
+@pytest.mark.parametrize("host, loopback", [
+    ("127.0.0.1", True), ("127.3.2.1", True), ("::1", True), ("localhost", True),
+    ("0.0.0.0", False), ("::", False), ("192.168.1.20", False), ("dashboard.lab", False),
+])
+def test_only_loopback_addresses_go_without_the_token(host, loopback):
+    assert server_mod.is_loopback(host) is loopback  # token_required = not loopback
