@@ -276,7 +276,7 @@ class FakeEngine:
         self.late_s = []
 
     # --------------------------------------------------------------- API
-    def request(self, action, value=None):
+    def request(self, action, value=None, source="request"):
         from concurrent.futures import Future
 
         fut = Future()

@@ -59,6 +59,8 @@ def common_fields(run: RunData) -> dict[str, Any]:
     else:
         out.update(stop_reason="killed", error="the run has no stop record (killed?)",
                    frames=int(len(run.frames)))
+    ctl = run.of_kind("control")
+    out.update(controls=len(ctl), controls_refused=sum(1 for d in ctl if not d.get("accepted")))
     cp = run.frames["control_path_us"].to_numpy(float) if "control_path_us" in run.frames \
         else np.zeros(0)
     out.update(control_path_median_ms=_f(np.median(cp) / 1e3) if cp.size else None,

@@ -447,7 +447,7 @@ class LiveHub:
         if action == "gain" and self.limits is not None and not self.limits.has_gain:
             raise ControlError("this controller has no proportional gain to change")
         try:
-            fut = request(action, v)
+            fut = request(action, v, source="dashboard")
         except (ValueError, RuntimeError) as exc:  # refused before queuing
             raise ControlError(str(exc)) from None
         try:

@@ -155,7 +155,7 @@ class RunEngine:
         self.controller = controller
         self.sinks = sinks
         self.virtual = isinstance(clock, VirtualClock)
-        self._requests: queue.SimpleQueue[tuple[str, Any, Future]] = queue.SimpleQueue()
+        self._requests: queue.SimpleQueue[tuple[str, Any, Future, str]] = queue.SimpleQueue()
         self._seq = 0
         self.segment = 0
         self.paused = False
@@ -173,18 +173,19 @@ class RunEngine:
         return self.sinks.put(doc)
 
     # ------------------------------------------------------------------ live control
-    def request(self, action: str, value: Any = None) -> Future:
+    def request(self, action: str, value: Any = None, source: str = "request") -> Future:
         """Queue a live control (any thread): 'pause', 'resume', 'stop', or a protocol control
-        ('gain', 'voltage', …). The future resolves to a message, or raises ControlError."""
+        ('gain', 'voltage', …); ``source`` names who asked (logged in the control document).
+        The future resolves to a message, or raises ControlError."""
         fut: Future = Future()
-        self._requests.put((action, value, fut))
+        self._requests.put((action, value, fut, source))
         return fut
 
     def _apply_requests(self, t_s: float, machine: Machine) -> str | None:
         stop = None
         while True:
             try:
-                action, value, fut = self._requests.get_nowait()
+                action, value, fut, source = self._requests.get_nowait()
             except queue.Empty:
                 return stop
             accepted, msg = True, ""
@@ -212,7 +213,7 @@ class RunEngine:
                 accepted, msg = False, f"{type(exc).__name__}: {exc}"
                 fut.set_exception(ControlError(msg))
             self.emit(documents.make("control", t_s, action=action,
-                                     value=documents.json_safe(value), source="request",
+                                     value=documents.json_safe(value), source=source,
                                      accepted=accepted, message=msg))
 
     # ------------------------------------------------------------------ the loop
