@@ -92,8 +92,10 @@ def _load_hardware_profile(ctx: click.Context, param: click.Parameter,
         raise click.BadParameter(str(exc), ctx=ctx, param=param) from None
 
 
-def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
-    """The instrument for --backend/--hardware, with device failures as clear CLI errors."""
+def open_instrument(settings: Settings, backend: str, hardware: Any,
+                    run_dir: Path | None = None) -> Any:
+    """The instrument for --backend/--hardware, with device failures as clear CLI errors
+    (``run_dir``: where the output card and guardian log, on hardware)."""
     from ekstretch.hardware.base import HardwareError
     from ekstretch.protocols.backend import make_instrument
 
@@ -105,7 +107,7 @@ def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
     if backend == "sim":
         return make_instrument(settings, backend)
     try:
-        return make_instrument(settings, backend, hardware=hardware)
+        return make_instrument(settings, backend, hardware=hardware, run_dir=run_dir)
     except (HardwareError, ValueError) as exc:
         raise click.ClickException(f"cannot open hardware {hardware.name!r}: {exc}") from None
 

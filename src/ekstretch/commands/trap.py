@@ -51,7 +51,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, hardware, 
                "control.timing": timing, "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
     out_dir = prepare_out_dir(out)
-    ins = open_instrument(s, backend, hardware)
+    ins = open_instrument(s, backend, hardware, run_dir=out_dir)
     try:
         cal = obtain_calibration(ins, s, calibration_path, as_json)
         cal.to_json(out_dir / "calibration.json")

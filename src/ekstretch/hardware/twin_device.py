@@ -14,13 +14,18 @@ then acts on it), then wait until ``t_end + readout + transfer`` and hand the fr
 core. Rendering must fit in the readout time; a device thread that falls behind skips frames
 (counted in :attr:`TwinCameraDevice.skipped_frames`) rather than drifting.
 
-Only the device thread touches the twin while a sequence runs; voltage writes go through a
-thread-safe queue, so the control loop never waits for rendering.
+Only the device thread touches the twin while a sequence runs. The voltages live on the twin's
+output card (:mod:`ekstretch.hardware.twin_card`), a process of its own that keeps its last
+value when ekstretch dies and logs every write: :class:`TwinVoltageOutput` writes to the card,
+and the device thread reads the card's records back and applies them at their times, so the
+physics follows the card (whoever wrote it — the guardian too) and the control loop never
+waits for rendering.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -32,6 +37,7 @@ from pymmcore_plus.experimental.unicore import CameraDevice
 
 from ekstretch.clock import Clock
 from ekstretch.hardware.base import check_voltage
+from ekstretch.hardware.twin_card import TwinCard, open_card
 from ekstretch.physics.microscope import SimFrame, SimulatedMicroscope
 
 log = logging.getLogger(__name__)
@@ -69,10 +75,15 @@ class TwinCameraDevice(CameraDevice):
 
     Args:
         microscope: the twin; its clock must be the shared wall clock (see :func:`open_twin`).
+        card: the twin's output card, whose records drive the twin's electrodes (None: only
+            :meth:`queue_voltages` does).
     """
 
-    def __init__(self, microscope: SimulatedMicroscope) -> None:
+    def __init__(self, microscope: SimulatedMicroscope, card: TwinCard | None = None) -> None:
         self._mic = microscope
+        self._card = card
+        self._card_index = card.count if card is not None else 0
+        self.card_records_lost = 0
         self._twin_lock = threading.Lock()
         self._writes: deque[tuple[float, float, float]] = deque()
         self.skipped_frames = 0
@@ -148,6 +159,13 @@ class TwinCameraDevice(CameraDevice):
         while self._writes:
             t, v1, v2 = self._writes.popleft()
             sched.write(max(t, self._mic.world_t_s), v1, v2)
+        if self._card is not None:
+            # records in the order published (time order); a ring that lapped us still
+            # holds the newest ones, so the card's present value is always applied
+            self._card_index, recs, lost = self._card.records_since(self._card_index)
+            self.card_records_lost += lost
+            for t, v1, v2 in recs:
+                sched.write(max(t, self._mic.world_t_s), v1, v2)
 
     # ----------------------------------------------------------------- acquisition
     def start_sequence(
@@ -184,19 +202,30 @@ class TwinCameraDevice(CameraDevice):
 
 
 class TwinVoltageOutput:
-    """Electrode voltages to the twin on the wall clock (the VoltageOutput protocol).
+    """Electrode voltages on the twin's output card (the VoltageOutput protocol).
 
     Limits are the twin amplifier's [0, v_max_V]; a request outside them raises
-    VoltageLimitError before anything reaches the twin. Zero at open and close.
+    VoltageLimitError before anything reaches the card. Zero at open and close; close also
+    closes the card (its log complete and synced). ``guardian_spec()`` tells the guardian how
+    to reach the card.
     """
 
-    def __init__(self, device: TwinCameraDevice, v_max_V: float, clock: Clock) -> None:
-        self._device = device
+    def __init__(self, card: TwinCard, v_max_V: float) -> None:
+        self._card = card
         self._v_max = float(v_max_V)
-        self._clock = clock
+        self._closed = False
         self.v = (0.0, 0.0)
         self.writes = 0
         self.zero()
+
+    @property
+    def card(self) -> TwinCard:
+        """The output card."""
+        return self._card
+
+    def guardian_spec(self) -> dict[str, Any]:
+        """What the guardian needs to zero these outputs (JSON)."""
+        return self._card.guardian_spec()
 
     @property
     def v_max_V(self) -> float:
@@ -207,22 +236,30 @@ class TwinVoltageOutput:
         """Validate, then set V1, V2 (V) from now on."""
         a = check_voltage(v1, self._v_max, "V1")
         b = check_voltage(v2, self._v_max, "V2")
-        self._device.queue_voltages(self._clock.now(), a, b)
+        self._card.write(a, b)
         self.v = (a, b)
         self.writes += 1
 
     def zero(self) -> None:
         """Both electrodes to 0 V."""
-        self._device.queue_voltages(self._clock.now(), 0.0, 0.0)
+        self._card.write(0.0, 0.0)
         self.v = (0.0, 0.0)
 
     def close(self) -> None:
-        """Zero (the twin holds nothing to release)."""
-        self.zero()
+        """Zero and close the card (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._card.write(0.0, 0.0)
+            self.v = (0.0, 0.0)
+        finally:
+            self._card.close()
 
 
 def open_twin(
-    settings: Any, clock: Clock, seed: int | None = None
+    settings: Any, clock: Clock, seed: int | None = None,
+    outputs_log: str | os.PathLike | None = None,
 ) -> tuple[Any, TwinCameraDevice, TwinVoltageOutput]:
     """A UniMMCore with the twin's camera loaded, and the twin's voltage output.
 
@@ -230,6 +267,8 @@ def open_twin(
         settings: validated :class:`~ekstretch.config.Settings` of the twin.
         clock: the shared wall clock (also the control loop's clock).
         seed: twin seed (default: ``settings.seed``).
+        outputs_log: the output card's log of every write (``twin_outputs.jsonl`` in the
+            run folder; None: no log).
 
     Returns:
         (core, device, output): the core has ``device`` as its current camera, label
@@ -243,12 +282,17 @@ def open_twin(
     # of a real-time sequence (the voltages are 0 V; the world moves on by one frame)
     mic.next_frame()
     mic.stop_sequence()
-    device = TwinCameraDevice(mic)
-    core = _quiet_core(UniMMCore)
-    core.loadPyDevice(TWIN_CAMERA_LABEL, device)
-    core.initializeDevice(TWIN_CAMERA_LABEL)
-    core.setCameraDevice(TWIN_CAMERA_LABEL)
-    out = TwinVoltageOutput(device, mic.amplifier.v_max_V, clock)
+    card = open_card(outputs_log, clock.now(), mic.amplifier.v_max_V)
+    try:
+        out = TwinVoltageOutput(card, mic.amplifier.v_max_V)
+        device = TwinCameraDevice(mic, card)
+        core = _quiet_core(UniMMCore)
+        core.loadPyDevice(TWIN_CAMERA_LABEL, device)
+        core.initializeDevice(TWIN_CAMERA_LABEL)
+        core.setCameraDevice(TWIN_CAMERA_LABEL)
+    except BaseException:
+        card.close()
+        raise
     return core, device, out
 
 

@@ -1,0 +1,383 @@
+"""The guardian: a separate process that zeroes the outputs when the run process dies.
+
+0 V on every exit path of ekstretch (signals, exceptions) is the run engine's job. What no
+code inside a process can catch — SIGKILL, a segfault, the OOM killer — is this module's:
+every run that drives real-time outputs starts a guardian (:class:`Guardian`), a plain
+subprocess (``python -m ekstretch.hardware.guardian``, a session of its own, so that a
+Ctrl-C or hang-up of the terminal does not reach it, and sharing no state with the run).
+It watches the run process by
+
+* the pipe of its stdin, whose write end only the run process holds: EOF = the process is
+  gone (the kernel closes it however the process ends);
+* a pidfd of the run process (Linux ≥ 5.3), readable once it has exited — this also catches
+  a death while a forked child still holds the pipe; without pidfds, a poll of the parent
+  pid every 5 ms.
+
+When the run process dies without saying goodbye, the guardian opens each output and writes
+0 V — within a few ms; the requirement is 100 ms — records that it did (one JSON line in
+``guardian.jsonl`` of the run folder, a message on stderr), and exits. On a normal close the
+run process zeroes its outputs itself and sends ``stop``: the guardian exits without
+touching them (``zero`` instead makes it zero them first, for a close whose own 0 V failed).
+
+Outputs are described by JSON specs, ``{"kind": KIND, ...}``, from the output backends'
+``guardian_spec()``. :data:`ZEROERS` maps a kind to ``"module:function"``, imported when the
+guardian starts (not at the death, where an import would cost time); the function takes the
+spec and returns a dict with at least ``"ok"``. :data:`PREPARERS` optionally maps a kind to a
+function called at start that returns the zeroing callable (the twin card connects early).
+
+Spec of kind ``nidaq`` (:func:`zero_nidaq_from_spec`): ``v1_channel``, ``v2_channel``
+(physical channels), ``daq_range_V`` ([min, max], DAQ volts), optional ``write_timeout_s``.
+
+Protocol on the guardian's stdin: one JSON line ``{"outputs": [spec, ...], "log": path|null,
+"parent_pid": int, "t0_monotonic_s": float}``, then ``stop`` or ``zero`` lines. On stdout
+it answers ``ready`` once armed (or ``error: …``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import logging
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+ZEROERS: dict[str, str] = {
+    "twin_card": "ekstretch.hardware.twin_card:zero_from_spec",
+    "nidaq": "ekstretch.hardware.guardian:zero_nidaq_from_spec",
+    "mm_da": "ekstretch.hardware.mm_output:zero_from_spec",
+}
+"""Output kind → ``"module:function"`` writing 0 V from a spec (resolved in the guardian)."""
+
+PREPARERS: dict[str, str] = {
+    "twin_card": "ekstretch.hardware.twin_card:prepare_zero",
+}
+"""Output kind → ``"module:function"`` called at start, returning the zeroing callable."""
+
+ARM_TIMEOUT_S = 20.0
+"""How long :meth:`Guardian.start` waits for the guardian to report ``ready``."""
+
+
+def resolve(path: str) -> Callable[..., Any]:
+    """The function named by ``"module:function"``."""
+    mod, _, name = path.partition(":")
+    return getattr(importlib.import_module(mod), name)
+
+
+def zero_nidaq_from_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    """0 V on two NI-DAQmx analog outputs with a task of the guardian's own (the run
+    process's task died with it; an NI AO channel keeps the last value of a cleared task)."""
+    import nidaqmx
+    import nidaqmx.constants
+    import nidaqmx.stream_writers
+    import numpy as np
+
+    lo, hi = (float(v) for v in spec["daq_range_V"])
+    timeout = float(spec.get("write_timeout_s", 1.0))
+    task = nidaqmx.Task()
+    try:
+        for name, key in (("V1", "v1_channel"), ("V2", "v2_channel")):
+            task.ao_channels.add_ao_voltage_chan(
+                spec[key], name_to_assign_to_channel=name, min_val=lo, max_val=hi,
+                units=nidaqmx.constants.VoltageUnits.VOLTS)
+        writer = nidaqmx.stream_writers.AnalogMultiChannelWriter(task.out_stream,
+                                                                 auto_start=False)
+        task.start()
+        writer.write_one_sample(np.zeros(2, dtype=np.float64), timeout=timeout)
+        with contextlib.suppress(Exception):
+            task.stop()
+    finally:
+        task.close()
+    return {"ok": True}
+
+
+def nidaq_guardian_spec(profile: Any) -> dict[str, Any]:
+    """The guardian spec of NI-DAQ outputs from their
+    :class:`~ekstretch.hardware.profile.OutputProfile`."""
+    return {"kind": "nidaq", "v1_channel": profile.v1_channel,
+            "v2_channel": profile.v2_channel,
+            "daq_range_V": [float(v) for v in profile.daq_range_V],
+            "write_timeout_s": float(profile.write_timeout_s)}
+
+
+# ---------------------------------------------------------------------------------- parent side
+class Guardian:
+    """The run process's side of a guardian: start, stop, and notice its death.
+
+    Args:
+        outputs: the outputs' ``guardian_spec()`` dicts.
+        log_path: the guardian's JSON-lines log (``guardian.jsonl`` in the run folder) or None.
+        t0_monotonic_s: epoch of the ``t_s`` in the log, on ``time.perf_counter`` (the run
+            clock's; default: now).
+        on_event: called (from a monitor thread) with ``(name, data)`` for
+            ``guardian_died`` and ``guardian_restarted``; also logged as warnings.
+        restarts: how many times a guardian that dies during the run is replaced.
+    """
+
+    def __init__(self, outputs: list[dict[str, Any]], log_path: str | os.PathLike | None = None,
+                 t0_monotonic_s: float | None = None,
+                 on_event: Callable[[str, dict[str, Any]], None] | None = None,
+                 restarts: int = 3) -> None:
+        if not outputs:
+            raise ValueError("a guardian needs at least one output spec")
+        unknown = [o.get("kind") for o in outputs if o.get("kind") not in ZEROERS]
+        if unknown:
+            raise ValueError(f"no guardian zeroer for output kind(s) {unknown}; known: "
+                             f"{', '.join(ZEROERS)}")
+        self.outputs = [dict(o) for o in outputs]
+        self.log_path = None if log_path is None else os.fspath(log_path)
+        self.t0_monotonic_s = time.perf_counter() if t0_monotonic_s is None \
+            else float(t0_monotonic_s)
+        self.on_event = on_event
+        self.restarts_left = int(restarts)
+        self.events: list[dict[str, Any]] = []
+        self._proc: subprocess.Popen | None = None
+        self._lock = threading.Lock()
+        self._stopping = False
+        self._monitor: threading.Thread | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """The current guardian process's pid."""
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        """Whether a guardian process is running."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def start(self) -> Guardian:
+        """Start the guardian and wait until it is armed.
+
+        Raises:
+            RuntimeError: it did not arm within :data:`ARM_TIMEOUT_S` (its message says why).
+        """
+        with self._lock:
+            self._spawn()
+        return self
+
+    def _spawn(self) -> None:
+        msg = {"outputs": self.outputs, "log": self.log_path, "parent_pid": os.getpid(),
+               "t0_monotonic_s": self.t0_monotonic_s}
+        proc = subprocess.Popen([sys.executable, "-m", "ekstretch.hardware.guardian"],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                start_new_session=True, bufsize=0)
+        try:
+            proc.stdin.write((json.dumps(msg) + "\n").encode())  # type: ignore[union-attr]
+            from ekstretch.hardware.twin_card import _read_line
+
+            line = _read_line(proc.stdout, ARM_TIMEOUT_S)
+            if line != "ready":
+                raise RuntimeError(f"the output guardian did not arm: {line or 'no answer'} "
+                                   f"(exit status {proc.poll()})")
+        except BaseException:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            proc.stdin.close()  # type: ignore[union-attr]
+            proc.stdout.close()  # type: ignore[union-attr]
+            raise
+        proc.stdout.close()  # type: ignore[union-attr]
+        self._proc = proc
+        self._monitor = threading.Thread(target=self._watch, args=(proc,),
+                                         name="guardian-monitor", daemon=True)
+        self._monitor.start()
+
+    def _watch(self, proc: subprocess.Popen) -> None:
+        rc = proc.wait()
+        with self._lock:
+            if self._stopping or proc is not self._proc:
+                return
+            data = {"pid": proc.pid, "returncode": rc}
+            self._event("guardian_died", data)
+            with contextlib.suppress(OSError):
+                proc.stdin.close()  # type: ignore[union-attr]
+            if self.restarts_left <= 0:
+                self._proc = None
+                return
+            self.restarts_left -= 1
+            try:
+                self._spawn()
+            except Exception as exc:  # noqa: BLE001 - reported; the run goes on unguarded
+                self._proc = None
+                self._event("guardian_restart_failed", {"error": str(exc)})
+                return
+            self._event("guardian_restarted", {"pid": self._proc.pid})
+
+    def _event(self, name: str, data: dict[str, Any]) -> None:
+        self.events.append({"name": name, "t_s": time.perf_counter() - self.t0_monotonic_s,
+                            **data})
+        log.warning("output guardian: %s %s", name, data)
+        if self.on_event is not None:
+            try:
+                self.on_event(name, data)
+            except Exception:  # noqa: BLE001 - a callback must not kill the monitor
+                log.exception("guardian on_event callback failed")
+
+    def stop(self, zero: bool = False, timeout_s: float = 5.0) -> None:
+        """Tell the guardian to exit (``zero``: after writing 0 V itself); idempotent."""
+        with self._lock:
+            self._stopping = True
+            proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        try:
+            proc.stdin.write(b"zero\n" if zero else b"stop\n")  # type: ignore[union-attr]
+            proc.stdin.close()  # type: ignore[union-attr]
+        except OSError:  # it died just now; EOF would make it zero (harmless after our 0 V)
+            pass
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        if self._monitor is not None and self._monitor is not threading.current_thread():
+            self._monitor.join(timeout=timeout_s)
+
+
+# ---------------------------------------------------------------------------------- guardian
+class _Watch:
+    """The guardian process: armed outputs, the log, and the wait for the parent's end."""
+
+    def __init__(self, msg: dict[str, Any]) -> None:
+        self.parent = int(msg["parent_pid"])
+        self.t0 = float(msg["t0_monotonic_s"])
+        self.log_path = msg.get("log")
+        self.specs: list[dict[str, Any]] = msg["outputs"]
+        self.zeros: list[Callable[[], dict[str, Any]]] = []
+        for spec in self.specs:
+            kind = spec["kind"]
+            if kind in PREPARERS:
+                self.zeros.append(resolve(PREPARERS[kind])(spec))
+            else:
+                fn = resolve(ZEROERS[kind])
+                self.zeros.append(lambda fn=fn, spec=spec: fn(spec))
+
+    def t(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def record(self, row: dict[str, Any]) -> None:
+        if self.log_path is None:
+            return
+        with open(self.log_path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def zero_all(self) -> list[dict[str, Any]]:
+        results = []
+        for spec, zero in zip(self.specs, self.zeros, strict=True):
+            res: dict[str, Any] = {"kind": spec["kind"]}
+            for attempt in range(3):
+                try:
+                    res.update(zero())
+                    break
+                except Exception as exc:  # noqa: BLE001 - try again, then report
+                    res.update(ok=False, error=f"{type(exc).__name__}: {exc}",
+                               attempts=attempt + 1)
+                    time.sleep(0.01)
+            res["t_done_s"] = round(self.t(), 7)
+            results.append(res)
+        return results
+
+    def release(self) -> None:
+        for zero in self.zeros:
+            rel = getattr(zero, "release", None)
+            if rel is not None:
+                with contextlib.suppress(Exception):
+                    rel()
+
+    def wait(self, stdin_fd: int, rest: bytes) -> tuple[str, str]:
+        """Block until the parent says something or dies: (command, how)."""
+        pidfd = None
+        if hasattr(os, "pidfd_open"):
+            with contextlib.suppress(OSError):
+                pidfd = os.pidfd_open(self.parent)
+        if os.getppid() != self.parent:
+            return "died", "reparented"
+        poller = select.poll()
+        poller.register(stdin_fd, select.POLLIN | select.POLLHUP)
+        if pidfd is not None:
+            poller.register(pidfd, select.POLLIN)
+        buf = rest
+        while True:
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                cmd = line.decode(errors="replace").strip()
+                if cmd in ("stop", "zero"):
+                    return cmd, "told"
+            events = poller.poll(None if pidfd is not None else 5)
+            if not events and os.getppid() != self.parent:
+                return "died", "reparented"
+            for fd, _ev in events:
+                if fd == pidfd:
+                    return "died", "pidfd"
+                chunk = os.read(stdin_fd, 4096)
+                if not chunk:
+                    return "died", "pipe_eof"
+                buf += chunk
+
+
+def main() -> int:
+    """The guardian process (see the module doc)."""
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    fd = sys.stdin.fileno()
+    buf = b""
+    while b"\n" not in buf:
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            return 1  # the parent went before arming us: it never wrote anything
+        buf += chunk
+    line, rest = buf.split(b"\n", 1)
+    out = sys.stdout
+    try:
+        watch = _Watch(json.loads(line))
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which refuses to run
+        out.write(f"error: {type(exc).__name__}: {exc}\n")
+        out.flush()
+        return 2
+    watch.record({"t_s": round(watch.t(), 7), "event": "armed", "pid": os.getpid(),
+                  "parent_pid": watch.parent, "outputs": [s["kind"] for s in watch.specs]})
+    out.write("ready\n")
+    out.flush()
+    with contextlib.suppress(OSError):
+        os.close(out.fileno())
+    cmd, how = watch.wait(fd, rest)
+    if cmd == "stop":
+        watch.release()
+        watch.record({"t_s": round(watch.t(), 7), "event": "stopped"})
+        return 0
+    t_detect = watch.t()
+    results = watch.zero_all()
+    watch.release()
+    ok = all(r.get("ok") for r in results)
+    event = "zeroed_on_request" if cmd == "zero" else "parent_died"
+    watch.record({"t_s": round(t_detect, 7), "event": event, "how": how,
+                  "parent_pid": watch.parent, "ok": ok, "outputs": results})
+    if cmd == "died":
+        sys.stderr.write(
+            f"ekstretch guardian: the run process (pid {watch.parent}) ended without closing "
+            f"its outputs ({how}); "
+            + ("outputs set to 0 V" if ok else f"ZEROING FAILED: {results}") + "\n")
+        sys.stderr.flush()
+    return 0 if ok else 3
+
+
+def guardian_log_path(run_dir: str | os.PathLike | None) -> Path | None:
+    """``guardian.jsonl`` of a run folder."""
+    return None if run_dir is None else Path(run_dir) / "guardian.jsonl"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
