@@ -169,12 +169,13 @@ class Guardian:
     def _spawn(self) -> None:
         msg = {"outputs": self.outputs, "log": self.log_path, "parent_pid": os.getpid(),
                "t0_monotonic_s": self.t0_monotonic_s}
+        from ekstretch.hardware.twin_card import _read_line, child_env
+
         proc = subprocess.Popen([sys.executable, "-m", "ekstretch.hardware.guardian"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                start_new_session=True, bufsize=0)
+                                start_new_session=True, bufsize=0, env=child_env())
         try:
             proc.stdin.write((json.dumps(msg) + "\n").encode())  # type: ignore[union-attr]
-            from ekstretch.hardware.twin_card import _read_line
 
             line = _read_line(proc.stdout, ARM_TIMEOUT_S)
             if line != "ready":

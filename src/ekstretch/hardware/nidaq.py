@@ -7,6 +7,10 @@
 
 Safety: every request is validated against [0, v_max_V] electrode volts *before* anything is
 sent; the outputs go to 0 V when the task opens, when it closes, and whenever a write fails.
+Where the device has a hardware watchdog (``nidaqmx.system.WatchdogTask``), it is armed with
+0 V expiration states on both channels and reset by a thread of this process every quarter
+of ``watchdog_timeout_s``: if the process dies or stalls, the card itself goes to 0 V —
+a backstop behind the guardian process (:mod:`ekstretch.hardware.guardian`).
 ``nidaqmx`` is imported only when an output opens; a missing package or a missing NI-DAQmx
 driver gives a :class:`~ekstretch.hardware.base.HardwareError` that says which is missing.
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import threading
 from types import ModuleType
 from typing import Any
 
@@ -52,6 +57,10 @@ def import_nidaqmx() -> ModuleType:
     return mod
 
 
+WATCHDOG_TIMEOUT_S = 1.0
+"""Hardware watchdog timeout, s: the outputs go to 0 V this long after the process stops."""
+
+
 class NIDaqVoltageOutput:
     """Two electrode voltages through NI-DAQmx (the VoltageOutput protocol).
 
@@ -62,14 +71,18 @@ class NIDaqVoltageOutput:
     Args:
         profile: the output part of a hardware profile (``kind = "nidaqmx"``).
         nidaqmx: the nidaqmx module (default: imported now; tests pass a fake).
+        watchdog_timeout_s: hardware watchdog timeout, s (None: no watchdog); a device
+            without one runs without (``watchdog_armed`` False, logged).
 
     Raises:
         HardwareError: nidaqmx or the NI-DAQmx driver missing, or the device refusing the
             channels (the message names the channel and the range).
     """
 
-    def __init__(self, profile: OutputProfile, nidaqmx: ModuleType | None = None) -> None:
+    def __init__(self, profile: OutputProfile, nidaqmx: ModuleType | None = None,
+                 watchdog_timeout_s: float | None = WATCHDOG_TIMEOUT_S) -> None:
         self.profile = profile
+        self._watchdog: _AOWatchdog | None = None
         self._gain = float(profile.amplifier_gain_V_per_V)
         self._v_max = float(profile.v_max_V)
         self._closed = False
@@ -102,6 +115,9 @@ class NIDaqVoltageOutput:
             )
             self._task.start()
             self._send(0.0, 0.0)
+            if watchdog_timeout_s is not None:
+                self._watchdog = _AOWatchdog.arm(
+                    nx, (profile.v1_channel, profile.v2_channel), watchdog_timeout_s)
         except BaseException:
             self._release()
             raise
@@ -111,6 +127,11 @@ class NIDaqVoltageOutput:
     def v_max_V(self) -> float:
         """Upper electrode voltage limit, V (the lower limit is 0 V)."""
         return self._v_max
+
+    @property
+    def watchdog_armed(self) -> bool:
+        """Whether the device's hardware watchdog guards the outputs."""
+        return self._watchdog is not None
 
     @property
     def gain_V_per_V(self) -> float:
@@ -177,6 +198,9 @@ class NIDaqVoltageOutput:
 
     def _release(self) -> None:
         self._closed = True
+        watchdog, self._watchdog = self._watchdog, None
+        if watchdog is not None:
+            watchdog.close()
         task, self._task = self._task, None
         if task is None:
             return
@@ -196,3 +220,76 @@ def _error_class(nx: ModuleType, name: str) -> type[BaseException]:
 
 class _Never(Exception):
     """Placeholder for an error class the module does not define (never raised)."""
+
+
+class _AOWatchdog:
+    """A device's hardware watchdog with 0 V expiration states on the AO channels, reset by
+    a daemon thread every ``timeout_s / 4`` while this process runs."""
+
+    def __init__(self, tasks: list[Any], timeout_s: float) -> None:
+        self._tasks = tasks
+        self._stop = threading.Event()
+        self._period_s = timeout_s / 4
+        self.resets = 0
+        self._thread = threading.Thread(target=self._run, name="ni-watchdog", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def arm(cls, nx: ModuleType, channels: tuple[str, ...],
+            timeout_s: float) -> _AOWatchdog | None:
+        """One watchdog task per device of the channels; None if the device (or the nidaqmx
+        module) has no watchdog — logged, the guardian process still guards the outputs."""
+        system, types_ = getattr(nx, "system", None), getattr(nx, "types", None)
+        state = getattr(getattr(nx, "constants", None), "WatchdogAOExpirState", None)
+        if not (hasattr(system, "WatchdogTask") and hasattr(types_, "AOExpirationState")
+                and state is not None):
+            log.info("NI-DAQ: no hardware watchdog in this nidaqmx; relying on the guardian")
+            return None
+        if not (timeout_s > 0 and np.isfinite(timeout_s)):
+            raise ValueError(f"watchdog_timeout_s={timeout_s} must be a finite time > 0")
+        devices: dict[str, list[str]] = {}
+        for chan in channels:
+            devices.setdefault(chan.split("/", 1)[0].lstrip("/"), []).append(chan)
+        tasks: list[Any] = []
+        try:
+            for device, chans in devices.items():
+                wd = system.WatchdogTask(device, timeout=timeout_s)
+                tasks.append(wd)
+                wd.cfg_watchdog_ao_expir_states([
+                    types_.AOExpirationState(physical_channel=c, expiration_state=0.0,
+                                             output_type=state.VOLTAGE) for c in chans])
+                wd.start()
+        except Exception as exc:  # noqa: BLE001 - a device without AO expiration states
+            log.warning("NI-DAQ: hardware watchdog not armed (%s); relying on the guardian",
+                        exc)
+            for wd in tasks:
+                _close_quietly(wd)
+            return None
+        return cls(tasks, timeout_s)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            try:
+                for wd in self._tasks:
+                    wd.reset_timer()
+                self.resets += 1
+            except Exception:  # noqa: BLE001 - expired or device gone: writes now fail
+                log.error("NI-DAQ: watchdog reset failed; outputs at the expiration "
+                          "state (0 V)", exc_info=True)
+                return
+
+    def close(self) -> None:
+        """Stop resetting, then stop and clear the watchdog tasks (after the 0 V write)."""
+        self._stop.set()
+        self._thread.join()
+        for wd in self._tasks:
+            _close_quietly(wd)
+
+
+def _close_quietly(task: Any) -> None:
+    try:
+        task.stop()
+    except Exception:  # noqa: BLE001 - closing anyway
+        log.debug("NI-DAQ watchdog stop failed", exc_info=True)
+    finally:
+        task.close()

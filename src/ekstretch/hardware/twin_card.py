@@ -54,8 +54,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ekstretch.hardware.base import HardwareError
-
 MAGIC = b"EKCARD01"
 HEADER_BYTES = 64
 RECORD_BYTES = 40
@@ -77,8 +75,11 @@ _WAKE, _CLOSE, _ACK = b"w", b"c", b"K"
 _READY_TIMEOUT_S = 10.0
 
 
-class CardError(HardwareError):
-    """The card process is missing, busy or refused a request."""
+class CardError(RuntimeError):
+    """The card process is missing, busy or refused a request (this module imports nothing
+    heavy, so that the card and guardian processes start fast;
+    :class:`~ekstretch.hardware.twin_device.TwinVoltageOutput` reports it as a
+    HardwareError)."""
 
 
 class CardBusy(CardError):
@@ -152,7 +153,7 @@ class TwinCard:
         if outputs_log is not None:
             cmd += ["--log", os.fspath(outputs_log)]
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                start_new_session=True)
+                                start_new_session=True, env=child_env())
         try:
             line = _read_line(proc.stdout, _READY_TIMEOUT_S)  # type: ignore[arg-type]
             if line != "ready":
@@ -175,6 +176,12 @@ class TwinCard:
         """Connect to a running card (``lock``: as its writer, waiting up to lock_timeout_s
         for the lock; past that the write lock is *forced* — see :attr:`lock_forced`)."""
         return cls(address, writer, lock=lock, lock_timeout_s=lock_timeout_s)
+
+    def acquire(self, timeout_s: float = 0.0) -> None:
+        """Take the write lock of a connection made with ``lock=False`` (see :meth:`connect`
+        for the timeout)."""
+        if not self._locked:
+            self._take_lock(timeout_s)
 
     def _take_lock(self, timeout_s: float) -> None:
         deadline = time.perf_counter() + timeout_s
@@ -322,6 +329,16 @@ def _read_record(mm: mmap.mmap, slots: int, i: int) -> tuple[float, float, float
     return (t, v1, v2, code) if seq == i + 1 else None
 
 
+def child_env() -> dict[str, str]:
+    """The environment of a helper process: this one's, with this ekstretch importable."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    path = env.get("PYTHONPATH", "")
+    if root not in path.split(os.pathsep):
+        env["PYTHONPATH"] = root + (os.pathsep + path if path else "")
+    return env
+
+
 def _read_line(stream: Any, timeout_s: float) -> str:
     """One line from a pipe, or '' after timeout_s / at EOF."""
     fd = stream.fileno()
@@ -348,20 +365,16 @@ def prepare_zero(spec: dict[str, Any]) -> Callable[[], dict[str, Any]]:
     holder = TwinCard(spec, writer="guardian", lock=False)
 
     def zero() -> dict[str, Any]:
-        holder.detach()
         try:
-            card = TwinCard.connect(spec, writer="guardian", lock=True, lock_timeout_s=0.05)
-        except CardError as exc:
-            return {"ok": False, "error": str(exc)}
-        try:
-            if card.closed_by_writer:
-                _, v1, v2, who = card.current()
+            if holder.closed_by_writer:
+                _, v1, v2, who = holder.current()
                 return {"ok": v1 == 0.0 and v2 == 0.0,
                         "note": f"card already closed by {who} at V1={v1:g} V, V2={v2:g} V"}
-            t = card.write(0.0, 0.0)
-            return {"ok": True, "t_zeroed_s": t, "lock_forced": card.lock_forced}
+            holder.acquire(timeout_s=0.05)
+            t = holder.write(0.0, 0.0)
+            return {"ok": True, "t_zeroed_s": t, "lock_forced": holder.lock_forced}
         finally:
-            card.close(timeout_s=2.0)
+            holder.close(timeout_s=2.0)
 
     zero.release = holder.detach  # type: ignore[attr-defined]
     return zero

@@ -36,8 +36,8 @@ import numpy as np
 from pymmcore_plus.experimental.unicore import CameraDevice
 
 from ekstretch.clock import Clock
-from ekstretch.hardware.base import check_voltage
-from ekstretch.hardware.twin_card import TwinCard, open_card
+from ekstretch.hardware.base import HardwareError, check_voltage
+from ekstretch.hardware.twin_card import CardError, TwinCard, open_card
 from ekstretch.physics.microscope import SimFrame, SimulatedMicroscope
 
 log = logging.getLogger(__name__)
@@ -236,14 +236,19 @@ class TwinVoltageOutput:
         """Validate, then set V1, V2 (V) from now on."""
         a = check_voltage(v1, self._v_max, "V1")
         b = check_voltage(v2, self._v_max, "V2")
-        self._card.write(a, b)
-        self.v = (a, b)
+        self._send(a, b)
         self.writes += 1
 
     def zero(self) -> None:
         """Both electrodes to 0 V."""
-        self._card.write(0.0, 0.0)
-        self.v = (0.0, 0.0)
+        self._send(0.0, 0.0)
+
+    def _send(self, v1: float, v2: float) -> None:
+        try:
+            self._card.write(v1, v2)
+        except CardError as exc:
+            raise HardwareError(f"twin output card: {exc}") from exc
+        self.v = (v1, v2)
 
     def close(self) -> None:
         """Zero and close the card (idempotent)."""
@@ -251,8 +256,7 @@ class TwinVoltageOutput:
             return
         self._closed = True
         try:
-            self._card.write(0.0, 0.0)
-            self.v = (0.0, 0.0)
+            self._send(0.0, 0.0)
         finally:
             self._card.close()
 
