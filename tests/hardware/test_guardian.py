@@ -121,8 +121,10 @@ class Writer:
         return time.perf_counter() - self.t0
 
     def kill(self, sig: int) -> float:
+        """Send sig; the card-clock time just before (the latency is counted from it)."""
         t = self.now()
         self.proc.send_signal(sig)
+        self.t_sent = self.now()
         return t
 
     def finish(self) -> tuple[list[dict], list[dict]]:
@@ -134,17 +136,19 @@ class Writer:
                 read_jsonl(self.run / "guardian.jsonl"))
 
 
-def check_zeroed_by_guardian(rows: list[dict], glog: list[dict], t_kill: float) -> float:
-    """The guardian's 0 V is the last line, after the writer's last nonzero write; returns
-    its latency after t_kill."""
+def check_zeroed_by_guardian(rows: list[dict], glog: list[dict], t_kill: float,
+                             t_sent: float | None = None) -> float:
+    """The guardian's 0 V is the last line, after the writer's last nonzero write (made
+    before the signal was sent, at t_sent); returns its latency after t_kill."""
     last = rows[-1]
     assert (last["writer"], last["V1_V"], last["V2_V"]) == ("guardian", 0.0, 0.0)
     before = rows[-2]
-    assert before["writer"] == "ekstretch" and before["V1_V"] > 0 and before["t_s"] < t_kill
+    assert before["writer"] == "ekstretch" and before["V1_V"] > 0
+    assert before["t_s"] < (t_kill if t_sent is None else t_sent)
     assert [r["writer"] for r in rows].count("guardian") == 1
     died = glog[-1]
     assert died["event"] == "parent_died" and died["ok"] and died["outputs"][0]["ok"]
-    assert died["how"] in ("pidfd", "pipe_eof")
+    assert died["how"] in ("exiting", "pidfd", "pipe_eof")
     assert glog[0]["event"] == "armed"
     return last["t_s"] - t_kill
 
@@ -162,7 +166,7 @@ def test_sigkill_zeroed_within_100ms_over_ten_kills(tmp_path: Path) -> None:
             t_kill = w.kill(signal.SIGKILL)
             rows, glog = w.finish()
             assert w.proc.returncode == -signal.SIGKILL
-            latencies.append(check_zeroed_by_guardian(rows, glog, t_kill))
+            latencies.append(check_zeroed_by_guardian(rows, glog, t_kill, w.t_sent))
     finally:
         for w in writers:
             if w.proc.poll() is None:
@@ -180,7 +184,7 @@ def test_segfault_from_outside_and_inside(tmp_path: Path) -> None:
     t_kill = w.kill(signal.SIGSEGV)
     rows, glog = w.finish()
     assert w.proc.returncode == -signal.SIGSEGV
-    assert 0 < check_zeroed_by_guardian(rows, glog, t_kill) < DEADLINE_S
+    assert 0 < check_zeroed_by_guardian(rows, glog, t_kill, w.t_sent) < DEADLINE_S
 
     w = Writer(tmp_path / "ctypes", mode="crash")
     w.wait_for("writing")
@@ -217,7 +221,7 @@ def test_dead_guardian_noticed_replaced_and_the_new_one_guards(tmp_path: Path) -
     rows, glog = w.finish()
     # the writer kept writing after its guardian died
     assert any(r["writer"] == "ekstretch" and r["t_s"] > t_gkill + 0.05 for r in rows)
-    assert 0 < check_zeroed_by_guardian(rows, glog, t_kill) < DEADLINE_S
+    assert 0 < check_zeroed_by_guardian(rows, glog, t_kill, w.t_sent) < DEADLINE_S
     assert [g["event"] for g in glog] == ["armed", "armed", "parent_died"]
 
 

@@ -10,8 +10,10 @@ It watches the run process by
 * the pipe of its stdin, whose write end only the run process holds: EOF = the process is
   gone (the kernel closes it however the process ends);
 * a pidfd of the run process (Linux ≥ 5.3), readable once it has exited — this also catches
-  a death while a forked child still holds the pipe; without pidfds, a poll of the parent
-  pid every 5 ms.
+  a death while a forked child still holds the pipe;
+* the run process's flags in ``/proc/PID/stat``, read every :data:`POLL_MS`: a fatal signal
+  sets PF_EXITING at once, while the pipe closes only after the kernel has torn the process
+  down — for a run process of ~400 MB that takes 50–300 ms on a loaded machine.
 
 When the run process dies without saying goodbye, the guardian opens each output and writes
 0 V — within a few ms; the requirement is 100 ms — records that it did (one JSON line in
@@ -61,8 +63,16 @@ ZEROERS: dict[str, str] = {
 
 PREPARERS: dict[str, str] = {
     "twin_card": "ekstretch.hardware.twin_card:prepare_zero",
+    "nidaq": "ekstretch.hardware.guardian:prepare_nidaq_zero",
 }
 """Output kind → ``"module:function"`` called at start, returning the zeroing callable."""
+
+POLL_MS = 5
+"""Period of the guardian's look at the parent's process flags, ms."""
+RETRY_S = 2.0
+"""How long the guardian keeps trying an output that refuses the 0 V (e.g. a DAQ channel
+still reserved by the dying process until the kernel has closed its handles), s."""
+_PF_DYING = 0x4 | 0x200 | 0x400  # PF_EXITING | PF_DUMPCORE | PF_SIGNALED
 
 ARM_TIMEOUT_S = 20.0
 """How long :meth:`Guardian.start` waits for the guardian to report ``ready``."""
@@ -99,6 +109,20 @@ def zero_nidaq_from_spec(spec: dict[str, Any]) -> dict[str, Any]:
     finally:
         task.close()
     return {"ok": True}
+
+
+def prepare_nidaq_zero(spec: dict[str, Any]) -> Callable[[], dict[str, Any]]:
+    """Import nidaqmx now (a second or so on some machines), so that the zeroing at the
+    parent's death only opens a task and writes."""
+    import nidaqmx  # noqa: F401
+    import nidaqmx.constants  # noqa: F401
+    import nidaqmx.stream_writers  # noqa: F401
+    import numpy  # noqa: F401
+
+    for key in ("v1_channel", "v2_channel", "daq_range_V"):
+        if key not in spec:
+            raise ValueError(f"nidaq guardian spec without {key!r}: {spec}")
+    return lambda: zero_nidaq_from_spec(spec)
 
 
 def nidaq_guardian_spec(profile: Any) -> dict[str, Any]:
@@ -279,14 +303,21 @@ class _Watch:
         results = []
         for spec, zero in zip(self.specs, self.zeros, strict=True):
             res: dict[str, Any] = {"kind": spec["kind"]}
-            for attempt in range(3):
+            deadline = time.perf_counter() + RETRY_S
+            attempt = 0
+            while True:
+                attempt += 1
                 try:
                     res.update(zero())
+                    if attempt > 1:
+                        res["attempts"] = attempt
                     break
                 except Exception as exc:  # noqa: BLE001 - try again, then report
                     res.update(ok=False, error=f"{type(exc).__name__}: {exc}",
-                               attempts=attempt + 1)
-                    time.sleep(0.01)
+                               attempts=attempt)
+                    if time.perf_counter() > deadline:
+                        break
+                    time.sleep(0.005)
             res["t_done_s"] = round(self.t(), 7)
             results.append(res)
         return results
@@ -298,12 +329,30 @@ class _Watch:
                 with contextlib.suppress(Exception):
                     rel()
 
+    def _exiting(self) -> bool:
+        """Whether the parent has begun to exit (PF_EXITING / PF_SIGNALED / PF_DUMPCORE in
+        /proc/PID/stat, set the moment a fatal signal is acted on: the kernel's teardown of
+        a large process — hundreds of ms under load — comes before its pipe closes)."""
+        if self._stat_fd is None:
+            return os.getppid() != self.parent
+        try:
+            data = os.pread(self._stat_fd, 4096, 0)
+        except OSError:  # reaped
+            return True
+        if not data:
+            return True
+        fields = data.rsplit(b")", 1)[1].split()
+        return fields[0] in (b"Z", b"X") or bool(int(fields[6]) & _PF_DYING)
+
     def wait(self, stdin_fd: int, rest: bytes) -> tuple[str, str]:
         """Block until the parent says something or dies: (command, how)."""
         pidfd = None
         if hasattr(os, "pidfd_open"):
             with contextlib.suppress(OSError):
                 pidfd = os.pidfd_open(self.parent)
+        self._stat_fd = None
+        with contextlib.suppress(OSError):
+            self._stat_fd = os.open(f"/proc/{self.parent}/stat", os.O_RDONLY)
         if os.getppid() != self.parent:
             return "died", "reparented"
         poller = select.poll()
@@ -317,9 +366,9 @@ class _Watch:
                 cmd = line.decode(errors="replace").strip()
                 if cmd in ("stop", "zero"):
                     return cmd, "told"
-            events = poller.poll(None if pidfd is not None else 5)
-            if not events and os.getppid() != self.parent:
-                return "died", "reparented"
+            if self._exiting():
+                return "died", "exiting"
+            events = poller.poll(POLL_MS)
             for fd, _ev in events:
                 if fd == pidfd:
                     return "died", "pidfd"

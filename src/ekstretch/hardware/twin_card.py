@@ -174,16 +174,16 @@ class TwinCard:
     def connect(cls, address: dict[str, Any], writer: str = "guardian", lock: bool = True,
                 lock_timeout_s: float = 0.0) -> TwinCard:
         """Connect to a running card (``lock``: as its writer, waiting up to lock_timeout_s
-        for the lock; past that the write lock is *forced* — see :attr:`lock_forced`)."""
+        for the lock, else CardBusy)."""
         return cls(address, writer, lock=lock, lock_timeout_s=lock_timeout_s)
 
-    def acquire(self, timeout_s: float = 0.0) -> None:
-        """Take the write lock of a connection made with ``lock=False`` (see :meth:`connect`
-        for the timeout)."""
+    def acquire(self, timeout_s: float = 0.0, force: bool = False) -> None:
+        """Take the write lock of a connection made with ``lock=False``, waiting up to
+        timeout_s; then ``force``: write anyway (:attr:`lock_forced`), else CardBusy."""
         if not self._locked:
-            self._take_lock(timeout_s)
+            self._take_lock(timeout_s, force)
 
-    def _take_lock(self, timeout_s: float) -> None:
+    def _take_lock(self, timeout_s: float, force: bool = False) -> None:
         deadline = time.perf_counter() + timeout_s
         while True:
             try:
@@ -195,7 +195,7 @@ class TwinCard:
                 if exc.errno not in (errno.EACCES, errno.EAGAIN):
                     raise
             if time.perf_counter() >= deadline:
-                if timeout_s > 0:  # a guardian: the outputs go to 0 V even so
+                if force:  # a guardian: the outputs go to 0 V even so
                     self.lock_forced = True
                     return
                 owner = _U32.unpack_from(self._mm, _OWNER_OFF)[0]
@@ -370,7 +370,7 @@ def prepare_zero(spec: dict[str, Any]) -> Callable[[], dict[str, Any]]:
                 _, v1, v2, who = holder.current()
                 return {"ok": v1 == 0.0 and v2 == 0.0,
                         "note": f"card already closed by {who} at V1={v1:g} V, V2={v2:g} V"}
-            holder.acquire(timeout_s=0.05)
+            holder.acquire(timeout_s=0.0, force=True)  # the dying writer may hold it still
             t = holder.write(0.0, 0.0)
             return {"ok": True, "t_zeroed_s": t, "lock_forced": holder.lock_forced}
         finally:
