@@ -246,4 +246,4 @@ def test_specs_checked_before_anything_starts() -> None:
         Guardian([{"kind": "laser"}])
     with pytest.raises(ValueError, match="at least one"):
         Guardian([])
-    assert callable(resolve(ZEROERS["twin_card"])) and callable(resolve(ZEROERS["nidaq"]))
+    assert callable(resolve(ZEROERS["twin_card"])) and callable(resolve(ZEROERS["nidaqmx"]))

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from ekstretch.hardware.guardian import nidaq_guardian_spec
 from ekstretch.hardware.nidaq import NIDaqVoltageOutput
 from ekstretch.hardware.profile import OutputProfile
 from ekstretch.hardware.twin_card import child_env
@@ -141,13 +140,13 @@ FAKE_PACKAGE = {
 
 NI_WRITER = r"""
 import sys, time
-from ekstretch.hardware.guardian import Guardian, nidaq_guardian_spec
+from ekstretch.hardware.guardian import Guardian
 from ekstretch.hardware.nidaq import NIDaqVoltageOutput
 from ekstretch.hardware.profile import OutputProfile
 prof = OutputProfile(v1_channel="Dev1/ao2", v2_channel="Dev1/ao3", daq_range_V=(-10, 10),
                      amplifier_gain_V_per_V=20.0, v_max_V=150.0, write_timeout_s=0.5)
 out = NIDaqVoltageOutput(prof)
-g = Guardian([nidaq_guardian_spec(prof)], sys.argv[1]).start()
+g = Guardian([out.guardian_spec()], sys.argv[1]).start()
 out.write(100.0, 30.0)
 print(g.pid, flush=True)
 time.sleep(60)
@@ -190,8 +189,4 @@ def test_guardian_zeroes_nidaq_outputs_after_sigkill(tmp_path: Path) -> None:
     ]
     died = json.loads(glog.read_text().splitlines()[-1])
     assert died["event"] == "parent_died" and died["ok"]
-    assert died["outputs"] == [{"kind": "nidaq", "ok": True, "t_done_s": pytest.approx(
-        died["outputs"][0]["t_done_s"])}]
-    assert nidaq_guardian_spec(PROFILE) == {
-        "kind": "nidaq", "v1_channel": "Dev1/ao2", "v2_channel": "Dev1/ao3",
-        "daq_range_V": [-10.0, 10.0], "write_timeout_s": 0.5}
+    assert [(o["kind"], o["ok"]) for o in died["outputs"]] == [("nidaqmx", True)]

@@ -24,11 +24,8 @@ touching them (``zero`` instead makes it zero them first, for a close whose own 
 Outputs are described by JSON specs, ``{"kind": KIND, ...}``, from the output backends'
 ``guardian_spec()``. :data:`ZEROERS` maps a kind to ``"module:function"``, imported when the
 guardian starts (not at the death, where an import would cost time); the function takes the
-spec and returns a dict with at least ``"ok"``. :data:`PREPARERS` optionally maps a kind to a
+spec, writes 0 V and raises if it could not. :data:`PREPARERS` optionally maps a kind to a
 function called at start that returns the zeroing callable (the twin card connects early).
-
-Spec of kind ``nidaq`` (:func:`zero_nidaq_from_spec`): ``v1_channel``, ``v2_channel``
-(physical channels), ``daq_range_V`` ([min, max], DAQ volts), optional ``write_timeout_s``.
 
 Protocol on the guardian's stdin: one JSON line ``{"outputs": [spec, ...], "log": path|null,
 "parent_pid": int, "t0_monotonic_s": float}``, then ``stop`` or ``zero`` lines. On stdout
@@ -56,14 +53,15 @@ log = logging.getLogger(__name__)
 
 ZEROERS: dict[str, str] = {
     "twin_card": "ekstretch.hardware.twin_card:zero_from_spec",
-    "nidaq": "ekstretch.hardware.guardian:zero_nidaq_from_spec",
+    "nidaqmx": "ekstretch.hardware.nidaq:zero_from_spec",
     "mm_da": "ekstretch.hardware.mm_output:zero_from_spec",
 }
-"""Output kind → ``"module:function"`` writing 0 V from a spec (resolved in the guardian)."""
+"""Output kind → ``"module:function"`` writing 0 V from a spec (resolved in the guardian);
+the function raises if it could not, and may return a dict of details."""
 
 PREPARERS: dict[str, str] = {
     "twin_card": "ekstretch.hardware.twin_card:prepare_zero",
-    "nidaq": "ekstretch.hardware.guardian:prepare_nidaq_zero",
+    "nidaqmx": "ekstretch.hardware.guardian:prepare_nidaq_zero",
 }
 """Output kind → ``"module:function"`` called at start, returning the zeroing callable."""
 
@@ -84,54 +82,15 @@ def resolve(path: str) -> Callable[..., Any]:
     return getattr(importlib.import_module(mod), name)
 
 
-def zero_nidaq_from_spec(spec: dict[str, Any]) -> dict[str, Any]:
-    """0 V on two NI-DAQmx analog outputs with a task of the guardian's own (the run
-    process's task died with it; an NI AO channel keeps the last value of a cleared task)."""
-    import nidaqmx
-    import nidaqmx.constants
-    import nidaqmx.stream_writers
-    import numpy as np
-
-    lo, hi = (float(v) for v in spec["daq_range_V"])
-    timeout = float(spec.get("write_timeout_s", 1.0))
-    task = nidaqmx.Task()
-    try:
-        for name, key in (("V1", "v1_channel"), ("V2", "v2_channel")):
-            task.ao_channels.add_ao_voltage_chan(
-                spec[key], name_to_assign_to_channel=name, min_val=lo, max_val=hi,
-                units=nidaqmx.constants.VoltageUnits.VOLTS)
-        writer = nidaqmx.stream_writers.AnalogMultiChannelWriter(task.out_stream,
-                                                                 auto_start=False)
-        task.start()
-        writer.write_one_sample(np.zeros(2, dtype=np.float64), timeout=timeout)
-        with contextlib.suppress(Exception):
-            task.stop()
-    finally:
-        task.close()
-    return {"ok": True}
-
-
-def prepare_nidaq_zero(spec: dict[str, Any]) -> Callable[[], dict[str, Any]]:
+def prepare_nidaq_zero(spec: dict[str, Any]) -> Callable[[], Any]:
     """Import nidaqmx now (a second or so on some machines), so that the zeroing at the
-    parent's death only opens a task and writes."""
-    import nidaqmx  # noqa: F401
-    import nidaqmx.constants  # noqa: F401
-    import nidaqmx.stream_writers  # noqa: F401
-    import numpy  # noqa: F401
+    parent's death only opens a task and writes (``nidaq.zero_from_spec``)."""
+    from ekstretch.hardware.nidaq import import_nidaqmx, zero_from_spec
 
-    for key in ("v1_channel", "v2_channel", "daq_range_V"):
-        if key not in spec:
-            raise ValueError(f"nidaq guardian spec without {key!r}: {spec}")
-    return lambda: zero_nidaq_from_spec(spec)
-
-
-def nidaq_guardian_spec(profile: Any) -> dict[str, Any]:
-    """The guardian spec of NI-DAQ outputs from their
-    :class:`~ekstretch.hardware.profile.OutputProfile`."""
-    return {"kind": "nidaq", "v1_channel": profile.v1_channel,
-            "v2_channel": profile.v2_channel,
-            "daq_range_V": [float(v) for v in profile.daq_range_V],
-            "write_timeout_s": float(profile.write_timeout_s)}
+    import_nidaqmx()
+    if spec.get("kind") != "nidaqmx" or not spec.get("channels"):
+        raise ValueError(f"not an NI-DAQ guardian spec: {spec}")
+    return lambda: zero_from_spec(spec)
 
 
 # ---------------------------------------------------------------------------------- parent side
@@ -308,7 +267,9 @@ class _Watch:
             while True:
                 attempt += 1
                 try:
-                    res.update(zero())
+                    res.update(zero() or {})
+                    res.setdefault("ok", True)
+                    res.pop("error", None)
                     if attempt > 1:
                         res["attempts"] = attempt
                     break

@@ -112,13 +112,6 @@ def _guard(ins: Instrument, run_dir: Path | None,
     from ekstretch.hardware.guardian import Guardian
 
     spec_of = getattr(ins.output, "guardian_spec", None)
-    profile = getattr(ins.output, "profile", None)
-    if not callable(spec_of) and getattr(profile, "kind", None) == "nidaqmx":
-        import functools
-
-        from ekstretch.hardware.guardian import nidaq_guardian_spec
-
-        spec_of = functools.partial(nidaq_guardian_spec, profile)
     try:
         if not callable(spec_of):
             raise HardwareError(f"{type(ins.output).__name__} gives no guardian_spec(): its "
@@ -136,7 +129,8 @@ def _guard(ins: Instrument, run_dir: Path | None,
 
 def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = None,
                          run_dir: Path | None = None) -> Instrument:
-    """Camera over pymmcore-plus and outputs over nidaqmx (or the twin through both paths).
+    """Camera over pymmcore-plus and outputs over nidaqmx or Micro-Manager DA devices (or
+    the twin through both paths).
 
     The outputs open first (at 0 V), so a camera that fails to open leaves them safe.
     """
@@ -167,7 +161,7 @@ def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = N
             out.close()
             raise
     else:
-        from ekstretch.hardware.nidaq import NIDaqVoltageOutput
+        from ekstretch.hardware.profile import open_output
 
         v_set = settings.device.electronics.v_max_V
         if v_set > prof.output.v_max_V:
@@ -176,7 +170,7 @@ def _hardware_instrument(settings: Settings, hardware: Any, seed: int | None = N
                 f"output.v_max_V={prof.output.v_max_V} V of profile {prof.name!r}; set "
                 f"device.electronics.v_max_V <= {prof.output.v_max_V} in --config"
             )
-        out = NIDaqVoltageOutput(prof.output)
+        out = open_output(prof.output)
         try:
             cam = open_camera(prof.camera, clock)
         except BaseException:
