@@ -39,16 +39,20 @@ def stats_ms(x: list[float]) -> dict:
             "p90_ms": float(np.percentile(a, 90)), "max_ms": float(a.max())}
 
 
-def writer_kills(root: Path, n: int, sig: int, rng: np.random.Generator) -> list[float]:
-    out = []
+def writer_kills(root: Path, n: int, sig: int, rng: np.random.Generator
+                 ) -> tuple[list[float], list[float]]:
+    """Latencies from just before the kill() call and from just after it returned."""
+    before, after = [], []
     for i in range(n):
         w = Writer(root / f"w{i}")
         w.wait_for("writing")
         time.sleep(rng.uniform(0.0, 0.2))
         t_kill = w.kill(sig)
         rows, glog = w.finish()
-        out.append(check_zeroed_by_guardian(rows, glog, t_kill, w.t_sent))
-    return out
+        lat = check_zeroed_by_guardian(rows, glog, t_kill, w.t_sent)
+        before.append(lat)
+        after.append(lat - (w.t_sent - t_kill))
+    return before, after
 
 
 def trap_kills(root: Path, n: int, rng: np.random.Generator) -> list[float]:
@@ -121,8 +125,9 @@ def main() -> None:
     sig = getattr(signal, f"SIG{a.signal}")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        res = {"signal": a.signal, "write": write_times(20000),
-               "writer": stats_ms(writer_kills(root, a.kills, sig, rng))}
+        before, after = writer_kills(root, a.kills, sig, rng)
+        res = {"signal": a.signal, "write": write_times(20000), "writer": stats_ms(before),
+               "writer_from_sent": stats_ms(after)}
         if a.traps:
             res["trap"] = stats_ms(trap_kills(root, a.traps, rng))
     if a.json:
@@ -130,10 +135,10 @@ def main() -> None:
         return
     print(f"card write: median {res['write']['median_us']:.1f} µs, p99 "
           f"{res['write']['p99_us']:.1f} µs, max {res['write']['max_us']:.0f} µs")
-    for k in ("writer", "trap"):
+    for k in ("writer", "writer_from_sent", "trap"):
         if k in res:
             r = res[k]
-            print(f"{k:6s} SIG{a.signal} → guardian 0 V (n={r['n']}): min {r['min_ms']:.2f} "
+            print(f"{k:16s} SIG{a.signal} → guardian 0 V (n={r['n']}): min {r['min_ms']:.2f} "
                   f"median {r['median_ms']:.2f} p90 {r['p90_ms']:.2f} max {r['max_ms']:.2f} ms")
 
 

@@ -11,11 +11,15 @@ It watches the run process by
   gone (the kernel closes it however the process ends);
 * a pidfd of the run process (Linux ≥ 5.3), readable once it has exited — this also catches
   a death while a forked child still holds the pipe;
-* the run process's flags in ``/proc/PID/stat``, read every :data:`POLL_MS`: a fatal signal
-  sets PF_EXITING at once, while the pipe closes only after the kernel has torn the process
-  down — for a run process of ~400 MB that takes 50–300 ms on a loaded machine.
+* the run process's pending signals and flags in ``/proc/PID/stat``, read every
+  :data:`POLL_MS`: a SIGKILL shows there the moment it is sent, and a fatal signal sets
+  PF_EXITING when it is acted on, while the pipe closes only after the kernel has torn the
+  process down — for a run process of ~400 MB that takes 50–300 ms on a loaded machine.
 
-When the run process dies without saying goodbye, the guardian opens each output and writes
+The guardian asks for real-time scheduling (SCHED_FIFO 1; it sleeps but for a read of a few
+bytes every 5 ms) and runs at normal priority where that is not allowed; ``guardian.jsonl``
+says which. When the run process dies without saying goodbye, the guardian opens each output
+and writes
 0 V — within a few ms; the requirement is 100 ms — records that it did (one JSON line in
 ``guardian.jsonl`` of the run folder, a message on stderr), and exits. On a normal close the
 run process zeroes its outputs itself and sends ``stop``: the guardian exits without
@@ -71,6 +75,7 @@ RETRY_S = 2.0
 """How long the guardian keeps trying an output that refuses the 0 V (e.g. a DAQ channel
 still reserved by the dying process until the kernel has closed its handles), s."""
 _PF_DYING = 0x4 | 0x200 | 0x400  # PF_EXITING | PF_DUMPCORE | PF_SIGNALED
+_SIGKILL_BIT = 1 << (signal.SIGKILL - 1)  # in the pending-signals field of /proc/PID/stat
 
 ARM_TIMEOUT_S = 20.0
 """How long :meth:`Guardian.start` waits for the guardian to report ``ready``."""
@@ -291,9 +296,11 @@ class _Watch:
                     rel()
 
     def _exiting(self) -> bool:
-        """Whether the parent has begun to exit (PF_EXITING / PF_SIGNALED / PF_DUMPCORE in
-        /proc/PID/stat, set the moment a fatal signal is acted on: the kernel's teardown of
-        a large process — hundreds of ms under load — comes before its pipe closes)."""
+        """Whether the parent is dying: a SIGKILL pending (from the moment it is sent: the
+        process will not run another instruction of its own, but on a loaded machine it may
+        wait a while for a CPU to die on), or PF_EXITING / PF_SIGNALED / PF_DUMPCORE (set when
+        a fatal signal is acted on; the kernel's teardown of a large process — hundreds of
+        ms under load — comes before its pipe closes), in /proc/PID/stat."""
         if self._stat_fd is None:
             return os.getppid() != self.parent
         try:
@@ -303,7 +310,8 @@ class _Watch:
         if not data:
             return True
         fields = data.rsplit(b")", 1)[1].split()
-        return fields[0] in (b"Z", b"X") or bool(int(fields[6]) & _PF_DYING)
+        return (fields[0] in (b"Z", b"X") or bool(int(fields[6]) & _PF_DYING)
+                or bool(int(fields[28]) & _SIGKILL_BIT))
 
     def wait(self, stdin_fd: int, rest: bytes) -> tuple[str, str]:
         """Block until the parent says something or dies: (command, how)."""
@@ -339,10 +347,22 @@ class _Watch:
                 buf += chunk
 
 
+def _raise_priority() -> str:
+    """Ask for real-time scheduling (SCHED_FIFO, the lowest real-time priority: before every
+    normal process, so that a loaded machine cannot delay the 0 V); without the privilege
+    (root, CAP_SYS_NICE or an RLIMIT_RTPRIO) the guardian runs at normal priority."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        return "SCHED_FIFO 1"
+    except (AttributeError, OSError) as exc:
+        return f"normal ({type(exc).__name__}: {exc})"
+
+
 def main() -> int:
     """The guardian process (see the module doc)."""
     for sig in (signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
+    priority = _raise_priority()
     fd = sys.stdin.fileno()
     buf = b""
     while b"\n" not in buf:
@@ -359,7 +379,8 @@ def main() -> int:
         out.flush()
         return 2
     watch.record({"t_s": round(watch.t(), 7), "event": "armed", "pid": os.getpid(),
-                  "parent_pid": watch.parent, "outputs": [s["kind"] for s in watch.specs]})
+                  "parent_pid": watch.parent, "outputs": [s["kind"] for s in watch.specs],
+                  "priority": priority})
     out.write("ready\n")
     out.flush()
     with contextlib.suppress(OSError):

@@ -29,7 +29,8 @@ logged, the log fsynced), or when the last connection (writer or guardian) has g
 Shared-memory layout (little-endian): a 64-byte header — magic ``EKCARD01``,
 ``t0_monotonic_s`` f64, ``v_max_V`` f64, ring slots u32, state u32 (1 open, 2 closed),
 records published u64, lock owner pid u32 — then ``slots`` records of 40 bytes: sequence
-number u64 (written last; 0 = empty), ``t_s`` f64, V1 f64, V2 f64, writer code u32.
+number u64 (a seqlock: zeroed first, set last; a reader checks it before and after), ``t_s``
+f64, V1 f64, V2 f64, writer code u32.
 """
 
 from __future__ import annotations
@@ -213,6 +214,7 @@ class TwinCard:
             n = _U64.unpack_from(mm, _COUNT_OFF)[0]
             off = HEADER_BYTES + (n % self.slots) * RECORD_BYTES
             t = time.perf_counter() - self.t0_monotonic_s
+            _U64.pack_into(mm, off, 0)  # seqlock: the slot is being written
             _REC_BODY.pack_into(mm, off + 8, t, v1, v2, self._code)
             _U64.pack_into(mm, off, n + 1)
             _U64.pack_into(mm, _COUNT_OFF, n + 1)
@@ -325,8 +327,13 @@ def address_of(folder: str | os.PathLike) -> dict[str, str]:
 
 
 def _read_record(mm: mmap.mmap, slots: int, i: int) -> tuple[float, float, float, int] | None:
-    seq, t, v1, v2, code = _REC.unpack_from(mm, HEADER_BYTES + (i % slots) * RECORD_BYTES)
-    return (t, v1, v2, code) if seq == i + 1 else None
+    """Record i, or None if its slot holds another record (or is being rewritten: the
+    writer zeroes the sequence number first and sets it last)."""
+    off = HEADER_BYTES + (i % slots) * RECORD_BYTES
+    seq, t, v1, v2, code = _REC.unpack_from(mm, off)
+    if seq != i + 1 or _U64.unpack_from(mm, off)[0] != seq:
+        return None
+    return (t, v1, v2, code)
 
 
 def child_env() -> dict[str, str]:
@@ -406,6 +413,7 @@ class _CardProcess:
         _U64.pack_into(self.mm, HEADER_BYTES, 1)
         _U64.pack_into(self.mm, _COUNT_OFF, 1)
         self.logged = 0
+        self.lost_pending = 0
         self.log = open(log, "a", encoding="utf-8") if log else None  # noqa: SIM115
         self.first_extra = {"t0_monotonic_s": t0, "v_max_V": v_max_V, "pid": os.getpid()}
         self.server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -420,7 +428,7 @@ class _CardProcess:
         if n <= self.logged:
             return
         start = max(self.logged, n - self.slots + 1)
-        lost = start - self.logged
+        lost = self.lost_pending + start - self.logged
         lines = []
         for i in range(start, n):
             rec = _read_record(self.mm, self.slots, i)
@@ -437,6 +445,7 @@ class _CardProcess:
                 lost = 0
             lines.append(json.dumps(row) + "\n")
         self.logged = n
+        self.lost_pending = lost  # told on the next line logged
         if self.log is not None and lines:
             self.log.write("".join(lines))
             self.log.flush()
