@@ -138,7 +138,8 @@ def main() -> None:
     for k in ("writer", "writer_from_sent", "trap"):
         if k in res:
             r = res[k]
-            print(f"{k:16s} SIG{a.signal} → guardian 0 V (n={r['n']}): min {r['min_ms']:.2f} "
+            sig_name = "SIGKILL" if k == "trap" else f"SIG{a.signal}"
+            print(f"{k:16s} {sig_name} → guardian 0 V (n={r['n']}): min {r['min_ms']:.2f} "
                   f"median {r['median_ms']:.2f} p90 {r['p90_ms']:.2f} max {r['max_ms']:.2f} ms")
 
 

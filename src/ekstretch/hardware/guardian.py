@@ -17,7 +17,7 @@ It watches the run process by
   process down — for a run process of ~400 MB that takes 50–300 ms on a loaded machine.
 
 The guardian asks for real-time scheduling (SCHED_FIFO 1; it sleeps but for a read of a few
-bytes every 5 ms) and runs at normal priority where that is not allowed; ``guardian.jsonl``
+bytes every 10 ms) and runs at normal priority where that is not allowed; ``guardian.jsonl``
 says which. When the run process dies without saying goodbye, the guardian opens each output
 and writes
 0 V — within a few ms; the requirement is 100 ms — records that it did (one JSON line in
@@ -69,7 +69,7 @@ PREPARERS: dict[str, str] = {
 }
 """Output kind → ``"module:function"`` called at start, returning the zeroing callable."""
 
-POLL_MS = 5
+POLL_MS = 10
 """Period of the guardian's look at the parent's process flags, ms."""
 RETRY_S = 2.0
 """How long the guardian keeps trying an output that refuses the 0 V (e.g. a DAQ channel
