@@ -116,7 +116,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
             release_lock(resume_dir)
         raise
     ins = open_instrument(s, backend if resume_dir is None else old.meta.get("backend", "sim"),
-                          hardware)
+                          hardware, run_dir=out_dir)
     try:
         if resume_dir is not None:
             cal = Calibration.from_dict(old.meta["calibration"])

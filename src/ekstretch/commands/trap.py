@@ -72,7 +72,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     try:
-        ins = open_instrument(s, backend, hardware)
+        ins = open_instrument(s, backend, hardware, run_dir=out_dir)
     except BaseException:
         abandon_new(out_dir)
         raise
