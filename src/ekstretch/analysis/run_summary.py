@@ -59,6 +59,8 @@ def common_fields(run: RunData) -> dict[str, Any]:
     else:
         out.update(stop_reason="killed", error="the run has no stop record (killed?)",
                    frames=int(len(run.frames)))
+    ctl = run.of_kind("control")
+    out.update(controls=len(ctl), controls_refused=sum(1 for d in ctl if not d.get("accepted")))
     cp = run.frames["control_path_us"].to_numpy(float) if "control_path_us" in run.frames \
         else np.zeros(0)
     out.update(control_path_median_ms=_f(np.median(cp) / 1e3) if cp.size else None,
@@ -98,7 +100,9 @@ def hold_statistics(frames: pd.DataFrame, frame_s: float, exposure_s: float,
     out["stiffness_x_nN_per_m"] = (float(stiffness_nN_per_m(sx, temperature_K))
                                    if sx else None)
     out["diffusion_um2_per_s"] = None
-    if len(hold) > 10:
+    if not (math.isfinite(strain_rate_per_s) and math.isfinite(drift_um_per_s_per_V)):
+        out["diffusion_method"] = "not computed: no calibrated strain rate and drift per volt"
+    elif len(hold) > 10:
         from ekstretch.analysis.trap_stats import diffusion_from_increments
 
         if "delay_s" in hold and np.isfinite(hold["delay_s"]).any():

@@ -36,6 +36,17 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     """Reopen an interrupted run (its stored settings, calibration and plan); the seed moves on
     with each session so a resumed twin does not replay the first one. Refuses a run of
     another protocol, a folder in use and a run whose planned time is done."""
+    from ekstretch.data.runfolder import release_lock
+
+    try:
+        return _resume(resume_dir, hardware, protocol, duration_s)
+    except BaseException:
+        release_lock(resume_dir)
+        raise
+
+
+def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | None
+            ) -> OpenRun:
     from ekstretch.analysis.run_summary import experiment_time_s
     from ekstretch.config import Settings
     from ekstretch.data.reader import open_run
@@ -52,7 +63,10 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     except (KeyError, TypeError, ValueError) as exc:
-        raise click.UsageError(f"{resume_dir}/run.json cannot be resumed: {exc}") from None
+        from ekstretch.config import one_line
+
+        raise click.UsageError(one_line(f"{resume_dir}/run.json cannot be resumed: {exc}")
+                               ) from None
     plan = dict(old.meta["plan"])
     if duration_s is not None:
         plan["duration_s"] = duration_s
@@ -67,7 +81,7 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
     known = {int(r["molecule_id"]) for r in mols}
     folders = sorted(int(f.name.split("_")[1]) for f in (old.root / "molecules").glob("mol_*"))
     incomplete = [m for m in folders if m not in known]
-    ins = open_instrument(s, old.meta.get("backend", "sim"), hardware)
+    ins = open_instrument(s, old.meta.get("backend", "sim"), hardware, run_dir=old.root)
     return OpenRun(old.root, s, cal, ins, plan, old.meta.get("backend", "sim"), hardware,
                    session, done_s, mols, max(known | set(folders), default=0) + 1, incomplete)
 
@@ -83,7 +97,7 @@ def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     try:
-        ins = open_instrument(settings, backend, hardware)
+        ins = open_instrument(settings, backend, hardware, run_dir=root)
     except BaseException:
         abandon_new(root)
         raise

@@ -64,7 +64,12 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
     from ekstretch.config import Settings
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.data.reader import open_run
-    from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new
+    from ekstretch.data.runfolder import (
+        RunFolderError,
+        acquire_lock,
+        prepare_new,
+        release_lock,
+    )
     from ekstretch.data.writer import write_parquet_atomic
     from ekstretch.engine.run import ExperimentRun, start_document
     from ekstretch.tracking.calibration import Calibration
@@ -96,15 +101,22 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
             ov.update({"control.stretch_voltage_V": voltage, "control.timing": timings[0],
                        "control.controller": controller})
             s = build_settings(preset, config_path, seed, **ov)
+            _check_gains(s, gain_list, timings, voltage)
             out_dir = prepare_new(out, force)
             plan = {"voltage_V": voltage, "timings": timings, "gains_V_per_um": gain_list,
                     "hold_s": duration, "controller": s.control.controller,
                     "segments": [[tm, g] for tm in timings for g in gain_list]}
             sessions = 1
     except RunFolderError as exc:
+        if resume_dir is not None:
+            release_lock(resume_dir)
         raise click.UsageError(str(exc)) from None
+    except BaseException:
+        if resume_dir is not None:
+            release_lock(resume_dir)
+        raise
     ins = open_instrument(s, backend if resume_dir is None else old.meta.get("backend", "sim"),
-                          hardware)
+                          hardware, run_dir=out_dir)
     try:
         if resume_dir is not None:
             cal = Calibration.from_dict(old.meta["calibration"])
@@ -151,6 +163,18 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
                      f"{_n(r['sigma_y_um'])}  {_n(r['ringing_hz'], 12)}  {r['stop_reason']}")
     lines.append(f"wrote {out_dir}/sweep.parquet")
     finish(summary, out_dir, as_json, "\n".join(lines))
+
+
+def _check_gains(s, gains, timings, voltage) -> None:
+    """Every gain of the sweep against the predicted instability gain of each timing."""
+    from ekstretch.commands.common import settings_refused
+    from ekstretch.config import ConfigError, check_gain
+
+    try:
+        for tm in timings:
+            check_gain(s, max(gains), tm, vs_V=voltage)
+    except ConfigError as exc:
+        raise settings_refused(exc) from None
 
 
 def _n(v, width: int = 7) -> str:

@@ -73,6 +73,8 @@ def prepare_new(root: str | Path, force: bool = False) -> Path:
     root = Path(root)
     if root.exists() and not root.is_dir():
         raise RunFolderError(f"--out {root} exists and is not a folder")
+    if str(root.resolve()) in _HELD:
+        return root  # prepared by this process already: its files (the output logs) stay
     acquire_lock(root)
     present = sorted(p.name for p in root.iterdir() if p.name != ".lock")
     if present and not force:

@@ -155,7 +155,7 @@ class RunEngine:
         self.controller = controller
         self.sinks = sinks
         self.virtual = isinstance(clock, VirtualClock)
-        self._requests: queue.SimpleQueue[tuple[str, Any, Future]] = queue.SimpleQueue()
+        self._requests: queue.SimpleQueue[tuple[str, Any, Future, str]] = queue.SimpleQueue()
         self._seq = 0
         self.segment = 0
         self.paused = False
@@ -173,18 +173,19 @@ class RunEngine:
         return self.sinks.put(doc)
 
     # ------------------------------------------------------------------ live control
-    def request(self, action: str, value: Any = None) -> Future:
+    def request(self, action: str, value: Any = None, source: str = "request") -> Future:
         """Queue a live control (any thread): 'pause', 'resume', 'stop', or a protocol control
-        ('gain', 'voltage', …). The future resolves to a message, or raises ControlError."""
+        ('gain', 'voltage', …); ``source`` names who asked (logged in the control document).
+        The future resolves to a message, or raises ControlError."""
         fut: Future = Future()
-        self._requests.put((action, value, fut))
+        self._requests.put((action, value, fut, source))
         return fut
 
     def _apply_requests(self, t_s: float, machine: Machine) -> str | None:
         stop = None
         while True:
             try:
-                action, value, fut = self._requests.get_nowait()
+                action, value, fut, source = self._requests.get_nowait()
             except queue.Empty:
                 return stop
             accepted, msg = True, ""
@@ -212,7 +213,7 @@ class RunEngine:
                 accepted, msg = False, f"{type(exc).__name__}: {exc}"
                 fut.set_exception(ControlError(msg))
             self.emit(documents.make("control", t_s, action=action,
-                                     value=documents.json_safe(value), source="request",
+                                     value=documents.json_safe(value), source=source,
                                      accepted=accepted, message=msg))
 
     # ------------------------------------------------------------------ the loop
@@ -321,6 +322,7 @@ class RunEngine:
                         w1 = time.perf_counter()
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()
+                    t_written = self.clock.now()
                     path_us = (proc_s + (w2 - w1)) * 1e6
                     if n == cp.size:
                         cp = np.concatenate([cp, np.empty_like(cp)])
@@ -328,7 +330,7 @@ class RunEngine:
                     n += 1
                     # ---------------- off the control path from here on
                     ok = self._emit_frame(frame, obs, cmd, state, v1, v2, proc_s, path_us,
-                                          machine)
+                                          machine, t_written)
                     if cmd.roi is not None and cmd.roi != frame.roi:
                         self.camera.set_roi(*cmd.roi)
                     if not ok:
@@ -373,12 +375,14 @@ class RunEngine:
         return res
 
     def _emit_frame(self, frame: Frame, obs: Observation, cmd: Command, state: str, v1: float,
-                    v2: float, proc_s: float, path_us: float, machine: Machine) -> bool:
+                    v2: float, proc_s: float, path_us: float, machine: Machine,
+                    t_written_s: float) -> bool:
         tid, tx, ty, te = _nearest_truth(frame.truth, obs)
         x0, y0, w, h = frame.roi
         doc = {
             "doc": "frame", "schema_version": documents.SCHEMA_VERSION,
             "t_s": frame.t_exposure_end_s, "frame": int(frame.frame_number),
+            "t_available_s": frame.t_available_s, "t_written_s": t_written_s,
             "segment": self.segment, "state": state, "found": bool(obs.found),
             "track_status": obs.status, "track_flags": obs.flags,
             "x_um": obs.x_um, "y_um": obs.y_um, "extension_um": obs.extension_um,
