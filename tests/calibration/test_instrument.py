@@ -90,3 +90,24 @@ def test_check_passes_unmoved_and_detects_a_moved_stagnation_point(tmp_path):
     assert math.isclose(abs(rows["stagnation_x_um"]["difference"]), 2.0, abs_tol=0.5)
     assert not rows["drift_um_per_s_per_V"]["moved"]
     assert "YES" in r.output
+
+
+def test_same_seed_same_calibration_run(tmp_path):
+    """Two short calibration runs with one seed: identical documents and frame records
+    (wall-clock fields aside), whatever their outcome."""
+    from ekstretch.engine.documents import WALL_CLOCK_KEYS
+
+    host = WALL_CLOCK_KEYS | {"sinks", "overruns"}  # backlogs and overruns follow the host
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        CliRunner().invoke(calibrate, ["--out", str(out), "--seed", "3", "--streak", "1s",
+                                       "--max-duration", "12s", "--json"])
+        run = open_run(out)
+        docs = [{key: v for key, v in d.items() if key not in host} for d in run.events]
+        frames = run.frames.drop(columns=[c for c in run.frames.columns
+                                          if c in WALL_CLOCK_KEYS])
+        runs.append((docs, frames))
+    assert runs[0][0] == runs[1][0]
+    assert runs[0][1].equals(runs[1][1])
+    assert len(runs[0][1]) > 250 and "hold" in set(runs[0][1]["state"])
