@@ -484,6 +484,8 @@ class SegmentedHolds:
                              cal.strain_rate_per_s_per_V * params.vs_V,
                              cal.drift_um_per_s_per_V, s.device.temperature_K,
                              1 if timing == "frame" else 0)
-        sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
-                  dropped_frames=res.dropped_frames, segment=seg)
+        sm.update(strain_rate_per_s=cal.strain_rate_per_s_per_V * params.vs_V,
+                  drift_um_per_s_per_V=cal.drift_um_per_s_per_V, timing=timing,
+                  voltage_V=params.vs_V, stop_reason=res.stop_reason, error=res.error,
+                  frames=res.frames, dropped_frames=res.dropped_frames, segment=seg)
         return sm
