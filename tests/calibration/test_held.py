@@ -98,3 +98,12 @@ def test_compare_calibrations_moved_beyond_uncertainty():
     assert moved["stagnation_x_um"].difference == pytest.approx(0.6)
     drift = {r.name: r for r in compare_calibrations(ref, _cal(c=2.6))}
     assert drift["drift_um_per_s_per_V"].moved and not drift["strain_rate_per_s_per_V"].moved
+
+
+def test_docs_state_diagram_is_the_transition_table():
+    from pathlib import Path
+
+    from ekstretch.protocols.calibrate_instrument import HeldCalibrationProtocol
+
+    doc = (Path(__file__).parents[2] / "docs" / "calibration.md").read_text()
+    assert HeldCalibrationProtocol.diagram() in doc
