@@ -661,8 +661,10 @@ def run_instrument_calibration(run: Any, instrument: Any, settings: Any, plan: I
         results.append(res)
         run.event("segment_end", segment=0, stop_reason=res.stop_reason, error=res.error,
                   streak_frames=machine.frames)
-        if res.failed or res.stop_reason in ("interrupted", "terminated", "stopped by user"):
+        if (res.failed and res.stop_reason != "camera_timeout") or res.stop_reason in (
+                "interrupted", "terminated", "stopped by user"):
             return InstrumentRunResult(None, roi, prov, source, results)
+        # a camera timeout only shortens the long exposure: fit what was summed
         image = machine.image if machine.frames else None
         if on_streak is not None and image is not None:
             on_streak(image, roi)
