@@ -253,9 +253,12 @@ def finish(summary: dict[str, Any], out_dir: Path, as_json: bool, human: str) ->
                    f"data so far kept in {out_dir}", err=True)
         raise SystemExit(1)
     if reason in ("interrupted", "terminated"):
-        click.echo(f"stopped ({reason}); outputs at 0 V; data so far kept in {out_dir}",
-                   err=True)
-        raise SystemExit(130 if reason == "interrupted" else 143)
+        from ekstretch.engine.signals import received
+
+        click.echo(f"stopped ({summary.get('error') or reason}); outputs at 0 V; data so far "
+                   f"kept in {out_dir}", err=True)
+        signum = received()
+        raise SystemExit(130 if reason == "interrupted" else 128 + (signum or 15))
 
 
 _DURATION_UNITS = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
