@@ -149,6 +149,10 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
     wall = time.perf_counter() - wall0
     summary = summarize_run(out_dir)
     summary.update(experiment_time_s=experiment_s)
+    if res.stop_reason in ("interrupted", "terminated"):
+        summary.update(calibrated=False, stop_reason=res.stop_reason,
+                       error=res.results[-1].error)
+        finish(summary, out_dir, as_json, "calibration stopped by a signal")  # exits 130/143
     cal, failure = None, None
     try:
         _check_result(res)

@@ -762,14 +762,21 @@ if precise enough)."""
 
 
 def _check_result(out: InstrumentRunResult) -> None:
-    """Raise CalibrationError when the run cannot give a calibration."""
+    """Raise CalibrationError when the run cannot give a calibration (KeyboardInterrupt or
+    :class:`~ekstretch.engine.signals.Terminated` when a signal stopped it)."""
     reason = out.stop_reason
     res = out.results[-1] if out.results else None
     if reason == "step_too_weak":
         raise CalibrationError("an open-loop step did not overcome the flow at ±X: raise the "
                                "step voltage (--step-voltage) or lower Vs")
-    if reason in ("interrupted", "terminated"):
-        raise CalibrationError(f"calibration run {reason}")
+    if reason == "interrupted":
+        raise KeyboardInterrupt
+    if reason == "terminated":  # the program ends as for a signal anywhere else
+        import signal
+
+        from ekstretch.engine.signals import Terminated, received
+
+        raise Terminated(received() or signal.SIGTERM)
     if reason not in ANALYSABLE or (res is not None and res.failed
                                     and reason != "camera_timeout"):
         raise CalibrationError(f"calibration run stopped: {reason} "
