@@ -65,7 +65,8 @@ def test_positions_are_in_the_sensor_frame_whatever_the_roi():
         assert r.measurement.x_um == pytest.approx((171.3 - 160.0) * PIXEL_UM, abs=0.03)
         assert r.measurement.y_um == pytest.approx((120.6 - 128.0) * PIXEL_UM, abs=0.03)
         assert r.measurement.x_px == pytest.approx(171.3, abs=0.15)
-    assert results[0].measurement.x_um == pytest.approx(results[1].measurement.x_um, abs=1e-9)
+    # the background comes from each ROI's border (local), so the ROIs agree to its noise
+    assert results[0].measurement.x_um == pytest.approx(results[1].measurement.x_um, abs=2e-3)
 
 
 def test_following_an_object_with_a_policy():

@@ -41,9 +41,19 @@ from ekstretch.tracking.cluster import (
     check_start,
     workspace_for,
 )
-from ekstretch.tracking.threshold import _background_below
+from ekstretch.tracking.threshold import (
+    DEFAULT_ANNULUS_GAP_PX,
+    DEFAULT_ANNULUS_WIDTH_PX,
+    DEFAULT_BORDER_PX,
+    DEFAULT_DETECT_K_SIGMA,
+    LOCAL_MAX_SAMPLES,
+    _background_below,
+    _local_stats,
+    _smooth_into,
+    check_box,
+)
 
-__all__ = ["Measurement", "measure_cluster", "track_frame"]
+__all__ = ["Measurement", "measure_cluster", "track_frame", "track_frame_local"]
 
 # layout of the kernel result vector
 _N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG, _XL, _XR = range(16)
@@ -75,6 +85,8 @@ class Measurement:
         threshold: brightness threshold used, ADU.
         touches_edge: True if the cluster touches the frame border.
         extent_x_um: columns spanned by the cluster × pixel, µm (includes the PSF tails).
+        noise_sigma: robust noise sigma of the detection image around the object, ADU (NaN
+            when the threshold was not automatic-local, i.e. from :func:`track_frame`).
     """
 
     found: bool
@@ -96,9 +108,13 @@ class Measurement:
     threshold: float
     touches_edge: bool
     extent_x_um: float = math.nan
+    noise_sigma: float = math.nan
 
     @classmethod
-    def empty(cls, background: float = math.nan, threshold: float = math.nan) -> Measurement:
+    def empty(
+        cls, background: float = math.nan, threshold: float = math.nan,
+        noise_sigma: float = math.nan,
+    ) -> Measurement:
         """The "no object" measurement."""
         nan = math.nan
         return cls(
@@ -120,6 +136,8 @@ class Measurement:
             float(background),
             float(threshold),
             False,
+            nan,
+            float(noise_sigma),
         )
 
 
@@ -322,10 +340,11 @@ def _to_measurement(
     stagnation_xy: tuple[float, float],
     pixel_um: float,
     threshold: float,
+    noise_sigma: float = math.nan,
 ) -> Measurement:
     n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg, xl, xr = res.tolist()
     if n == 0:
-        return Measurement.empty(bg, threshold)
+        return Measurement.empty(bg, threshold, noise_sigma)
     xs, ys = stagnation_xy
     r0, r1, c0, c1 = int(r0), int(r1), int(c0), int(c1)
     ny, nx = shape
@@ -349,6 +368,7 @@ def _to_measurement(
         threshold,
         r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
         (c1 - c0 + 1) * pixel_um,
+        noise_sigma,
     )
 
 
@@ -502,3 +522,151 @@ def track_frame(
         buf.tbuf,
     )
     return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, threshold)
+
+
+# --------------------------------------------------------------------------------------------
+# the default tracker: local background, smoothed detection image, automatic threshold
+# --------------------------------------------------------------------------------------------
+
+_EXTRA = 5  # threshold, detection median, detection sigma, n samples, region
+
+
+@njit(cache=True, nogil=True)
+def _track_local(
+    frame, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width, border,
+    max_samples, raw_buf, det_buf, start_y, start_x, half, min_density, max_tries, max_r2,
+    stamp, gen, ibuf, fbuf, res, extra,
+):  # pragma: no cover - numba
+    """Detection image + local statistics + threshold + cluster + moments, one dispatch.
+
+    ``det`` (float32, frame shape) receives the detection image: the 3×3 binomial-smoothed
+    frame masked to NaN where the raw pixel is not above the local background (prefilter),
+    or a copy of the frame. ``thr_in``/``bg_in`` NaN mean automatic/estimated.
+    """
+    ny, nx = frame.shape
+    bg_raw, med, sigma, ns, region = _local_stats(
+        frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf,
+        det_buf,
+    )
+    bg = bg_in
+    if math.isnan(bg):
+        bg = bg_raw if math.isfinite(bg_raw) else 0.0
+    thr = thr_in
+    if math.isnan(thr):
+        thr = med + k_sigma * sigma if ns > 0 else np.inf
+    if prefilter:
+        _smooth_into(frame, fbuf, det, True, bg)
+    else:
+        for r in range(ny):
+            for c in range(nx):
+                det[r, c] = frame[r, c]
+    n, _, _ = _grow(
+        det, thr, start_y, start_x, half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf
+    )
+    npx = ny * nx
+    _measure(frame, ibuf[npx : 2 * npx], n, bg, res)
+    extra[0] = thr
+    extra[1] = med
+    extra[2] = sigma
+    extra[3] = ns
+    extra[4] = region
+
+
+class _LocalBuffers:
+    """Per-thread buffers of :func:`track_frame_local`."""
+
+    def __init__(self) -> None:
+        self.res = np.empty(_NRES, dtype=np.float64)
+        self.extra = np.empty(_EXTRA, dtype=np.float64)
+        self.raw = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
+        self.det = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
+
+
+def _local_buffers_for_thread() -> _LocalBuffers:
+    buf: _LocalBuffers | None = getattr(_tls, "local_buffers", None)
+    if buf is None:
+        buf = _tls.local_buffers = _LocalBuffers()
+    return buf
+
+
+def track_frame_local(
+    frame: np.ndarray,
+    stagnation_px: tuple[float, float],
+    pixel_um: float,
+    threshold: float | None = None,
+    neighborhood: int = DEFAULT_NEIGHBORHOOD,
+    min_density: int = DEFAULT_MIN_DENSITY,
+    *,
+    k_sigma: float = DEFAULT_DETECT_K_SIGMA,
+    prefilter: bool = True,
+    box: tuple[int, int, int, int] | None = None,
+    start_px: tuple[float, float] | None = None,
+    background: float | None = None,
+    max_start_tries: int = DEFAULT_MAX_START_TRIES,
+    max_start_radius_px: float | None = None,
+    gap_px: int = DEFAULT_ANNULUS_GAP_PX,
+    width_px: int = DEFAULT_ANNULUS_WIDTH_PX,
+    border_px: int = DEFAULT_BORDER_PX,
+    workspace: ClusterWorkspace | None = None,
+) -> Measurement:
+    """One frame with a *local* background and threshold (the default tracker, numba).
+
+    1. Detection image: the frame smoothed by a 3×3 binomial kernel ([1, 2, 1]/4 along rows
+       and columns; ``prefilter=True``), or the raw frame.
+    2. Local statistics from the pixels around the object: the rectangular annulus
+       ``gap_px … gap_px + width_px`` outside ``box`` (the last frame's bounding box), or the
+       frame's border (``border_px`` wide) without a box; see
+       :func:`ekstretch.tracking.threshold.local_stats`. Background ``b`` = median of the raw
+       pixels there; threshold = median + ``k_sigma`` · robust sigma of the detection image
+       there (unless ``threshold`` is given, in detection-image ADU).
+    3. With the prefilter, detection pixels whose raw value is not above ``b`` are never
+       bright (a hot pixel spread over 3×3 by the smoothing has no density).
+    4. The paper's density clustering on the detection image from ``start_px``; centroid,
+       intensity and extensions from the **raw** pixels of the cluster (see
+       :func:`measure_cluster`), background ``b``.
+
+    Returns:
+        The :class:`Measurement`; ``threshold`` is on the detection image, ``noise_sigma`` is
+        the detection image's local sigma.
+
+    Raises:
+        TypeError, ValueError: on bad input.
+    """
+    frame = check_frame(frame)
+    xs, ys = check_start(stagnation_px, "stagnation_px")
+    sx, sy = (xs, ys) if start_px is None else check_start(start_px, "start_px")
+    pixel_um = _check_pixel_um(pixel_um)
+    if threshold is None:
+        thr_in = math.nan
+    else:
+        thr_in = float(threshold)
+        if math.isnan(thr_in):
+            raise ValueError("threshold must be a number (ADU), got NaN")
+    if not (math.isfinite(k_sigma) and k_sigma >= 0):
+        raise ValueError(f"k_sigma must be a finite number >= 0, got {k_sigma!r}")
+    if background is None:
+        bg_in = math.nan
+    else:
+        bg_in = float(background)
+        if not math.isfinite(bg_in):
+            raise ValueError(f"background must be finite (ADU), got {background!r}")
+    for name, v in (("gap_px", gap_px), ("width_px", width_px), ("border_px", border_px)):
+        if not isinstance(v, int | np.integer) or v < (0 if name == "gap_px" else 1):
+            raise ValueError(f"{name} must be a non-negative integer (px), got {v!r}")
+    has_box, r0, r1, c0, c1 = check_box(box)
+    half, max_r2 = check_cluster_params(
+        neighborhood, min_density, max_start_tries, max_start_radius_px
+    )
+    ws = workspace_for(frame.shape) if workspace is None else workspace
+    if ws.shape != frame.shape:
+        raise ValueError(f"workspace is for shape {ws.shape}, frame has shape {frame.shape}")
+    ws.reserve(2 * half + 1)
+    buf = _local_buffers_for_thread()
+    _track_local(
+        frame, ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in, has_box,
+        r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
+        buf.raw, buf.det, sy, sx, half, int(min_density), int(max_start_tries), max_r2,
+        ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, buf.res, buf.extra,
+    )  # fmt: skip
+    thr, _, sigma, _, _ = buf.extra.tolist()
+    return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, thr, sigma)

@@ -13,7 +13,35 @@ Loss is reported in :attr:`TrackResult.status`, never raised:
 ``ok``          object found, inside the ROI, no jump;
 ``lost_empty``  no eligible cluster (no object);
 ``lost_edge``   the cluster touches the ROI border (object cut off or leaving);
-``lost_jump``   the centroid moved more than ``max_jump_um`` from the last good position.
+``lost_jump``   the centroid moved more than ``max_jump_um`` from the last good position, or
+                the identity check found a different object away from it (``jumped``) and
+                none was found at the last position;
+``lost_merged`` the cluster merged with other objects (``merged``) and could not be shrunk
+                back to the tracked object.
+
+Each frame :class:`RoiTracker` uses the *local* background and noise (an annulus around the
+last good bounding box, or the ROI's border before the first good frame) and, by default, the
+smoothed detection image (see :func:`ekstretch.tracking.measure.track_frame_local`).
+
+**Identity check.** Once ``MIN_HISTORY`` clean good frames are known, each cluster is compared
+with the medians of the last ``history_frames`` clean good frames (pixel count, intensity,
+bounding-box width and height):
+
+* ``merged``: intensity > ``merge_intensity_factor`` × reference **and** (pixel count or the
+  larger of the width/height ratios) > ``merge_size_factor`` × reference. A molecule that
+  stretches grows in size but not in intensity, so it is not flagged; a cluster that took in
+  a neighbour grows in both.
+* ``jumped``: the centroid lies outside the last good bounding box grown by
+  ``max(jump_margin_px, 4 × rms frame-to-frame step)``.
+
+Recovery (``recover=True``, for live runs): the frame is re-clustered in a window centred on
+the last good centroid with the reference width/height plus the same margin, from the last
+centroid, at the frame's threshold and then at thresholds raised in steps of
+``threshold − background`` (×2, ×4, ×8); the first cluster that is consistent with the history
+(not merged, centroid inside the window) is reported, flagged ``recovered`` (status ``ok``).
+Otherwise the status is ``lost_merged`` / ``lost_jump`` and the last good position is kept.
+Flagged frames (recovered or not) do not enter the history, so the reference does not drift
+towards the crowd.
 
 After a loss the tracker keeps the last good position: the next frame's cluster search starts
 there and the jump test is against it; :meth:`RoiTracker.reset` forgets it.
@@ -23,8 +51,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass
-from enum import StrEnum
+from enum import IntFlag, StrEnum
 
 import numpy as np
 
@@ -36,10 +65,21 @@ from ekstretch.tracking.cluster import (
     check_frame,
     check_start,
 )
-from ekstretch.tracking.measure import Measurement, track_frame
-from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, resolve_threshold
+from ekstretch.tracking.measure import Measurement, track_frame_local
+from ekstretch.tracking.threshold import DEFAULT_DETECT_K_SIGMA, DEFAULT_K_SIGMA
 
-__all__ = ["Roi", "RoiPolicy", "RoiTracker", "TrackResult", "TrackStatus"]
+__all__ = [
+    "MIN_HISTORY",
+    "Roi",
+    "RoiPolicy",
+    "RoiTracker",
+    "TrackFlags",
+    "TrackResult",
+    "TrackStatus",
+]
+
+MIN_HISTORY = 3
+"""Clean good frames needed before the identity check runs."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +187,21 @@ class TrackStatus(StrEnum):
     LOST_EMPTY = "lost_empty"
     LOST_EDGE = "lost_edge"
     LOST_JUMP = "lost_jump"
+    LOST_MERGED = "lost_merged"
+
+
+class TrackFlags(IntFlag):
+    """Identity-check flags of one frame (combinable)."""
+
+    NONE = 0
+    MERGED = 1  #: the cluster took in other objects (intensity and size above the history)
+    JUMPED = 2  #: the cluster lay away from the last good position
+    RECOVERED = 4  #: re-clustered around the last good position; the measurement is that one
+
+    @property
+    def names(self) -> str:
+        """``"merged|recovered"`` style text ("" for none), for tables and JSON."""
+        return "|".join(f.name.lower() for f in TrackFlags if f and f in self)  # type: ignore[union-attr]
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,6 +216,10 @@ class TrackResult:
         jump_um: distance from the last good position, µm (NaN if none).
         roi: the ROI this frame came from (sensor px).
         next_roi: where to put the ROI for the next frame (None without a :class:`RoiPolicy`).
+        flags: identity-check flags (:class:`TrackFlags`); ``NONE`` before the history is
+            known or when the check is off.
+        intensity_ratio, n_pixels_ratio: the first cluster's intensity and pixel count over
+            the history's medians (NaN without a history or object).
     """
 
     status: TrackStatus
@@ -168,11 +227,29 @@ class TrackResult:
     jump_um: float
     roi: Roi
     next_roi: Roi | None
+    flags: TrackFlags = TrackFlags.NONE
+    intensity_ratio: float = math.nan
+    n_pixels_ratio: float = math.nan
 
     @property
     def ok(self) -> bool:
         """True if the object was tracked in this frame."""
         return self.status is TrackStatus.OK
+
+    @property
+    def merged(self) -> bool:
+        """True if the first cluster of this frame was flagged ``merged``."""
+        return bool(self.flags & TrackFlags.MERGED)
+
+    @property
+    def jumped(self) -> bool:
+        """True if the first cluster of this frame was flagged ``jumped``."""
+        return bool(self.flags & TrackFlags.JUMPED)
+
+    @property
+    def recovered(self) -> bool:
+        """True if the reported measurement comes from the recovery re-clustering."""
+        return bool(self.flags & TrackFlags.RECOVERED)
 
 
 class RoiTracker:
@@ -182,14 +259,24 @@ class RoiTracker:
         stagnation_px: stagnation point ``(x_px, y_px)`` in sensor pixels.
         pixel_um: pixel size in the sample plane, µm.
         threshold: fixed brightness threshold, ADU; None for the automatic threshold of each
-            ROI frame (median + ``k_sigma``·robust sigma).
+            ROI frame (local median + ``k_sigma`` · local robust sigma of the detection image).
         neighborhood, min_density: clustering parameters (see ``cluster``).
         max_jump_um: largest accepted move between consecutive good frames, µm (None: off).
-        k_sigma: automatic-threshold factor.
-        background: fixed background, ADU (None: estimated per frame).
+        k_sigma: automatic-threshold factor (default ``DEFAULT_DETECT_K_SIGMA`` with the
+            prefilter, ``DEFAULT_K_SIGMA`` without).
+        background: fixed background, ADU (None: the local background of each frame).
         max_start_tries, max_start_radius_px: start-pixel search bounds (see ``cluster``).
         policy: ROI geometry; when given, :attr:`TrackResult.next_roi` is filled and every
             ROI must lie inside ``policy.sensor_shape``.
+        prefilter: cluster the 3×3-smoothed detection image (True) or the raw frame (False,
+            the paper's binary image); None: True for the automatic threshold, False for a
+            fixed one.
+        identity_check: flag ``merged``/``jumped`` clusters (module docstring).
+        recover: on a flag, re-cluster around the last good position (module docstring).
+        history_frames: clean good frames in the running reference.
+        merge_intensity_factor, merge_size_factor: ``merged`` thresholds (ratios to the
+            reference).
+        jump_margin_px: smallest margin around the last bounding box for ``jumped``, px.
     """
 
     def __init__(
@@ -201,11 +288,18 @@ class RoiTracker:
         min_density: int = DEFAULT_MIN_DENSITY,
         max_jump_um: float | None = 2.0,
         *,
-        k_sigma: float = DEFAULT_K_SIGMA,
+        k_sigma: float | None = None,
         background: float | None = None,
         max_start_tries: int = DEFAULT_MAX_START_TRIES,
         max_start_radius_px: float | None = None,
         policy: RoiPolicy | None = None,
+        prefilter: bool | None = None,
+        identity_check: bool = True,
+        recover: bool = True,
+        history_frames: int = 20,
+        merge_intensity_factor: float = 1.5,
+        merge_size_factor: float = 1.3,
+        jump_margin_px: float = 3.0,
     ) -> None:
         self.stagnation_px = check_start(stagnation_px, "stagnation_px")
         if not (math.isfinite(pixel_um) and pixel_um > 0):
@@ -213,17 +307,38 @@ class RoiTracker:
         if max_jump_um is not None and not max_jump_um > 0:
             raise ValueError(f"max_jump_um must be > 0 or None, got {max_jump_um!r}")
         check_cluster_params(neighborhood, min_density, max_start_tries, max_start_radius_px)
+        if not (isinstance(history_frames, int) and history_frames >= MIN_HISTORY):
+            raise ValueError(f"history_frames must be an integer >= {MIN_HISTORY}, got "
+                             f"{history_frames!r}")
+        for name, v in (("merge_intensity_factor", merge_intensity_factor),
+                        ("merge_size_factor", merge_size_factor)):
+            if not (math.isfinite(v) and v > 1.0):
+                raise ValueError(f"{name} must be a finite number > 1, got {v!r}")
+        if not (math.isfinite(jump_margin_px) and jump_margin_px >= 0):
+            raise ValueError(f"jump_margin_px must be >= 0 (px), got {jump_margin_px!r}")
         self.pixel_um = float(pixel_um)
         self.threshold = threshold
         self.neighborhood = neighborhood
         self.min_density = min_density
         self.max_jump_um = max_jump_um
+        self.prefilter = (threshold is None) if prefilter is None else bool(prefilter)
+        if k_sigma is None:
+            k_sigma = DEFAULT_DETECT_K_SIGMA if self.prefilter else DEFAULT_K_SIGMA
         self.k_sigma = k_sigma
         self.background = background
         self.max_start_tries = max_start_tries
         self.max_start_radius_px = max_start_radius_px
         self.policy = policy
+        self.identity_check = identity_check
+        self.recover = recover
+        self.history_frames = history_frames
+        self.merge_intensity_factor = float(merge_intensity_factor)
+        self.merge_size_factor = float(merge_size_factor)
+        self.jump_margin_px = float(jump_margin_px)
         self._last_px: tuple[float, float] | None = None
+        self._last_box: tuple[int, int, int, int] | None = None  # sensor px
+        self._history: deque[tuple[int, float, int, int]] = deque(maxlen=history_frames)
+        self._steps: deque[float] = deque(maxlen=history_frames)
 
     @property
     def last_position_um(self) -> tuple[float, float] | None:
@@ -233,14 +348,110 @@ class RoiTracker:
         xs, ys = self.stagnation_px
         return ((self._last_px[0] - xs) * self.pixel_um, (self._last_px[1] - ys) * self.pixel_um)
 
+    @property
+    def history_size(self) -> int:
+        """Number of clean good frames in the identity reference."""
+        return len(self._history)
+
     def reset(self, position_um: tuple[float, float] | None = None) -> None:
-        """Forget the last position, or set it to ``position_um`` (rel. stagnation point)."""
+        """Forget the object (position, box, history), or start again at ``position_um``
+        (rel. stagnation point) with an empty history."""
+        self._last_box = None
+        self._history.clear()
+        self._steps.clear()
         if position_um is None:
             self._last_px = None
             return
         x_um, y_um = check_start(position_um, "position_um")
         xs, ys = self.stagnation_px
         self._last_px = (xs + x_um / self.pixel_um, ys + y_um / self.pixel_um)
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _reference(self) -> tuple[float, float, float, float]:
+        h = np.asarray(self._history, dtype=np.float64)
+        n, intensity, w, hh = np.median(h, axis=0)
+        return float(n), float(intensity), float(w), float(hh)
+
+    def _margin_px(self) -> float:
+        rms = math.sqrt(float(np.mean(np.square(self._steps)))) if self._steps else 0.0
+        return max(self.jump_margin_px, 4.0 * rms)
+
+    def _is_merged(self, m: Measurement, ref: tuple[float, float, float, float]) -> bool:
+        n_ref, i_ref, w_ref, h_ref = ref
+        if not (i_ref > 0 and m.intensity > self.merge_intensity_factor * i_ref):
+            return False
+        _, _, bw, bh = m.bbox
+        size = max(m.n_pixels / max(n_ref, 1.0), bw / max(w_ref, 1.0), bh / max(h_ref, 1.0))
+        return size > self.merge_size_factor
+
+    def _outside_last_box(self, x_px: float, y_px: float, margin: float) -> bool:
+        if self._last_box is None:
+            return False
+        bx, by, bw, bh = self._last_box
+        return not (bx - margin - 0.5 <= x_px <= bx + bw - 0.5 + margin
+                    and by - margin - 0.5 <= y_px <= by + bh - 0.5 + margin)
+
+    def _measure(
+        self, frame: np.ndarray, origin: tuple[int, int], start_px: tuple[float, float],
+        box: tuple[int, int, int, int] | None, threshold: float | None,
+        background: float | None,
+    ) -> Measurement:
+        """Measure ``frame`` whose pixel (0, 0) is sensor pixel ``origin``; positions and box
+        of the result in sensor px."""
+        x0, y0 = origin
+        xs, ys = self.stagnation_px
+        if box is not None:
+            bx, by, bw, bh = box
+            box = (bx - x0, by - y0, bw, bh)
+        m = track_frame_local(
+            frame, (xs - x0, ys - y0), self.pixel_um, threshold, self.neighborhood,
+            self.min_density, k_sigma=self.k_sigma, prefilter=self.prefilter, box=box,
+            start_px=(start_px[0] - x0, start_px[1] - y0), background=background,
+            max_start_tries=self.max_start_tries, max_start_radius_px=self.max_start_radius_px,
+        )
+        if m.found:
+            bx, by, bw, bh = m.bbox
+            m = dataclasses.replace(
+                m, x_px=m.x_px + x0, y_px=m.y_px + y0, bbox=(bx + x0, by + y0, bw, bh)
+            )
+        return m
+
+    def _recover(
+        self, frame_roi: np.ndarray, roi: Roi, first: Measurement,
+        ref: tuple[float, float, float, float], margin: float,
+    ) -> Measurement | None:
+        """Re-cluster in a window around the last good centroid (module docstring)."""
+        assert self._last_px is not None
+        _, _, w_ref, h_ref = ref
+        lx, ly = self._last_px
+        hw = 0.5 * w_ref + margin
+        hh = 0.5 * h_ref + margin
+        c0 = max(int(math.floor(lx - hw)), roi.x0)
+        c1 = min(int(math.ceil(lx + hw)), roi.x0 + roi.w - 1)
+        r0 = max(int(math.floor(ly - hh)), roi.y0)
+        r1 = min(int(math.ceil(ly + hh)), roi.y0 + roi.h - 1)
+        if c1 - c0 < 2 or r1 - r0 < 2:
+            return None
+        crop = frame_roi[r0 - roi.y0 : r1 - roi.y0 + 1, c0 - roi.x0 : c1 - roi.x0 + 1]
+        bg = first.background
+        step = first.threshold - bg
+        if not (math.isfinite(step) and step > 0):
+            return None
+        for factor in (1.0, 2.0, 4.0, 8.0):
+            m = self._measure(crop, (c0, r0), self._last_px, None, bg + factor * step, bg)
+            if not m.found:
+                return None  # raising the threshold further cannot bring the object back
+            inside = c0 <= m.x_px <= c1 and r0 <= m.y_px <= r1
+            if inside and not self._is_merged(m, ref):
+                ny, nx = frame_roi.shape
+                bx, by, bw, bh = m.bbox
+                edge = (bx == roi.x0 or by == roi.y0 or bx + bw == roi.x0 + nx
+                        or by + bh == roi.y0 + ny)
+                return dataclasses.replace(m, touches_edge=edge)
+        return None
+
+    # -- the per-frame step ----------------------------------------------------------------
 
     def update(self, frame_roi: np.ndarray, roi_origin: tuple[int, int]) -> TrackResult:
         """Track one ROI frame whose top-left pixel is sensor pixel ``roi_origin = (x0, y0)``.
@@ -257,43 +468,57 @@ class RoiTracker:
         roi = Roi(x0, y0, frame_roi.shape[1], frame_roi.shape[0])
         if self.policy is not None:
             roi.check_inside(self.policy.sensor_shape)
-        xs, ys = self.stagnation_px
-        start = (xs, ys) if self._last_px is None else self._last_px
-        threshold = resolve_threshold(frame_roi, self.threshold, self.k_sigma)
-        m = track_frame(
-            frame_roi,
-            (xs - x0, ys - y0),
-            self.pixel_um,
-            threshold,
-            self.neighborhood,
-            self.min_density,
-            start_px=(start[0] - x0, start[1] - y0),
-            background=self.background,
-            max_start_tries=self.max_start_tries,
-            max_start_radius_px=self.max_start_radius_px,
-        )
+        start = self.stagnation_px if self._last_px is None else self._last_px
+        box = self._last_box
+        if box is not None:  # the annulus is only used while the box overlaps this ROI
+            bx, by, bw, bh = box
+            if bx + bw <= x0 or by + bh <= y0 or bx >= x0 + roi.w or by >= y0 + roi.h:
+                box = None
+        m = self._measure(frame_roi, (x0, y0), start, box, self.threshold, self.background)
+        flags = TrackFlags.NONE
+        i_ratio = n_ratio = math.nan
+        checked = (self.identity_check and m.found and self._last_px is not None
+                   and len(self._history) >= MIN_HISTORY)
+        if checked:
+            ref = self._reference()
+            i_ratio = m.intensity / ref[1] if ref[1] > 0 else math.nan
+            n_ratio = m.n_pixels / ref[0] if ref[0] > 0 else math.nan
+            margin = self._margin_px()
+            if self._is_merged(m, ref):
+                flags |= TrackFlags.MERGED
+            if self._outside_last_box(m.x_px, m.y_px, margin):
+                flags |= TrackFlags.JUMPED
+            if flags and self.recover:
+                rec = self._recover(frame_roi, roi, m, ref, margin)
+                if rec is not None:
+                    m = rec
+                    flags |= TrackFlags.RECOVERED
         jump_um = math.nan
         if not m.found:
             status = TrackStatus.LOST_EMPTY
         else:
-            bx, by, bw, bh = m.bbox
-            m = dataclasses.replace(
-                m, x_px=m.x_px + x0, y_px=m.y_px + y0, bbox=(bx + x0, by + y0, bw, bh)
-            )
             if self._last_px is not None:
                 jump_um = math.hypot(m.x_px - self._last_px[0], m.y_px - self._last_px[1])
                 jump_um *= self.pixel_um
-            if m.touches_edge:
+            if flags and not flags & TrackFlags.RECOVERED:
+                status = (TrackStatus.LOST_MERGED if flags & TrackFlags.MERGED
+                          else TrackStatus.LOST_JUMP)
+            elif m.touches_edge:
                 status = TrackStatus.LOST_EDGE
             elif self.max_jump_um is not None and jump_um > self.max_jump_um:
                 status = TrackStatus.LOST_JUMP
             else:
                 status = TrackStatus.OK
+                if self._last_px is not None and math.isfinite(jump_um):
+                    self._steps.append(jump_um / self.pixel_um)
                 self._last_px = (m.x_px, m.y_px)
+                if not flags:
+                    self._last_box = m.bbox
+                    self._history.append((m.n_pixels, m.intensity, m.bbox[2], m.bbox[3]))
         next_roi = None
         if self.policy is not None:
             if status is TrackStatus.OK:
                 next_roi = self.policy.update(roi, m.x_px, m.y_px)
             else:
                 next_roi = roi
-        return TrackResult(status, m, jump_um, roi, next_roi)
+        return TrackResult(status, m, jump_um, roi, next_roi, flags, i_ratio, n_ratio)

@@ -178,3 +178,266 @@ def estimate_background(
     """
     frame = check_frame(frame)
     return float(_background_below(frame, float(threshold), max_samples, _buffer(max_samples)))
+
+
+# --------------------------------------------------------------------------------------------
+# local background (rectangular annulus) and the smoothed detection image
+# --------------------------------------------------------------------------------------------
+
+DEFAULT_DETECT_K_SIGMA = 4.0
+"""Default factor of the automatic threshold on the smoothed detection image (chosen by
+``benchmarks/bench_tracker_snr.py``; see docs/tracking.md)."""
+
+DEFAULT_ANNULUS_GAP_PX = 3
+"""Gap between the object's bounding box and the background annulus, px."""
+
+DEFAULT_ANNULUS_WIDTH_PX = 8
+"""Width of the background annulus, px."""
+
+DEFAULT_BORDER_PX = 4
+"""Width of the frame border used as the background region when no object box is known, px."""
+
+LOCAL_MAX_SAMPLES = 400
+"""Most pixels sampled from the annulus / border (strided) for the local statistics."""
+
+MIN_LOCAL_SAMPLES = 24
+"""Fewer annulus samples than this (box at the frame edge) fall back to the whole frame."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row3(frame, r, c, cl, cr):  # pragma: no cover - numba
+    return (float(frame[r, cl]) + 2.0 * float(frame[r, c]) + float(frame[r, cr])) * 0.25
+
+
+@njit(cache=True, nogil=True)
+def _smooth_at(frame, r, c):  # pragma: no cover - numba
+    """The detection-image value at (r, c): the same float64 operations, in the same order,
+    as :func:`_smooth_into`, rounded to float32."""
+    ny, nx = frame.shape
+    cl = c - 1 if c > 0 else 0
+    cr = c + 1 if c < nx - 1 else nx - 1
+    ru = r - 1 if r > 0 else 0
+    rd = r + 1 if r < ny - 1 else ny - 1
+    t = _row3(frame, ru, c, cl, cr) + 2.0 * _row3(frame, r, c, cl, cr) + _row3(frame, rd, c, cl, cr)
+    return np.float32(t * 0.25)
+
+
+@njit(cache=True, nogil=True)
+def _smooth_into(frame, tmp, out, mask, bg):  # pragma: no cover - numba
+    """3×3 binomial smoothing of ``frame`` into ``out`` (float32): ``[1, 2, 1]/4`` along each
+    row (edge pixels replicated), then the same along each column, sums in float64. With
+    ``mask``, pixels whose raw value is not above ``bg`` (or is not finite) are set to NaN.
+    ``tmp`` is a float64 work array of at least ``frame.size``."""
+    ny, nx = frame.shape
+    for r in range(ny):
+        base = r * nx
+        if nx == 1:
+            tmp[base] = float(frame[r, 0])
+            continue
+        a = float(frame[r, 0])
+        b = float(frame[r, 1])
+        tmp[base] = (a + 2.0 * a + b) * 0.25
+        for c in range(1, nx - 1):
+            d = float(frame[r, c + 1])
+            tmp[base + c] = (a + 2.0 * b + d) * 0.25
+            a = b
+            b = d
+        tmp[base + nx - 1] = (a + 2.0 * b + b) * 0.25
+    for r in range(ny):
+        bu = (r - 1 if r > 0 else 0) * nx
+        bm = r * nx
+        bd = (r + 1 if r < ny - 1 else ny - 1) * nx
+        if mask:
+            for c in range(nx):
+                v = (tmp[bu + c] + 2.0 * tmp[bm + c] + tmp[bd + c]) * 0.25
+                out[r, c] = v if float(frame[r, c]) > bg else np.nan
+        else:
+            for c in range(nx):
+                out[r, c] = (tmp[bu + c] + 2.0 * tmp[bm + c] + tmp[bd + c]) * 0.25
+
+
+@njit(cache=True, nogil=True)
+def _take(frame, prefilter, r, c, n, raw_buf, det_buf):  # pragma: no cover - numba
+    v = float(frame[r, c])
+    d = float(_smooth_at(frame, r, c)) if prefilter else float(np.float32(v))
+    if math.isfinite(v) and math.isfinite(d):
+        raw_buf[n] = v
+        det_buf[n] = d
+        return n + 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _annulus_sample(
+    frame, prefilter, r0, r1, c0, c1, outer, max_samples, raw_buf, det_buf
+):  # pragma: no cover - numba
+    """Finite pixels of the rectangular annulus between the inner rectangle rows r0..r1,
+    cols c0..c1 (inclusive) and that rectangle grown by ``outer`` px, clipped to the frame,
+    taken with a regular stride (every k-th in raster order) so that at most ``max_samples``
+    are kept. Copies the raw values into ``raw_buf`` and the detection-image values at the
+    same pixels into ``det_buf``; returns the count."""
+    ny, nx = frame.shape
+    orow0 = max(r0 - outer, 0)
+    orow1 = min(r1 + outer, ny - 1)
+    ocol0 = max(c0 - outer, 0)
+    ocol1 = min(c1 + outer, nx - 1)
+    if orow0 > orow1 or ocol0 > ocol1:
+        return 0
+    # number of annulus pixels (outer area minus the inner rectangle clipped to it)
+    area = (orow1 - orow0 + 1) * (ocol1 - ocol0 + 1)
+    irow0 = max(r0, orow0)
+    irow1 = min(r1, orow1)
+    icol0 = max(c0, ocol0)
+    icol1 = min(c1, ocol1)
+    has_inner = irow0 <= irow1 and icol0 <= icol1
+    if has_inner:
+        area -= (irow1 - irow0 + 1) * (icol1 - icol0 + 1)
+    if area <= 0:
+        return 0
+    stride = (area + max_samples - 1) // max_samples
+    left = 0  # pixels to skip before the next sample
+    n = 0
+    for r in range(orow0, orow1 + 1):
+        if has_inner and irow0 <= r and r <= irow1:
+            for c in range(ocol0, icol0):
+                if left == 0:
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    left = stride
+                left -= 1
+            for c in range(icol1 + 1, ocol1 + 1):
+                if left == 0:
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    left = stride
+                left -= 1
+        else:
+            for c in range(ocol0, ocol1 + 1):
+                if left == 0:
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    left = stride
+                left -= 1
+        if n >= max_samples:
+            break
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _robust(buf, n):  # pragma: no cover - numba
+    """(median, 1.4826·MAD, falling back to the std when the MAD is 0) of ``buf[:n]``."""
+    s = buf[:n].copy()
+    med = np.median(s)
+    for i in range(n):
+        s[i] = abs(s[i] - med)
+    sigma = _MAD_TO_SIGMA * np.median(s)
+    if sigma == 0.0:
+        sigma = np.std(buf[:n])
+    return med, sigma
+
+
+@njit(cache=True, nogil=True)
+def _local_stats(
+    frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf, det_buf
+):  # pragma: no cover - numba
+    """Local background statistics: (raw median, det median, det sigma, n, region).
+
+    region 1: annulus around the box (rows r0..r1, cols c0..c1) from ``gap`` to
+    ``gap + width`` px; region 2: the frame border ``border`` px wide (no box); region 0: the
+    whole frame's strided grid (annulus too small, e.g. at the frame edge).
+    """
+    ny, nx = frame.shape
+    n = 0
+    region = 0
+    if has_box:
+        n = _annulus_sample(frame, prefilter, r0 - gap, r1 + gap, c0 - gap, c1 + gap, width,
+                            max_samples, raw_buf, det_buf)
+        region = 1
+    elif ny > 2 * border and nx > 2 * border:
+        n = _annulus_sample(frame, prefilter, border, ny - 1 - border, border, nx - 1 - border,
+                            border, max_samples, raw_buf, det_buf)
+        region = 2
+    if n < MIN_LOCAL_SAMPLES:
+        region = 0
+        side = max(1, int(math.sqrt(max_samples)))
+        sy = (ny + side - 1) // side
+        sx = (nx + side - 1) // side
+        n = 0
+        for r in range(sy // 2, ny, sy):
+            for c in range(sx // 2, nx, sx):
+                if n < max_samples:
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+    if n == 0:
+        return np.nan, np.nan, np.nan, 0, region
+    bg = np.median(raw_buf[:n].copy())
+    med, sigma = _robust(det_buf, n)
+    return bg, med, sigma, n, region
+
+
+@dataclass(frozen=True, slots=True)
+class LocalStats:
+    """Local background statistics (ADU).
+
+    Attributes:
+        background: median of the raw pixels of the region.
+        median, sigma: median and robust sigma of the *detection image* over the region (the
+            smoothed image when pre-filtered, else the raw frame).
+        n_samples: number of pixels sampled.
+        region: ``"annulus"`` (around the given box), ``"border"`` (the frame's border) or
+            ``"frame"`` (strided grid over the whole frame: the fallback).
+    """
+
+    background: float
+    median: float
+    sigma: float
+    n_samples: int
+    region: str
+
+
+REGION_NAMES = ("frame", "annulus", "border")
+
+
+def check_box(box: tuple[int, int, int, int] | None) -> tuple[bool, int, int, int, int]:
+    """Validate an ``(x0, y0, w, h)`` box (frame px); return ``(has_box, r0, r1, c0, c1)``."""
+    if box is None:
+        return False, 0, 0, 0, 0
+    try:
+        x0, y0, w, h = (int(v) for v in box)
+    except (TypeError, ValueError):
+        raise ValueError(f"box must be (x0, y0, w, h) in px, got {box!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"box must have a positive size, got {box!r}")
+    return True, y0, y0 + h - 1, x0, x0 + w - 1
+
+
+def smooth_frame(frame: np.ndarray) -> np.ndarray:
+    """The 3×3 binomial-smoothed frame (float32), the tracker's detection image before masking."""
+    frame = check_frame(frame)
+    out = np.empty(frame.shape, dtype=np.float32)
+    _smooth_into(frame, np.empty(frame.size), out, False, 0.0)
+    return out
+
+
+def local_stats(
+    frame: np.ndarray,
+    box: tuple[int, int, int, int] | None = None,
+    *,
+    prefilter: bool = True,
+    gap_px: int = DEFAULT_ANNULUS_GAP_PX,
+    width_px: int = DEFAULT_ANNULUS_WIDTH_PX,
+    border_px: int = DEFAULT_BORDER_PX,
+    max_samples: int = LOCAL_MAX_SAMPLES,
+) -> LocalStats:
+    """Background and noise of the region around an object (see :class:`LocalStats`).
+
+    ``box = (x0, y0, w, h)`` (frame px) is the object's bounding box (e.g. the last frame's
+    cluster): the annulus from ``gap_px`` to ``gap_px + width_px`` around it is used. Without a
+    box the frame's border (``border_px`` wide) is used. Fewer than ``MIN_LOCAL_SAMPLES``
+    finite samples fall back to a strided grid over the whole frame.
+    """
+    frame = check_frame(frame)
+    has_box, r0, r1, c0, c1 = check_box(box)
+    raw_buf = _buffer(max_samples)
+    det_buf = np.empty_like(raw_buf)
+    bg, med, sigma, n, region = _local_stats(
+        frame, bool(prefilter), has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px),
+        int(max_samples), raw_buf, det_buf,
+    )
+    return LocalStats(float(bg), float(med), float(sigma), int(n), REGION_NAMES[region])
