@@ -105,3 +105,71 @@ def add_hot_pixels(
     cols = rng.integers(0, frame.shape[1], n)
     out[rows, cols] = value
     return out, np.stack([rows, cols], axis=1)
+
+
+class TwinBeadCamera:
+    """Bead frames from the digital twin's optics and camera at a chosen SNR.
+
+    The bead is one point emitter rendered with the twin's PSF
+    (:func:`ekstretch.physics.optics.render_expected`, σ = the preset's ``psf_sigma_um``) and
+    exposed by the twin's sCMOS model (:func:`ekstretch.physics.camera.expose`: Poisson shot
+    noise, read noise, dark current, the sensor's fixed hot pixels, 16-bit ADC).
+
+    **SNR** = expected peak pixel signal above the background (ADU) / the background's noise
+    sigma (ADU, from :func:`ekstretch.physics.camera.photon_transfer_expectation`: shot noise
+    of the background, read noise, quantisation). The bead's photons are set per frame so
+    that the expected peak is exactly ``snr · sigma`` whatever the sub-pixel position.
+
+    Positions ``(x_px, y_px)`` are in the tracker's index convention (pixel centres at
+    integers) within the ROI.
+    """
+
+    def __init__(
+        self,
+        preset: str = "bead190",
+        shape: tuple[int, int] = (128, 128),
+        background_photons: float | None = None,
+        roi_origin: tuple[int, int] = (536, 536),
+    ) -> None:
+        from ekstretch.config import load_settings
+        from ekstretch.physics.camera import SensorModel, photon_transfer_expectation
+
+        s = load_settings(preset)
+        cam, optics = s.device.camera, s.device.optics
+        self.sensor = SensorModel(
+            qe=cam.qe, read_noise_e=cam.read_noise_e, gain_e_per_adu=cam.gain_e_per_adu,
+            offset_adu=cam.offset_adu, bit_depth=cam.bit_depth, full_well_e=cam.full_well_e,
+            dark_current_e_per_px_per_s=cam.dark_current_e_per_px_per_s,
+            hot_pixel_fraction=cam.hot_pixel_fraction, hot_pixel_e_per_s=cam.hot_pixel_e_per_s,
+            sensor_shape=(cam.sensor_height_px, cam.sensor_width_px),
+        )
+        self.exposure_s = s.timing.exposure_s
+        self.pixel_um = optics.pixel_um
+        self.psf_sigma_px = optics.psf_sigma_um / optics.pixel_um
+        self.background_photons = (optics.background_photons_per_px_per_s * self.exposure_s
+                                   if background_photons is None else float(background_photons))
+        self.shape = shape
+        self.roi_origin = roi_origin
+        _, var = photon_transfer_expectation(self.background_photons, self.sensor,
+                                             self.exposure_s)
+        self.noise_adu = math.sqrt(var)
+
+    def expected(self, x_px: float, y_px: float, snr: float) -> np.ndarray:
+        """Expected photons per pixel of a bead at ``(x_px, y_px)`` with the given SNR."""
+        from ekstretch.physics.optics import render_expected
+
+        xy = np.array([[[x_px + 0.5, y_px + 0.5]]])
+        unit = render_expected(xy, np.ones(1), self.shape, self.psf_sigma_px)
+        peak_photons = snr * self.noise_adu * self.sensor.gain_e_per_adu / self.sensor.qe
+        return unit * (peak_photons / unit.max())
+
+    def frame(self, rng: np.random.Generator, x_px: float | None = None,
+              y_px: float | None = None, snr: float = 0.0) -> np.ndarray:
+        """One noisy uint16 frame; no bead when ``x_px`` is None."""
+        from ekstretch.physics.camera import expose
+
+        img = (np.zeros(self.shape) if x_px is None or snr <= 0
+               else self.expected(x_px, y_px, snr))
+        return expose(img, self.sensor, self.exposure_s, rng,
+                      background_photons_per_px=self.background_photons,
+                      roi_origin=self.roi_origin)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ekstretch.tracking.measure import END_WINDOW_PX
 
-__all__ = ["reference_cluster", "reference_track_frame"]
+__all__ = ["reference_cluster", "reference_detection_image", "reference_track_frame"]
 
 
 def reference_cluster(
@@ -83,6 +83,39 @@ def reference_cluster(
         if eligible:
             return eligible
     return []
+
+
+def reference_detection_image(
+    frame: np.ndarray, background: float | None = None
+) -> list[list[float]]:
+    """The default tracker's detection image in pure Python (test oracle).
+
+    3×3 binomial smoothing: ``[1, 2, 1]/4`` along each row with the edge pixels replicated,
+    then the same along each column, in float64 with the same operation order as the numba
+    kernel, each result rounded to float32. With ``background``, pixels whose raw value is not
+    above it (or is not finite) become NaN.
+    """
+    values = frame.tolist()
+    ny, nx = len(values), len(values[0])
+    rows = []
+    for r in range(ny):
+        row = values[r]
+        out = []
+        for c in range(nx):
+            cl, cr = max(c - 1, 0), min(c + 1, nx - 1)
+            out.append((float(row[cl]) + 2.0 * float(row[c]) + float(row[cr])) * 0.25)
+        rows.append(out)
+    det = []
+    for r in range(ny):
+        ru, rd = max(r - 1, 0), min(r + 1, ny - 1)
+        out = []
+        for c in range(nx):
+            v = float(np.float32((rows[ru][c] + 2.0 * rows[r][c] + rows[rd][c]) * 0.25))
+            if background is not None and not float(values[r][c]) > background:
+                v = math.nan
+            out.append(v)
+        det.append(out)
+    return det
 
 
 def reference_track_frame(

@@ -34,12 +34,14 @@ bounding-box width and height):
 * ``jumped``: the centroid lies outside the last good bounding box grown by
   ``max(jump_margin_px, 4 × rms frame-to-frame step)``.
 
-Recovery (``recover=True``, for live runs): the frame is re-clustered in a window centred on
-the last good centroid with the reference width/height plus the same margin, from the last
-centroid, at the frame's threshold and then at thresholds raised in steps of
-``threshold − background`` (×2, ×4, ×8); the first cluster that is consistent with the history
-(not merged, centroid inside the window) is reported, flagged ``recovered`` (status ``ok``).
-Otherwise the status is ``lost_merged`` / ``lost_jump`` and the last good position is kept.
+Recovery (``recover=True``, for live runs): the frame is re-clustered from the last good
+centroid inside the *footprint* of the last clean cluster (its pixels, grown by ``max(1, ⌈2
+× rms step⌉)`` px; pixels outside are set to the background), at the frame's threshold and
+then at thresholds raised to ``background + f · (threshold − background)``, f = 2, 4, 8. The
+first cluster that is consistent with the history (not merged, at least a quarter of the
+reference intensity, centroid within the margin of the last bounding box) is reported,
+flagged ``recovered`` (status ``ok``; it steers the feedback). Otherwise the status is
+``lost_merged`` / ``lost_jump`` and the last good position is kept.
 Flagged frames (recovered or not) do not enter the history, so the reference does not drift
 towards the crowd.
 
@@ -56,6 +58,7 @@ from dataclasses import dataclass
 from enum import IntFlag, StrEnum
 
 import numpy as np
+from scipy import ndimage
 
 from ekstretch.tracking.cluster import (
     DEFAULT_MAX_START_TRIES,
@@ -64,6 +67,7 @@ from ekstretch.tracking.cluster import (
     check_cluster_params,
     check_frame,
     check_start,
+    workspace_for,
 )
 from ekstretch.tracking.measure import Measurement, track_frame_local
 from ekstretch.tracking.threshold import DEFAULT_DETECT_K_SIGMA, DEFAULT_K_SIGMA
@@ -339,6 +343,8 @@ class RoiTracker:
         self._last_box: tuple[int, int, int, int] | None = None  # sensor px
         self._history: deque[tuple[int, float, int, int]] = deque(maxlen=history_frames)
         self._steps: deque[float] = deque(maxlen=history_frames)
+        # last clean cluster: sensor (row, col) of its pixels
+        self._footprint: np.ndarray | None = None
 
     @property
     def last_position_um(self) -> tuple[float, float] | None:
@@ -357,6 +363,7 @@ class RoiTracker:
         """Forget the object (position, box, history), or start again at ``position_um``
         (rel. stagnation point) with an empty history."""
         self._last_box = None
+        self._footprint = None
         self._history.clear()
         self._steps.clear()
         if position_um is None:
@@ -373,9 +380,11 @@ class RoiTracker:
         n, intensity, w, hh = np.median(h, axis=0)
         return float(n), float(intensity), float(w), float(hh)
 
+    def _rms_step_px(self) -> float:
+        return math.sqrt(float(np.mean(np.square(self._steps)))) if self._steps else 0.0
+
     def _margin_px(self) -> float:
-        rms = math.sqrt(float(np.mean(np.square(self._steps)))) if self._steps else 0.0
-        return max(self.jump_margin_px, 4.0 * rms)
+        return max(self.jump_margin_px, 4.0 * self._rms_step_px())
 
     def _is_merged(self, m: Measurement, ref: tuple[float, float, float, float]) -> bool:
         n_ref, i_ref, w_ref, h_ref = ref
@@ -396,9 +405,9 @@ class RoiTracker:
         self, frame: np.ndarray, origin: tuple[int, int], start_px: tuple[float, float],
         box: tuple[int, int, int, int] | None, threshold: float | None,
         background: float | None,
-    ) -> Measurement:
+    ) -> tuple[Measurement, np.ndarray]:
         """Measure ``frame`` whose pixel (0, 0) is sensor pixel ``origin``; positions and box
-        of the result in sensor px."""
+        of the result in sensor px, and the cluster's flat pixel indices in ``frame``."""
         x0, y0 = origin
         xs, ys = self.stagnation_px
         if box is not None:
@@ -410,40 +419,53 @@ class RoiTracker:
             start_px=(start_px[0] - x0, start_px[1] - y0), background=background,
             max_start_tries=self.max_start_tries, max_start_radius_px=self.max_start_radius_px,
         )
+        pixels = workspace_for(frame.shape).out[: m.n_pixels]
         if m.found:
             bx, by, bw, bh = m.bbox
             m = dataclasses.replace(
                 m, x_px=m.x_px + x0, y_px=m.y_px + y0, bbox=(bx + x0, by + y0, bw, bh)
             )
-        return m
+        return m, pixels
+
+    def _consistent(self, m: Measurement, ref: tuple[float, float, float, float],
+                    margin: float) -> bool:
+        """A recovered cluster must be near the last position, not merged, and hold at least
+        a quarter of the reference intensity."""
+        return (m.found and not self._is_merged(m, ref) and m.intensity >= 0.25 * ref[1]
+                and not self._outside_last_box(m.x_px, m.y_px, margin))
 
     def _recover(
         self, frame_roi: np.ndarray, roi: Roi, first: Measurement,
         ref: tuple[float, float, float, float], margin: float,
     ) -> Measurement | None:
-        """Re-cluster in a window around the last good centroid (module docstring)."""
-        assert self._last_px is not None
-        _, _, w_ref, h_ref = ref
-        lx, ly = self._last_px
-        hw = 0.5 * w_ref + margin
-        hh = 0.5 * h_ref + margin
-        c0 = max(int(math.floor(lx - hw)), roi.x0)
-        c1 = min(int(math.ceil(lx + hw)), roi.x0 + roi.w - 1)
-        r0 = max(int(math.floor(ly - hh)), roi.y0)
-        r1 = min(int(math.ceil(ly + hh)), roi.y0 + roi.h - 1)
+        """Re-cluster inside the last clean cluster's footprint grown by ``margin`` (module
+        docstring); None if no consistent cluster is found."""
+        if self._footprint is None or self._last_px is None:
+            return None
+        d = max(1, int(math.ceil(2.0 * self._rms_step_px())))
+        rows, cols = self._footprint[:, 0], self._footprint[:, 1]
+        r0 = max(int(rows.min()) - d, roi.y0)
+        r1 = min(int(rows.max()) + d, roi.y0 + roi.h - 1)
+        c0 = max(int(cols.min()) - d, roi.x0)
+        c1 = min(int(cols.max()) + d, roi.x0 + roi.w - 1)
         if c1 - c0 < 2 or r1 - r0 < 2:
             return None
-        crop = frame_roi[r0 - roi.y0 : r1 - roi.y0 + 1, c0 - roi.x0 : c1 - roi.x0 + 1]
         bg = first.background
         step = first.threshold - bg
-        if not (math.isfinite(step) and step > 0):
+        if not (math.isfinite(step) and step > 0 and math.isfinite(bg)):
             return None
+        mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), dtype=bool)
+        keep = (rows >= r0) & (rows <= r1) & (cols >= c0) & (cols <= c1)
+        mask[rows[keep] - r0, cols[keep] - c0] = True
+        mask = ndimage.binary_dilation(mask, np.ones((3, 3), dtype=bool), iterations=d)
+        crop = frame_roi[r0 - roi.y0 : r1 - roi.y0 + 1, c0 - roi.x0 : c1 - roi.x0 + 1]
+        crop = crop.astype(np.float32)
+        crop[~mask] = bg  # outside the footprint: background, never bright
         for factor in (1.0, 2.0, 4.0, 8.0):
-            m = self._measure(crop, (c0, r0), self._last_px, None, bg + factor * step, bg)
+            m, _ = self._measure(crop, (c0, r0), self._last_px, None, bg + factor * step, bg)
             if not m.found:
                 return None  # raising the threshold further cannot bring the object back
-            inside = c0 <= m.x_px <= c1 and r0 <= m.y_px <= r1
-            if inside and not self._is_merged(m, ref):
+            if self._consistent(m, ref, margin):
                 ny, nx = frame_roi.shape
                 bx, by, bw, bh = m.bbox
                 edge = (bx == roi.x0 or by == roi.y0 or bx + bw == roi.x0 + nx
@@ -474,7 +496,8 @@ class RoiTracker:
             bx, by, bw, bh = box
             if bx + bw <= x0 or by + bh <= y0 or bx >= x0 + roi.w or by >= y0 + roi.h:
                 box = None
-        m = self._measure(frame_roi, (x0, y0), start, box, self.threshold, self.background)
+        m, pixels = self._measure(frame_roi, (x0, y0), start, box, self.threshold,
+                                  self.background)
         flags = TrackFlags.NONE
         i_ratio = n_ratio = math.nan
         checked = (self.identity_check and m.found and self._last_px is not None
@@ -515,6 +538,9 @@ class RoiTracker:
                 if not flags:
                     self._last_box = m.bbox
                     self._history.append((m.n_pixels, m.intensity, m.bbox[2], m.bbox[3]))
+                    if self.identity_check and self.recover:
+                        r, c = np.divmod(pixels, frame_roi.shape[1])
+                        self._footprint = np.stack([r + y0, c + x0], axis=1)
         next_roi = None
         if self.policy is not None:
             if status is TrackStatus.OK:

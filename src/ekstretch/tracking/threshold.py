@@ -184,7 +184,7 @@ def estimate_background(
 # local background (rectangular annulus) and the smoothed detection image
 # --------------------------------------------------------------------------------------------
 
-DEFAULT_DETECT_K_SIGMA = 4.0
+DEFAULT_DETECT_K_SIGMA = 3.5
 """Default factor of the automatic threshold on the smoothed detection image (chosen by
 ``benchmarks/bench_tracker_snr.py``; see docs/tracking.md)."""
 
@@ -232,7 +232,8 @@ def _smooth_into(frame, tmp, out, mask, bg):  # pragma: no cover - numba
     for r in range(ny):
         base = r * nx
         if nx == 1:
-            tmp[base] = float(frame[r, 0])
+            a = float(frame[r, 0])
+            tmp[base] = (a + 2.0 * a + a) * 0.25
             continue
         a = float(frame[r, 0])
         b = float(frame[r, 1])
