@@ -178,3 +178,31 @@ def test_cli_bench_tracker_json():
         assert r[key] > 0
     assert 500 <= r["dna_n_pixels"] <= 600 and 20 <= r["bead_n_pixels"] <= 45
     assert r["dna_agrees_with_python"] and r["dna_agrees_with_dbscan"]
+
+
+def test_cli_track_reports_merged_frames_of_a_dna_next_to_a_crowd(tmp_path):
+    """Offline tracking uses the live defaults: the crowd scene of test_tracking_identity
+    (every 2nd frame) is flagged merged and recovered in the table and the summary."""
+    from .test_tracking_identity import DNA_PX, STAG, _crowd_frame
+
+    rng = np.random.default_rng(55)
+    stack = np.stack([_crowd_frame(rng, k) for k in range(0, 45, 2)])
+    path = tmp_path / "crowd.ome.tif"
+    _write(path, stack)
+    out = tmp_path / "crowd.parquet"
+    args = [str(path), "--out", str(out), "--stagnation-point", f"{STAG[0]},{STAG[1]}",
+            "--json", "--no-progress"]
+    result = CliRunner().invoke(track, args)
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    df = pd.read_parquet(out)
+    contact = df[df["frame"] >= 15]  # source frames ≥ 30: in contact
+    assert contact["merged"].all() and contact["recovered"].all() and contact["found"].all()
+    assert (contact["track_flags"] == "merged|recovered").all()
+    assert contact["extension_x_um"].median() == pytest.approx(DNA_PX * PIXEL_UM, rel=0.15)
+    assert summary["frames_merged"] >= len(contact) and summary["frames_recovered"] >= 8
+    assert summary["status_counts"] == {"ok": len(df)}
+    plain = CliRunner().invoke(track, [*args, "--no-identity-check"])
+    assert json.loads(plain.stdout)["frames_merged"] == 0
+    df = pd.read_parquet(out)
+    assert df[df["frame"] >= 15]["n_pixels"].median() > 2 * contact["n_pixels"].median()

@@ -134,6 +134,7 @@ class PointType(click.ParamType):
 def _summary(df: Any, out: Path, pixel_um: float, frame_s: float) -> dict[str, Any]:
     found = df[df["found"]]
     n = len(df)
+    status_counts = {str(k): int(v) for k, v in df["status"].value_counts().sort_index().items()}
 
     def stat(series: Any, fn: str) -> float:
         return float(getattr(series, fn)()) if len(series) else math.nan
@@ -150,6 +151,10 @@ def _summary(df: Any, out: Path, pixel_um: float, frame_s: float) -> dict[str, A
         "y_std_um": stat(found["y_um"], "std"),
         "extension_x_median_um": stat(found["extension_x_um"], "median"),
         "n_pixels_median": stat(found["n_pixels"], "median"),
+        "frames_merged": int(df["merged"].sum()),
+        "frames_jumped": int(df["jumped"].sum()),
+        "frames_recovered": int(df["recovered"].sum()),
+        "status_counts": status_counts,
         "out": str(out),
     }
 
@@ -180,14 +185,24 @@ def _summary(df: Any, out: Path, pixel_um: float, frame_s: float) -> dict[str, A
     "--threshold",
     type=float,
     default=None,
-    help="Fixed threshold, ADU (default: automatic, median + k·sigma per frame).",
+    help="Fixed threshold, ADU (default: automatic, local median + k·sigma per frame).",
 )
 @click.option(
     "--k-sigma",
     type=click.FloatRange(min=0),
-    default=5.0,
-    show_default=True,
-    help="Automatic threshold factor.",
+    default=None,
+    help="Automatic threshold factor (default 3.5 on the smoothed image, 5 with "
+    "--no-prefilter).",
+)
+@click.option(
+    "--no-prefilter",
+    is_flag=True,
+    help="Cluster the raw frame (the paper's binary image) instead of the 3x3-smoothed one.",
+)
+@click.option(
+    "--no-identity-check",
+    is_flag=True,
+    help="Do not flag (and recover) merged / jumped clusters.",
 )
 @click.option(
     "--frame-ms",
@@ -217,7 +232,9 @@ def track(
     pixel_um: float | None,
     stagnation_point: tuple[float, float] | None,
     threshold: float | None,
-    k_sigma: float,
+    k_sigma: float | None,
+    no_prefilter: bool,
+    no_identity_check: bool,
     frame_ms: float | None,
     neighborhood: int,
     min_density: int,
@@ -264,6 +281,8 @@ def track(
         neighborhood=neighborhood,
         min_density=min_density,
         k_sigma=k_sigma,
+        prefilter=False if no_prefilter else None,
+        identity_check=not no_identity_check,
         progress=lambda it: tqdm(
             it, total=n_frames, desc="tracking", unit="frame", disable=no_progress, leave=False
         ),
@@ -286,5 +305,10 @@ def track(
             f"  x = {summary['x_mean_um']:+.3f} ± {summary['x_std_um']:.3f} µm, "
             f"y = {summary['y_mean_um']:+.3f} ± {summary['y_std_um']:.3f} µm, "
             f"median extension_x = {summary['extension_x_median_um']:.2f} µm"
+        )
+    if summary["frames_merged"] or summary["frames_jumped"]:
+        click.echo(
+            f"  identity check: {summary['frames_merged']} frames merged, "
+            f"{summary['frames_jumped']} jumped, {summary['frames_recovered']} recovered"
         )
     click.echo(f"  wrote {out}")

@@ -1,9 +1,12 @@
 """Offline tracking of a recorded stack (T, rows, cols) into a table, one row per frame.
 
-Follows one object: the first frame's cluster search starts at the stagnation point; after a
-frame where the object was found, the next search starts at that frame's centroid (so a
-molecule drifting away from the stagnation point is followed); after a frame without object
-the search starts again at the last found centroid (or the stagnation point if none yet).
+Uses the live tracker, :class:`ekstretch.tracking.roi.RoiTracker`, with its defaults (local
+background, smoothed detection image and automatic threshold, identity check with recovery)
+on each full frame, without a jump limit. It follows one object: the first frame's cluster
+search starts at the stagnation point; after a good frame the next search starts at that
+frame's centroid (so a molecule drifting away from the stagnation point is followed); after a
+frame without object the search starts again at the last good centroid (or the stagnation
+point if none yet).
 """
 
 from __future__ import annotations
@@ -21,8 +24,7 @@ from ekstretch.tracking.cluster import (
     check_cluster_params,
     check_start,
 )
-from ekstretch.tracking.measure import track_frame
-from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, resolve_threshold
+from ekstretch.tracking.roi import RoiTracker, TrackFlags, TrackStatus
 
 __all__ = ["TRACK_COLUMNS", "track_stack"]
 
@@ -40,6 +42,12 @@ TRACK_COLUMNS = (
     "length_major_um",
     "threshold",
     "background",
+    "status",
+    "track_flags",
+    "merged",
+    "jumped",
+    "recovered",
+    "noise_sigma",
 )
 """Columns of the table returned by :func:`track_stack` (in this order)."""
 
@@ -53,9 +61,12 @@ def track_stack(
     neighborhood: int = DEFAULT_NEIGHBORHOOD,
     min_density: int = DEFAULT_MIN_DENSITY,
     *,
-    k_sigma: float = DEFAULT_K_SIGMA,
+    k_sigma: float | None = None,
     max_start_tries: int = DEFAULT_MAX_START_TRIES,
     max_start_radius_px: float | None = None,
+    prefilter: bool | None = None,
+    identity_check: bool = True,
+    recover: bool = True,
     progress: Callable[[Iterable[int]], Iterable[int]] | None = None,
 ) -> pd.DataFrame:
     """Track the object through every frame of ``stack``.
@@ -66,15 +77,20 @@ def track_stack(
         frame_s: frame interval, s (``t_s = frame * frame_s``).
         stagnation_px: stagnation point ``(x_px, y_px)``; default the image centre
             ``((cols - 1) / 2, (rows - 1) / 2)``.
-        threshold: fixed threshold, ADU; None for the automatic threshold of each frame.
+        threshold: fixed threshold, ADU; None for the automatic (local) threshold of each
+            frame.
         neighborhood, min_density: clustering parameters.
-        k_sigma: automatic-threshold factor.
+        k_sigma: automatic-threshold factor (None: the :class:`RoiTracker` default).
         max_start_tries, max_start_radius_px: start-pixel search bounds.
+        prefilter, identity_check, recover: as for :class:`RoiTracker`.
         progress: optional wrapper of the frame iterator (e.g. ``tqdm``).
 
     Returns:
-        DataFrame with :data:`TRACK_COLUMNS`; rows without object have ``found = False``,
-        NaN positions/extensions and ``n_pixels = 0``.
+        DataFrame with :data:`TRACK_COLUMNS`. ``found`` is True for status ``ok`` (including
+        recovered frames) and ``lost_edge`` (cut by the frame border); other rows have NaN
+        positions/extensions and ``n_pixels = 0``. ``status`` is the tracker's status,
+        ``track_flags`` its flags as text (``"merged|recovered"``, "" for none) and
+        ``merged``/``jumped``/``recovered`` the same as booleans.
 
     Raises:
         TypeError, ValueError: for a bad stack or parameters.
@@ -103,34 +119,38 @@ def track_stack(
         "t_s": np.arange(n_frames, dtype=np.float64) * frame_s,
         "found": np.zeros(n_frames, dtype=bool),
         "n_pixels": np.zeros(n_frames, dtype=np.int64),
+        "status": np.full(n_frames, "", dtype=object),
+        "track_flags": np.full(n_frames, "", dtype=object),
+        "merged": np.zeros(n_frames, dtype=bool),
+        "jumped": np.zeros(n_frames, dtype=bool),
+        "recovered": np.zeros(n_frames, dtype=bool),
     }
     float_cols = [c for c in TRACK_COLUMNS if c not in cols]
     for c in float_cols:
         cols[c] = np.full(n_frames, np.nan)
 
-    start = stagnation_px
+    tracker = RoiTracker(
+        stagnation_px, pixel_um, threshold, neighborhood, min_density, max_jump_um=None,
+        k_sigma=k_sigma, max_start_tries=max_start_tries,
+        max_start_radius_px=max_start_radius_px, prefilter=prefilter,
+        identity_check=identity_check, recover=recover,
+    )
     frames: Iterable[int] = range(n_frames)
     if progress is not None:
         frames = progress(frames)
     for i in frames:
-        frame = stack[i]
-        thr = resolve_threshold(frame, threshold, k_sigma)
-        m = track_frame(
-            frame,
-            stagnation_px,
-            pixel_um,
-            thr,
-            neighborhood,
-            min_density,
-            start_px=start,
-            max_start_tries=max_start_tries,
-            max_start_radius_px=max_start_radius_px,
-        )
-        cols["threshold"][i] = thr
+        r = tracker.update(stack[i], (0, 0))
+        m = r.measurement
+        cols["threshold"][i] = m.threshold
         cols["background"][i] = m.background
-        if not m.found:
+        cols["noise_sigma"][i] = m.noise_sigma
+        cols["status"][i] = r.status.value
+        cols["track_flags"][i] = r.flags.names
+        cols["merged"][i] = bool(r.flags & TrackFlags.MERGED)
+        cols["jumped"][i] = bool(r.flags & TrackFlags.JUMPED)
+        cols["recovered"][i] = bool(r.flags & TrackFlags.RECOVERED)
+        if r.status not in (TrackStatus.OK, TrackStatus.LOST_EDGE):
             continue
-        start = (m.x_px, m.y_px)
         cols["found"][i] = True
         cols["n_pixels"][i] = m.n_pixels
         for c in (
