@@ -7,7 +7,8 @@
 * a 512×512 ROI holding the same DNA (cost should not depend on the ROI size),
 
 with the numba tracker (:func:`ekstretch.tracking.measure.track_frame`, fixed threshold, the
-background estimated per frame), against, in the same run, (i) the pure-Python transcription
+background estimated per frame; and the live path, ``RoiTracker.update`` with its defaults),
+against, in the same run, (i) the pure-Python transcription
 (:func:`ekstretch.tracking.reference.reference_track_frame`) and (ii) scikit-learn's DBSCAN on
 the bright-pixel coordinates (Chebyshev metric, eps = 2 px ⇔ 5×5 neighbourhood,
 ``min_samples = min_density + 1`` because DBSCAN counts the point itself). Frames are
@@ -144,6 +145,7 @@ def run_tracker_benchmark(
     """
     from ekstretch.tracking.measure import track_frame
     from ekstretch.tracking.reference import reference_track_frame
+    from ekstretch.tracking.roi import RoiTracker
     from ekstretch.tracking.threshold import auto_threshold, estimate_background
 
     dbscan = None
@@ -179,6 +181,19 @@ def run_tracker_benchmark(
         result[f"{name}_median_us"] = float(np.median(t))
         result[f"{name}_p99_us"] = float(np.percentile(t, 99))
         result[f"{name}_n_pixels"] = m.n_pixels
+        if name in ("dna", "bead"):
+            # the live path: RoiTracker.update with its defaults (local automatic threshold on
+            # the smoothed detection image, identity check); a fresh tracker per scene
+            roi_tracker = RoiTracker(stag, PIXEL_UM, max_jump_um=None)
+
+            def roi_fn(f: np.ndarray, t=roi_tracker):
+                return t.update(f, (0, 0))
+
+            for f in frames:
+                roi_fn(f)
+            result[f"roi_tracker_{name}_median_us"] = float(
+                np.median(_time_us(roi_fn, frames, repeats))
+            )
         if name == "dna":
 
             def auto_fn(f: np.ndarray, stag=stag):
@@ -247,6 +262,11 @@ def format_table(r: dict[str, Any]) -> str:
         f"DNA 128x128 with auto threshold per frame: "
         f"{r['dna_auto_threshold_median_us']:.1f} µs;  "
         f"512²/128² time ratio: {r['dna_512_over_128']:.2f}"
+    )
+    lines.append(
+        f"RoiTracker.update, defaults (local threshold on the smoothed image, identity "
+        f"check): DNA {r['roi_tracker_dna_median_us']:.1f} µs, "
+        f"bead {r['roi_tracker_bead_median_us']:.1f} µs"
     )
     lines.append(
         f"(numba: {r['repeats']} frames per scene, 99th percentile DNA "

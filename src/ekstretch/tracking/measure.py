@@ -9,15 +9,21 @@ stagnation point ``(xs_px, ys_px)``::
 Centroid weights are the background-subtracted pixel values clipped at 0 (``max(v - b, 0)``);
 if they sum to 0 the centroid falls back to the unweighted mean of the cluster pixels. The
 total intensity is the unclipped sum of ``v - b`` over the cluster (ADU). The background ``b``
-(ADU) is passed in, or estimated as the median of the non-bright pixels of a sparse strided
-sample of the frame (≤ 256 pixels, see :mod:`ekstretch.tracking.threshold`), so its cost does
-not grow with the frame size.
+(ADU) is passed in, or estimated: by :func:`track_frame` as the median of the non-bright
+pixels of a sparse strided sample of the frame (≤ 256 pixels, see
+:mod:`ekstretch.tracking.threshold`), by :func:`track_frame_local` (the default tracker) as
+the median of an annulus around the object or of the frame's border.
 
-Projected extensions are ``(max - min + 1 px) * pixel_um`` of the cluster pixel coordinates
-along x and y. The principal axis comes from the intensity-weighted second moments;
-``angle_rad`` is measured from +x towards +y (image rows, i.e. clockwise on screen), in
-(-π/2, π/2]. ``length_major_um``/``length_minor_um`` are the projected extents
-(max - min + 1 px) of the pixel centres along the principal axes, and
+``extension_x_um`` is the distance between the two ends of the cluster's x profile (the
+background-subtracted intensity summed over the cluster's rows, per column), each end where
+the profile falls to half of its level at that end (the maximum over the ``END_WINDOW_PX``
+outermost columns), interpolated to sub-pixel; for a uniformly dyed line blurred by the PSF
+this is the line's length, not inflated by the PSF tails above threshold. ``extent_x_um`` is
+the pixel span ``(max - min + 1 px) * pixel_um`` of the cluster's columns and
+``extension_y_um`` the same span of its rows. The principal axis comes from the
+intensity-weighted second moments; ``angle_rad`` is measured from +x towards +y (image rows,
+i.e. clockwise on screen), in (-π/2, π/2]. ``length_major_um``/``length_minor_um`` are the
+projected extents (max - min + 1 px) of the pixel centres along the principal axes, and
 ``sigma_major_um``/``sigma_minor_um`` the weighted rms sizes along them.
 """
 
