@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from ekstretch.tracking.cluster import workspace_for
 from ekstretch.tracking.measure import track_frame, track_frame_local
 from ekstretch.tracking.reference import reference_detection_image
 from ekstretch.tracking.roi import RoiTracker, TrackStatus
@@ -46,31 +47,37 @@ def test_smoothing_preserves_a_constant_and_the_total_of_a_spot():
     assert smooth_frame(spot).sum(dtype=np.float64) == pytest.approx(spot.sum(), rel=1e-6)
 
 
-def test_local_background_from_the_annulus_not_the_whole_frame():
-    """A molecule sitting on a broad bright glow (as next to a crowd): the annulus around it
-    measures the glow's level, the whole frame does not."""
+def test_local_background_plane_from_the_annulus_not_the_whole_frame():
+    """A molecule on a steep background ramp (its surroundings far brighter than most of the
+    frame, as next to a crowd): the annulus's plane is the background under it, and the
+    noise from neighbour differences is the pixel noise, not the ramp's spread."""
     rng = np.random.default_rng(71)
     shape = (128, 128)
-    glow = 400.0 * np.exp(-0.5 * ((np.indices(shape)[1] - 64.0) / 14.0) ** 2)  # photons/px
-    dna = stretched_line(shape, (50.0, 64.0), (78.0, 64.0), 1.6, 300.0)
-    frame = camera(glow + dna, rng, background_photons=20.0)
+    rows, cols = np.indices(shape, dtype=np.float64)
+    ramp = 5.0 * cols + 2.0 * rows  # photons/px: 0 … 889 across the frame
+    dna = stretched_line(shape, (50.0, 64.0), (78.0, 64.0), 1.6, 600.0)  # peak SNR ≈ 7
+    frame = camera(ramp + dna, rng, background_photons=20.0)
     box = (49, 61, 31, 7)
     loc = local_stats(frame, box)
-    assert loc.region == "annulus" and loc.n_samples >= 100
-    # truth at the annulus: offset 100 + 20 + glow there (the glow is ~flat across the box
-    # rows; the annulus spans x = 38..91 where the glow averages ≈ 300 photons)
-    cols = np.r_[38:92]
-    expected = 120.0 + np.median(glow[0, cols])
-    assert loc.background == pytest.approx(expected, rel=0.08)
+    assert loc.region == "annulus" and loc.n_samples >= 200
+    truth_bg = 120.0 + 5.0 * 64.0 + 2.0 * 64.0  # offset + 20 photons + the ramp at the DNA
+    assert loc.plane_at(64.0, 64.0) == pytest.approx(truth_bg, rel=0.01)
+    assert loc.slope_x == pytest.approx(5.0, rel=0.05)
+    assert loc.slope_y == pytest.approx(2.0, abs=0.4)  # ± 3 sigma of the fit (29 rows)
+    # Poisson + 2 ADU read noise at the annulus's level (≈ 470 photons: σ ≈ 21.8 ADU)
+    assert loc.noise_sigma == pytest.approx(math.sqrt(truth_bg - 100.0 + 4.0), rel=0.12)
     whole = local_stats(frame, None)
-    assert whole.region == "border" and whole.background < 0.6 * loc.background
-    # the local background gives the molecule's own intensity; the old whole-frame estimate
-    # adds the glow under it
-    truth = dna.sum()
+    assert whole.region == "border"
+    # the molecule's own intensity (over the cluster's pixels) and length with the plane ...
     m = track_frame_local(frame, (64.0, 64.0), PIXEL_UM, box=box)
-    assert m.found and m.intensity == pytest.approx(truth, rel=0.25)
+    flat = workspace_for(shape).out[: m.n_pixels]
+    truth = dna.ravel()[flat].sum()
+    assert m.found and m.intensity == pytest.approx(truth, rel=0.1)
+    assert m.extension_x_um == pytest.approx(28 * PIXEL_UM, abs=0.4)
+    assert m.background == pytest.approx(truth_bg, rel=0.01)
+    # ... while the whole-frame median + 5·MAD threshold sits on the ramp's spread
     old = track_frame(frame, (64.0, 64.0), PIXEL_UM, auto_threshold(frame))
-    assert old.intensity > 3 * truth
+    assert not old.found or abs(old.intensity - truth) > 0.5 * truth
 
 
 def test_annulus_at_the_frame_edge_falls_back_to_the_whole_frame():

@@ -170,12 +170,19 @@ class ClusterWorkspace:
         self.fbuf = np.empty(n, dtype=np.float64)  # squared distances of the start candidates
         self.gen = 0
         self._det: np.ndarray | None = None
+        self._resid: np.ndarray | None = None
 
     def det_image(self) -> np.ndarray:
         """float32 ``shape`` array for the detection image (allocated on first use)."""
         if self._det is None:
             self._det = np.empty(self.shape, dtype=np.float32)
         return self._det
+
+    def resid_image(self) -> np.ndarray:
+        """float32 ``shape`` array for the background-subtracted frame (first use)."""
+        if self._resid is None:
+            self._resid = np.empty(self.shape, dtype=np.float32)
+        return self._resid
 
     def next_gen(self) -> int:
         """Advance and return the generation number (clears the stamps on wrap-around)."""

@@ -534,48 +534,73 @@ def track_frame(
 # the default tracker: local background, smoothed detection image, automatic threshold
 # --------------------------------------------------------------------------------------------
 
-_EXTRA = 5  # threshold, detection median, detection sigma, n samples, region
+_EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), raw sigma
 
 
 @njit(cache=True, nogil=True)
 def _track_local(
-    frame, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width, border,
-    max_samples, raw_buf, det_buf, start_y, start_x, half, min_density, max_tries, max_r2,
-    stamp, gen, ibuf, fbuf, res, extra,
+    frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
+    border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,
+    max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
 ):  # pragma: no cover - numba
-    """Detection image + local statistics + threshold + cluster + moments, one dispatch.
+    """Local background + detection image + threshold + cluster + moments, one dispatch.
 
-    ``det`` (float32, frame shape) receives the detection image: the 3×3 binomial-smoothed
-    frame masked to NaN where the raw pixel is not above the local background (prefilter),
-    or a copy of the frame. ``thr_in``/``bg_in`` NaN mean automatic/estimated.
+    ``resid`` (float32) receives the frame minus the background plane (the fitted local plane
+    for the automatic threshold; a constant — ``bg_in`` or the local median — when a
+    threshold or background is given); ``det`` (float32) its 3×3 binomial smoothing, NaN
+    where ``resid <= 0`` (prefilter). Clustering runs on ``det`` (or ``resid`` without the
+    prefilter), the moments on ``resid`` with background 0. ``thr_in``/``bg_in`` NaN mean
+    automatic/estimated; a given ``thr_in`` is absolute (ADU).
     """
     ny, nx = frame.shape
-    bg_raw, med, sigma, ns, region = _local_stats(
+    med, sigma, sigma_raw, ns, region = _local_stats(
         frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf,
-        det_buf,
+        det_buf, aux, plane,
     )
-    bg = bg_in
-    if math.isnan(bg):
-        bg = bg_raw if math.isfinite(bg_raw) else 0.0
-    thr = thr_in
-    if math.isnan(thr):
-        thr = med + k_sigma * sigma if ns > 0 else np.inf
+    b0 = plane[0]
+    sx = plane[1]
+    sy = plane[2]
+    rc = plane[3]
+    cc = plane[4]
+    if ns == 0:
+        b0 = bg_in if math.isfinite(bg_in) else 0.0
+        sx = 0.0
+        sy = 0.0
+        thr = thr_in - b0 if math.isfinite(thr_in) or math.isinf(thr_in) else np.inf
+    elif math.isnan(thr_in) and math.isnan(bg_in):
+        thr = med + k_sigma * sigma
+    else:  # a constant background
+        b0 = bg_in if not math.isnan(bg_in) else np.median(raw_buf[:ns].copy())
+        sx = 0.0
+        sy = 0.0
+        if math.isnan(thr_in):
+            thr = np.median(det_buf[:ns] - b0) + k_sigma * sigma
+        else:
+            thr = thr_in - b0
+    for r in range(ny):
+        off = b0 + sy * (r - rc) - sx * cc
+        for c in range(nx):
+            resid[r, c] = float(frame[r, c]) - (off + sx * c)
     if prefilter:
-        _smooth_into(frame, fbuf, det, True, bg)
+        _smooth_into(resid, fbuf, det, True, 0.0)
+        n, _, _ = _grow(det, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                        stamp, gen, ibuf, fbuf)
     else:
-        for r in range(ny):
-            for c in range(nx):
-                det[r, c] = frame[r, c]
-    n, _, _ = _grow(
-        det, thr, start_y, start_x, half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf
-    )
+        n, _, _ = _grow(resid, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                        stamp, gen, ibuf, fbuf)
     npx = ny * nx
-    _measure(frame, ibuf[npx : 2 * npx], n, bg, res)
+    _measure(resid, ibuf[npx : 2 * npx], n, 0.0, res)
     extra[0] = thr
     extra[1] = med
     extra[2] = sigma
     extra[3] = ns
     extra[4] = region
+    extra[5] = b0
+    extra[6] = sx
+    extra[7] = sy
+    extra[8] = rc
+    extra[9] = cc
+    extra[10] = sigma_raw
 
 
 class _LocalBuffers:
@@ -586,6 +611,8 @@ class _LocalBuffers:
         self.extra = np.empty(_EXTRA, dtype=np.float64)
         self.raw = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
         self.det = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
+        self.aux = np.empty((LOCAL_MAX_SAMPLES, 3), dtype=np.float64)
+        self.plane = np.empty(5, dtype=np.float64)
 
 
 def _local_buffers_for_thread() -> _LocalBuffers:
@@ -619,20 +646,24 @@ def track_frame_local(
 
     1. Detection image: the frame smoothed by a 3×3 binomial kernel ([1, 2, 1]/4 along rows
        and columns; ``prefilter=True``), or the raw frame.
-    2. Local statistics from the pixels around the object: the rectangular annulus
+    2. Local background from the pixels around the object: the rectangular annulus
        ``gap_px … gap_px + width_px`` outside ``box`` (the last frame's bounding box), or the
        frame's border (``border_px`` wide) without a box; see
-       :func:`ekstretch.tracking.threshold.local_stats`. Background ``b`` = median of the raw
-       pixels there; threshold = median + ``k_sigma`` · robust sigma of the detection image
-       there (unless ``threshold`` is given, in detection-image ADU).
-    3. With the prefilter, detection pixels whose raw value is not above ``b`` are never
-       bright (a hot pixel spread over 3×3 by the smoothing has no density).
+       :func:`ekstretch.tracking.threshold.local_stats`. The background ``b(x, y)`` is a plane
+       fitted robustly to the raw pixels there (a constant — ``background``, or their median
+       — when ``threshold`` or ``background`` is given); the detection image's noise sigma is
+       the robust sigma of its residuals from that plane (a gradient does not inflate it).
+    3. Threshold, relative to ``b``: the detection image's median residual there +
+       ``k_sigma`` · its sigma (or the given absolute ``threshold``). With the prefilter,
+       pixels whose raw value is not above ``b`` are never bright (a hot pixel spread over
+       3×3 by the smoothing has no density).
     4. The paper's density clustering on the detection image from ``start_px``; centroid,
-       intensity and extensions from the **raw** pixels of the cluster (see
-       :func:`measure_cluster`), background ``b``.
+       intensity and extensions from the **raw** pixels of the cluster minus ``b``
+       (see :func:`measure_cluster`).
 
     Returns:
-        The :class:`Measurement`; ``threshold`` is on the detection image, ``noise_sigma`` is
+        The :class:`Measurement`; ``background`` and ``threshold`` are the plane and the
+        threshold at the centroid (at the start point if no object), ADU; ``noise_sigma`` is
         the detection image's local sigma.
 
     Raises:
@@ -669,10 +700,17 @@ def track_frame_local(
     ws.reserve(2 * half + 1)
     buf = _local_buffers_for_thread()
     _track_local(
-        frame, ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in, has_box,
-        r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
-        buf.raw, buf.det, sy, sx, half, int(min_density), int(max_start_tries), max_r2,
-        ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, buf.res, buf.extra,
+        frame, ws.resid_image(), ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in,
+        has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
+        buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, int(min_density),
+        int(max_start_tries), max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, buf.res,
+        buf.extra,
     )  # fmt: skip
-    thr, _, sigma, _, _ = buf.extra.tolist()
-    return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, thr, sigma)
+    thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()
+    res = buf.res
+    at_x, at_y = (res[_CX], res[_CY]) if res[_N] > 0 else (sx, sy)
+    bg = b0 + slope_x * (at_x - cc) + slope_y * (at_y - rc)
+    if not math.isfinite(bg):
+        bg = b0
+    res[_BG] = bg  # the plane at the object (the moments were taken relative to the plane)
+    return _to_measurement(res, frame.shape, (xs, ys), pixel_um, thr + bg, sigma)

@@ -27,8 +27,9 @@ smoothed detection image (see :func:`ekstretch.tracking.measure.track_frame_loca
 with the medians of the last ``history_frames`` clean good frames (pixel count, intensity,
 bounding-box width and height):
 
-* ``merged``: intensity > ``merge_intensity_factor`` × reference **and** (pixel count or the
-  larger of the width/height ratios) > ``merge_size_factor`` × reference. A molecule that
+* ``merged``: intensity > ``merge_intensity_factor`` × reference (and more than
+  ``MERGE_SPREADS`` robust spreads of the history's intensities above it) **and** (pixel count
+  or the larger of the width/height ratios) > ``merge_size_factor`` × reference. A molecule that
   stretches grows in size but not in intensity, so it is not flagged; a cluster that took in
   a neighbour grows in both.
 * ``jumped``: the centroid lies outside the last good bounding box grown by
@@ -38,10 +39,10 @@ Recovery (``recover=True``, for live runs): the frame is re-clustered from the l
 centroid inside the *footprint* of the last clean cluster (its pixels, grown by ``max(1, ⌈2
 × rms step⌉)`` px; pixels outside are set to the background), at the frame's threshold and
 then at thresholds raised to ``background + f · (threshold − background)``, f = 2, 4, 8. The
-first cluster that is consistent with the history (not merged, at least a quarter of the
-reference intensity, centroid within the margin of the last bounding box) is reported,
-flagged ``recovered`` (status ``ok``; it steers the feedback). Otherwise the status is
-``lost_merged`` / ``lost_jump`` and the last good position is kept.
+first cluster that is consistent with the history (not merged, at least half of the
+reference intensity and pixel count, centroid within the margin of the last bounding box) is
+reported, flagged ``recovered`` (status ``ok``; it steers the feedback). Otherwise the status
+is ``lost_merged`` / ``lost_jump`` and the last good position is kept.
 Flagged frames (recovered or not) do not enter the history, so the reference does not drift
 towards the crowd.
 
@@ -84,6 +85,13 @@ __all__ = [
 
 MIN_HISTORY = 3
 """Clean good frames needed before the identity check runs."""
+
+RECOVER_MIN_FRACTION = 0.5
+"""A recovered cluster holds at least this fraction of the reference intensity and pixels."""
+
+MERGE_SPREADS = 5.0
+"""``merged`` also needs the intensity above the reference by this many robust spreads of the
+history's intensities (noisy faint objects)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -375,10 +383,13 @@ class RoiTracker:
 
     # -- helpers ---------------------------------------------------------------------------
 
-    def _reference(self) -> tuple[float, float, float, float]:
+    def _reference(self) -> tuple[float, float, float, float, float]:
+        """Medians of (pixel count, intensity, width, height) over the history, and the
+        intensity's robust spread (1.4826·MAD)."""
         h = np.asarray(self._history, dtype=np.float64)
         n, intensity, w, hh = np.median(h, axis=0)
-        return float(n), float(intensity), float(w), float(hh)
+        spread = 1.4826 * float(np.median(np.abs(h[:, 1] - intensity)))
+        return float(n), float(intensity), float(w), float(hh), spread
 
     def _rms_step_px(self) -> float:
         return math.sqrt(float(np.mean(np.square(self._steps)))) if self._steps else 0.0
@@ -386,9 +397,10 @@ class RoiTracker:
     def _margin_px(self) -> float:
         return max(self.jump_margin_px, 4.0 * self._rms_step_px())
 
-    def _is_merged(self, m: Measurement, ref: tuple[float, float, float, float]) -> bool:
-        n_ref, i_ref, w_ref, h_ref = ref
-        if not (i_ref > 0 and m.intensity > self.merge_intensity_factor * i_ref):
+    def _is_merged(self, m: Measurement, ref: tuple[float, ...]) -> bool:
+        n_ref, i_ref, w_ref, h_ref, i_spread = ref
+        limit = max(self.merge_intensity_factor * i_ref, i_ref + MERGE_SPREADS * i_spread)
+        if not (i_ref > 0 and m.intensity > limit):
             return False
         _, _, bw, bh = m.bbox
         size = max(m.n_pixels / max(n_ref, 1.0), bw / max(w_ref, 1.0), bh / max(h_ref, 1.0))
@@ -427,16 +439,18 @@ class RoiTracker:
             )
         return m, pixels
 
-    def _consistent(self, m: Measurement, ref: tuple[float, float, float, float],
-                    margin: float) -> bool:
+    def _consistent(self, m: Measurement, ref: tuple[float, ...], margin: float) -> bool:
         """A recovered cluster must be near the last position, not merged, and hold at least
-        a quarter of the reference intensity."""
-        return (m.found and not self._is_merged(m, ref) and m.intensity >= 0.25 * ref[1]
+        ``RECOVER_MIN_FRACTION`` of the reference intensity and pixel count (not a noise
+        blob where the object was)."""
+        return (m.found and not self._is_merged(m, ref)
+                and m.intensity >= RECOVER_MIN_FRACTION * ref[1]
+                and m.n_pixels >= RECOVER_MIN_FRACTION * ref[0]
                 and not self._outside_last_box(m.x_px, m.y_px, margin))
 
     def _recover(
         self, frame_roi: np.ndarray, roi: Roi, first: Measurement,
-        ref: tuple[float, float, float, float], margin: float,
+        ref: tuple[float, ...], margin: float,
     ) -> Measurement | None:
         """Re-cluster inside the last clean cluster's footprint grown by ``margin`` (module
         docstring); None if no consistent cluster is found."""

@@ -203,6 +203,15 @@ LOCAL_MAX_SAMPLES = 400
 MIN_LOCAL_SAMPLES = 24
 """Fewer annulus samples than this (box at the frame edge) fall back to the whole frame."""
 
+PLANE_GAIN = 0.5
+"""The fitted background slopes are used only if they cut the region's robust spread below
+this fraction of a constant background's; otherwise the background is the median."""
+
+SMOOTH_NOISE_FACTOR = 0.375
+"""Noise sigma of the 3×3 binomial-smoothed image over that of white pixel noise:
+√(Σ w²) = (1 + 4 + 1)/16 for the kernel [1, 2, 1]/4 ⊗ [1, 2, 1]/4 (for reference; the
+tracker measures the smoothed image's sigma directly)."""
+
 
 @njit(cache=True, nogil=True, inline="always")
 def _row3(frame, r, c, cl, cr):  # pragma: no cover - numba
@@ -258,25 +267,35 @@ def _smooth_into(frame, tmp, out, mask, bg):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _take(frame, prefilter, r, c, n, raw_buf, det_buf):  # pragma: no cover - numba
+def _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux):  # pragma: no cover - numba
+    """Append sample (r, c): raw value, detection value, row, column and the difference to
+    the next pixel of the row (the previous one at the last column; NaN if none)."""
+    ny, nx = frame.shape
     v = float(frame[r, c])
     d = float(_smooth_at(frame, r, c)) if prefilter else float(np.float32(v))
     if math.isfinite(v) and math.isfinite(d):
         raw_buf[n] = v
         det_buf[n] = d
+        aux[n, 0] = r
+        aux[n, 1] = c
+        if nx > 1:
+            aux[n, 2] = float(frame[r, c + 1 if c < nx - 1 else c - 1]) - v
+        elif ny > 1:
+            aux[n, 2] = float(frame[r + 1 if r < ny - 1 else r - 1, c]) - v
+        else:
+            aux[n, 2] = np.nan
         return n + 1
     return n
 
 
 @njit(cache=True, nogil=True)
 def _annulus_sample(
-    frame, prefilter, r0, r1, c0, c1, outer, max_samples, raw_buf, det_buf
+    frame, prefilter, r0, r1, c0, c1, outer, max_samples, raw_buf, det_buf, aux
 ):  # pragma: no cover - numba
     """Finite pixels of the rectangular annulus between the inner rectangle rows r0..r1,
     cols c0..c1 (inclusive) and that rectangle grown by ``outer`` px, clipped to the frame,
     taken with a regular stride (every k-th in raster order) so that at most ``max_samples``
-    are kept. Copies the raw values into ``raw_buf`` and the detection-image values at the
-    same pixels into ``det_buf``; returns the count."""
+    are kept (see :func:`_take`); returns the count."""
     ny, nx = frame.shape
     orow0 = max(r0 - outer, 0)
     orow1 = min(r1 + outer, ny - 1)
@@ -302,18 +321,18 @@ def _annulus_sample(
         if has_inner and irow0 <= r and r <= irow1:
             for c in range(ocol0, icol0):
                 if left == 0:
-                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux)
                     left = stride
                 left -= 1
             for c in range(icol1 + 1, ocol1 + 1):
                 if left == 0:
-                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux)
                     left = stride
                 left -= 1
         else:
             for c in range(ocol0, ocol1 + 1):
                 if left == 0:
-                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux)
                     left = stride
                 left -= 1
         if n >= max_samples:
@@ -335,25 +354,117 @@ def _robust(buf, n):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _clipped_std(x, n, clip):  # pragma: no cover - numba
+    """Std of the finite ``x[:n]`` within ``clip`` robust sigmas of their median (NaN if
+    fewer than 2)."""
+    m = 0
+    s = np.empty(n)
+    for i in range(n):
+        if math.isfinite(x[i]):
+            s[m] = x[i]
+            m += 1
+    if m < 2:
+        return np.nan
+    med, sig = _robust(s, m)
+    lim = clip * max(sig, 1e-12)
+    k = 0
+    acc = 0.0
+    acc2 = 0.0
+    for i in range(m):
+        if abs(s[i] - med) <= lim:
+            acc += s[i]
+            acc2 += s[i] * s[i]
+            k += 1
+    if k < 2:
+        return sig
+    mean = acc / k
+    return math.sqrt(max(acc2 / k - mean * mean, 0.0))
+
+
+@njit(cache=True, nogil=True)
+def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
+    """Robust plane ``b0 + sx·(c − cc) + sy·(r − rc)`` through the raw samples into
+    ``plane = [b0, sx, sy, rc, cc]``: least squares over the samples within 4 sigma of the
+    current model, twice, starting from their median; a constant (the median) when the
+    samples do not span two dimensions."""
+    rc = 0.0
+    cc = 0.0
+    for i in range(n):
+        rc += aux[i, 0]
+        cc += aux[i, 1]
+    rc /= n
+    cc /= n
+    plane[0] = np.median(raw[:n].copy())
+    plane[1] = 0.0
+    plane[2] = 0.0
+    plane[3] = rc
+    plane[4] = cc
+    lim = 4.0 * max(sigma, 0.5)
+    for _ in range(2):
+        s1 = sx = sy = sxx = syy = sxy = sv = sxv = syv = 0.0
+        for i in range(n):
+            x = aux[i, 1] - cc
+            y = aux[i, 0] - rc
+            model = plane[0] + plane[1] * x + plane[2] * y
+            if abs(raw[i] - model) > lim:
+                continue
+            v = raw[i]
+            s1 += 1.0
+            sx += x
+            sy += y
+            sxx += x * x
+            syy += y * y
+            sxy += x * y
+            sv += v
+            sxv += x * v
+            syv += y * v
+        if s1 < 3:
+            return
+        # solve [[s1, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]] p = [sv, sxv, syv] (Cramer)
+        det = (s1 * (sxx * syy - sxy * sxy) - sx * (sx * syy - sxy * sy)
+               + sy * (sx * sxy - sxx * sy))
+        scale = s1 * (sxx + 1.0) * (syy + 1.0)
+        if abs(det) <= 1e-9 * scale:
+            plane[0] = sv / s1  # degenerate (one row or column): a constant
+            plane[1] = 0.0
+            plane[2] = 0.0
+            continue
+        plane[0] = (sv * (sxx * syy - sxy * sxy) - sx * (sxv * syy - sxy * syv)
+                    + sy * (sxv * sxy - sxx * syv)) / det
+        plane[1] = (s1 * (sxv * syy - sxy * syv) - sv * (sx * syy - sxy * sy)
+                    + sy * (sx * syv - sxv * sy)) / det
+        plane[2] = (s1 * (sxx * syv - sxv * sxy) - sx * (sx * syv - sxv * sy)
+                    + sv * (sx * sxy - sxx * sy)) / det
+
+
+@njit(cache=True, nogil=True)
 def _local_stats(
-    frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf, det_buf
+    frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf,
+    det_buf, aux, plane,
 ):  # pragma: no cover - numba
-    """Local background statistics: (raw median, det median, det sigma, n, region).
+    """Local background of the region around the object: (median of the detection image's
+    residual from the plane, detection-image sigma, raw pixel sigma, n, region); the plane
+    ``[b0, sx, sy, rc, cc]`` is written into ``plane``.
 
     region 1: annulus around the box (rows r0..r1, cols c0..c1) from ``gap`` to
     ``gap + width`` px; region 2: the frame border ``border`` px wide (no box); region 0: the
     whole frame's strided grid (annulus too small, e.g. at the frame edge).
+
+    The detection image's median and sigma (1.4826·MAD, std if the MAD is 0) are those of
+    its residuals from the plane, so a background gradient does not inflate the sigma. The
+    raw pixel noise (reported only) comes from the differences of horizontally neighbouring
+    pixels (clipped std / √2).
     """
     ny, nx = frame.shape
     n = 0
     region = 0
     if has_box:
         n = _annulus_sample(frame, prefilter, r0 - gap, r1 + gap, c0 - gap, c1 + gap, width,
-                            max_samples, raw_buf, det_buf)
+                            max_samples, raw_buf, det_buf, aux)
         region = 1
     elif ny > 2 * border and nx > 2 * border:
         n = _annulus_sample(frame, prefilter, border, ny - 1 - border, border, nx - 1 - border,
-                            border, max_samples, raw_buf, det_buf)
+                            border, max_samples, raw_buf, det_buf, aux)
         region = 2
     if n < MIN_LOCAL_SAMPLES:
         region = 0
@@ -364,12 +475,36 @@ def _local_stats(
         for r in range(sy // 2, ny, sy):
             for c in range(sx // 2, nx, sx):
                 if n < max_samples:
-                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf)
+                    n = _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux)
+    plane[:] = 0.0
     if n == 0:
+        plane[0] = np.nan
         return np.nan, np.nan, np.nan, 0, region
-    bg = np.median(raw_buf[:n].copy())
-    med, sigma = _robust(det_buf, n)
-    return bg, med, sigma, n, region
+    sigma_raw = _clipped_std(aux[:, 2], n, 5.0) / math.sqrt(2.0)
+    if not math.isfinite(sigma_raw):  # a single pixel
+        sigma_raw = 0.0
+    _fit_plane(raw_buf, aux, n, sigma_raw, plane)
+    # keep the slopes only if they explain the region clearly better than a constant (a ramp,
+    # not a neighbour's glow on one side), and take the level robustly (median residual)
+    flat = raw_buf[:n] - np.median(raw_buf[:n].copy())
+    tilt = np.empty(n)
+    for i in range(n):
+        tilt[i] = raw_buf[i] - (plane[0] + plane[1] * (aux[i, 1] - plane[4])
+                                + plane[2] * (aux[i, 0] - plane[3]))
+    _, s_flat = _robust(flat, n)
+    med_tilt, s_tilt = _robust(tilt, n)
+    if s_tilt < PLANE_GAIN * s_flat:
+        plane[0] += med_tilt
+    else:
+        plane[0] = np.median(raw_buf[:n].copy())
+        plane[1] = 0.0
+        plane[2] = 0.0
+    resid = np.empty(n)
+    for i in range(n):  # detection values relative to the plane
+        model = plane[0] + plane[1] * (aux[i, 1] - plane[4]) + plane[2] * (aux[i, 0] - plane[3])
+        resid[i] = det_buf[i] - model
+    med, sigma_det = _robust(resid, n)
+    return med, sigma_det, sigma_raw, n, region
 
 
 @dataclass(frozen=True, slots=True)
@@ -377,12 +512,15 @@ class LocalStats:
     """Local background statistics (ADU).
 
     Attributes:
-        background: median of the raw pixels of the region.
-        median, sigma: median and robust sigma of the *detection image* over the region (the
-            smoothed image when pre-filtered, else the raw frame).
+        background: the background plane's value at the region's centre (``row_px, col_px``).
+        slope_x, slope_y: the plane's slopes along columns and rows, ADU/px.
+        median: median of the detection image over the region, relative to the plane.
+        sigma: robust noise sigma of the detection image's residuals from the plane.
+        noise_sigma: raw pixel noise sigma (from neighbour differences).
         n_samples: number of pixels sampled.
         region: ``"annulus"`` (around the given box), ``"border"`` (the frame's border) or
             ``"frame"`` (strided grid over the whole frame: the fallback).
+        row_px, col_px: the region samples' mean position (the plane's origin), px.
     """
 
     background: float
@@ -390,6 +528,16 @@ class LocalStats:
     sigma: float
     n_samples: int
     region: str
+    slope_x: float = 0.0
+    slope_y: float = 0.0
+    noise_sigma: float = math.nan
+    row_px: float = math.nan
+    col_px: float = math.nan
+
+    def plane_at(self, x_px: float, y_px: float) -> float:
+        """The background plane at ``(x_px, y_px)`` = (col, row), ADU."""
+        return (self.background + self.slope_x * (x_px - self.col_px)
+                + self.slope_y * (y_px - self.row_px))
 
 
 REGION_NAMES = ("frame", "annulus", "border")
@@ -437,8 +585,12 @@ def local_stats(
     has_box, r0, r1, c0, c1 = check_box(box)
     raw_buf = _buffer(max_samples)
     det_buf = np.empty_like(raw_buf)
-    bg, med, sigma, n, region = _local_stats(
-        frame, bool(prefilter), has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px),
-        int(max_samples), raw_buf, det_buf,
+    aux = np.empty((raw_buf.shape[0], 3))
+    plane = np.empty(5)
+    med, sigma, sigma_raw, n, region = _local_stats(
+        frame, bool(prefilter), has_box, r0, r1, c0, c1, int(gap_px), int(width_px),
+        int(border_px), int(max_samples), raw_buf, det_buf, aux, plane,
     )
-    return LocalStats(float(bg), float(med), float(sigma), int(n), REGION_NAMES[region])
+    b0, sx, sy, rc, cc = plane.tolist()
+    return LocalStats(float(b0), float(med), float(sigma), int(n), REGION_NAMES[region],
+                      sx, sy, float(sigma_raw), rc, cc)
