@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 from collections import deque
 from dataclasses import dataclass
 from enum import IntFlag, StrEnum
@@ -351,8 +352,9 @@ class RoiTracker:
         self._last_box: tuple[int, int, int, int] | None = None  # sensor px
         self._history: deque[tuple[int, float, int, int]] = deque(maxlen=history_frames)
         self._steps: deque[float] = deque(maxlen=history_frames)
-        # last clean cluster: sensor (row, col) of its pixels
-        self._footprint: np.ndarray | None = None
+        # last clean cluster: its flat pixel indices, that frame's origin and width
+        self._footprint: tuple[np.ndarray, tuple[int, int], int] | None = None
+        self._ref: tuple[float, float, float, float, float] | None = None
 
     @property
     def last_position_um(self) -> tuple[float, float] | None:
@@ -372,6 +374,7 @@ class RoiTracker:
         (rel. stagnation point) with an empty history."""
         self._last_box = None
         self._footprint = None
+        self._ref = None
         self._history.clear()
         self._steps.clear()
         if position_um is None:
@@ -386,13 +389,16 @@ class RoiTracker:
     def _reference(self) -> tuple[float, float, float, float, float]:
         """Medians of (pixel count, intensity, width, height) over the history, and the
         intensity's robust spread (1.4826·MAD)."""
-        h = np.asarray(self._history, dtype=np.float64)
-        n, intensity, w, hh = np.median(h, axis=0)
-        spread = 1.4826 * float(np.median(np.abs(h[:, 1] - intensity)))
-        return float(n), float(intensity), float(w), float(hh), spread
+        if self._ref is None:  # cached until the history changes (≤ 20 values: plain Python)
+            cols = list(zip(*self._history, strict=True))
+            n, intensity, w, hh = (statistics.median(c) for c in cols)
+            spread = 1.4826 * statistics.median(abs(v - intensity) for v in cols[1])
+            self._ref = (float(n), float(intensity), float(w), float(hh), float(spread))
+        return self._ref
 
     def _rms_step_px(self) -> float:
-        return math.sqrt(float(np.mean(np.square(self._steps)))) if self._steps else 0.0
+        steps = self._steps
+        return math.sqrt(sum(v * v for v in steps) / len(steps)) if steps else 0.0
 
     def _margin_px(self) -> float:
         return max(self.jump_margin_px, 4.0 * self._rms_step_px())
@@ -457,7 +463,10 @@ class RoiTracker:
         if self._footprint is None or self._last_px is None:
             return None
         d = max(1, int(math.ceil(2.0 * self._rms_step_px())))
-        rows, cols = self._footprint[:, 0], self._footprint[:, 1]
+        flat, (fx0, fy0), fnx = self._footprint
+        rows, cols = np.divmod(flat, fnx)
+        rows += fy0
+        cols += fx0
         r0 = max(int(rows.min()) - d, roi.y0)
         r1 = min(int(rows.max()) + d, roi.y0 + roi.h - 1)
         c0 = max(int(cols.min()) - d, roi.x0)
@@ -552,9 +561,10 @@ class RoiTracker:
                 if not flags:
                     self._last_box = m.bbox
                     self._history.append((m.n_pixels, m.intensity, m.bbox[2], m.bbox[3]))
+                    self._ref = None
                     if self.identity_check and self.recover:
-                        r, c = np.divmod(pixels, frame_roi.shape[1])
-                        self._footprint = np.stack([r + y0, c + x0], axis=1)
+                        # flat indices in this ROI frame (converted only when recovering)
+                        self._footprint = (pixels.copy(), (x0, y0), frame_roi.shape[1])
         next_roi = None
         if self.policy is not None:
             if status is TrackStatus.OK:
