@@ -545,12 +545,12 @@ def _track_local(
 ):  # pragma: no cover - numba
     """Local background + detection image + threshold + cluster + moments, one dispatch.
 
-    ``resid`` (float32) receives the frame minus the background plane (the fitted local plane
-    for the automatic threshold; a constant — ``bg_in`` or the local median — when a
-    threshold or background is given); ``det`` (float32) its 3×3 binomial smoothing, NaN
-    where ``resid <= 0`` (prefilter). Clustering runs on ``det`` (or ``resid`` without the
-    prefilter), the moments on ``resid`` with background 0. ``thr_in``/``bg_in`` NaN mean
-    automatic/estimated; a given ``thr_in`` is absolute (ADU).
+    With a sloped background plane, ``resid`` (float32) receives the frame minus the plane and
+    ``det`` (float32) its 3×3 binomial smoothing, NaN where ``resid <= 0`` (prefilter);
+    clustering runs on ``det`` (or ``resid`` without the prefilter), the moments on ``resid``
+    with background 0. With a constant background ``b0`` (no slope, a given threshold or
+    background) the same is done on the frame itself against ``threshold + b0``.
+    ``thr_in``/``bg_in`` NaN mean automatic/estimated; a given ``thr_in`` is absolute (ADU).
     """
     ny, nx = frame.shape
     med, sigma, sigma_raw, ns, region = _local_stats(
@@ -577,19 +577,31 @@ def _track_local(
             thr = np.median(det_buf[:ns] - b0) + k_sigma * sigma
         else:
             thr = thr_in - b0
-    for r in range(ny):
-        off = b0 + sy * (r - rc) - sx * cc
-        for c in range(nx):
-            resid[r, c] = float(frame[r, c]) - (off + sx * c)
-    if prefilter:
-        _smooth_into(resid, fbuf, det, True, 0.0)
-        n, _, _ = _grow(det, thr, start_y, start_x, half, min_density, max_tries, max_r2,
-                        stamp, gen, ibuf, fbuf)
-    else:
-        n, _, _ = _grow(resid, thr, start_y, start_x, half, min_density, max_tries, max_r2,
-                        stamp, gen, ibuf, fbuf)
     npx = ny * nx
-    _measure(resid, ibuf[npx : 2 * npx], n, 0.0, res)
+    if sx == 0.0 and sy == 0.0:
+        # a constant background: work on the frame itself (no residual pass)
+        thr_abs = thr + b0
+        if prefilter:
+            _smooth_into(frame, fbuf, det, True, b0)
+            n, _, _ = _grow(det, thr_abs, start_y, start_x, half, min_density, max_tries,
+                            max_r2, stamp, gen, ibuf, fbuf)
+        else:
+            n, _, _ = _grow(frame, thr_abs, start_y, start_x, half, min_density, max_tries,
+                            max_r2, stamp, gen, ibuf, fbuf)
+        _measure(frame, ibuf[npx : 2 * npx], n, b0, res)
+    else:
+        for r in range(ny):
+            off = b0 + sy * (r - rc) - sx * cc
+            for c in range(nx):
+                resid[r, c] = float(frame[r, c]) - (off + sx * c)
+        if prefilter:
+            _smooth_into(resid, fbuf, det, True, 0.0)
+            n, _, _ = _grow(det, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                            stamp, gen, ibuf, fbuf)
+        else:
+            n, _, _ = _grow(resid, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                            stamp, gen, ibuf, fbuf)
+        _measure(resid, ibuf[npx : 2 * npx], n, 0.0, res)
     extra[0] = thr
     extra[1] = med
     extra[2] = sigma
