@@ -9,15 +9,21 @@ stagnation point ``(xs_px, ys_px)``::
 Centroid weights are the background-subtracted pixel values clipped at 0 (``max(v - b, 0)``);
 if they sum to 0 the centroid falls back to the unweighted mean of the cluster pixels. The
 total intensity is the unclipped sum of ``v - b`` over the cluster (ADU). The background ``b``
-(ADU) is passed in, or estimated as the median of the non-bright pixels of a sparse strided
-sample of the frame (≤ 256 pixels, see :mod:`ekstretch.tracking.threshold`), so its cost does
-not grow with the frame size.
+(ADU) is passed in, or estimated: by :func:`track_frame` as the median of the non-bright
+pixels of a sparse strided sample of the frame (≤ 256 pixels, see
+:mod:`ekstretch.tracking.threshold`), by :func:`track_frame_local` (the default tracker) as
+the median of an annulus around the object or of the frame's border.
 
-Projected extensions are ``(max - min + 1 px) * pixel_um`` of the cluster pixel coordinates
-along x and y. The principal axis comes from the intensity-weighted second moments;
-``angle_rad`` is measured from +x towards +y (image rows, i.e. clockwise on screen), in
-(-π/2, π/2]. ``length_major_um``/``length_minor_um`` are the projected extents
-(max - min + 1 px) of the pixel centres along the principal axes, and
+``extension_x_um`` is the distance between the two ends of the cluster's x profile (the
+background-subtracted intensity summed over the cluster's rows, per column), each end where
+the profile falls to half of its level at that end (the maximum over the ``END_WINDOW_PX``
+outermost columns), interpolated to sub-pixel; for a uniformly dyed line blurred by the PSF
+this is the line's length, not inflated by the PSF tails above threshold. ``extent_x_um`` is
+the pixel span ``(max - min + 1 px) * pixel_um`` of the cluster's columns and
+``extension_y_um`` the same span of its rows. The principal axis comes from the
+intensity-weighted second moments; ``angle_rad`` is measured from +x towards +y (image rows,
+i.e. clockwise on screen), in (-π/2, π/2]. ``length_major_um``/``length_minor_um`` are the
+projected extents (max - min + 1 px) of the pixel centres along the principal axes, and
 ``sigma_major_um``/``sigma_minor_um`` the weighted rms sizes along them.
 """
 
@@ -41,9 +47,19 @@ from ekstretch.tracking.cluster import (
     check_start,
     workspace_for,
 )
-from ekstretch.tracking.threshold import _background_below
+from ekstretch.tracking.threshold import (
+    DEFAULT_ANNULUS_GAP_PX,
+    DEFAULT_ANNULUS_WIDTH_PX,
+    DEFAULT_BORDER_PX,
+    DEFAULT_DETECT_K_SIGMA,
+    LOCAL_MAX_SAMPLES,
+    _background_below,
+    _local_stats,
+    _smooth_into,
+    check_box,
+)
 
-__all__ = ["Measurement", "measure_cluster", "track_frame"]
+__all__ = ["Measurement", "measure_cluster", "track_frame", "track_frame_local"]
 
 # layout of the kernel result vector
 _N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG, _XL, _XR = range(16)
@@ -75,6 +91,8 @@ class Measurement:
         threshold: brightness threshold used, ADU.
         touches_edge: True if the cluster touches the frame border.
         extent_x_um: columns spanned by the cluster × pixel, µm (includes the PSF tails).
+        noise_sigma: robust noise sigma of the detection image around the object, ADU (NaN
+            when the threshold was not automatic-local, i.e. from :func:`track_frame`).
     """
 
     found: bool
@@ -96,9 +114,13 @@ class Measurement:
     threshold: float
     touches_edge: bool
     extent_x_um: float = math.nan
+    noise_sigma: float = math.nan
 
     @classmethod
-    def empty(cls, background: float = math.nan, threshold: float = math.nan) -> Measurement:
+    def empty(
+        cls, background: float = math.nan, threshold: float = math.nan,
+        noise_sigma: float = math.nan,
+    ) -> Measurement:
         """The "no object" measurement."""
         nan = math.nan
         return cls(
@@ -120,6 +142,8 @@ class Measurement:
             float(background),
             float(threshold),
             False,
+            nan,
+            float(noise_sigma),
         )
 
 
@@ -322,10 +346,11 @@ def _to_measurement(
     stagnation_xy: tuple[float, float],
     pixel_um: float,
     threshold: float,
+    noise_sigma: float = math.nan,
 ) -> Measurement:
     n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg, xl, xr = res.tolist()
     if n == 0:
-        return Measurement.empty(bg, threshold)
+        return Measurement.empty(bg, threshold, noise_sigma)
     xs, ys = stagnation_xy
     r0, r1, c0, c1 = int(r0), int(r1), int(c0), int(c1)
     ny, nx = shape
@@ -349,6 +374,7 @@ def _to_measurement(
         threshold,
         r0 == 0 or c0 == 0 or r1 == ny - 1 or c1 == nx - 1,
         (c1 - c0 + 1) * pixel_um,
+        noise_sigma,
     )
 
 
@@ -502,3 +528,201 @@ def track_frame(
         buf.tbuf,
     )
     return _to_measurement(buf.res, frame.shape, (xs, ys), pixel_um, threshold)
+
+
+# --------------------------------------------------------------------------------------------
+# the default tracker: local background, smoothed detection image, automatic threshold
+# --------------------------------------------------------------------------------------------
+
+_EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), raw sigma
+
+
+@njit(cache=True, nogil=True)
+def _track_local(
+    frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
+    border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,
+    max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
+):  # pragma: no cover - numba
+    """Local background + detection image + threshold + cluster + moments, one dispatch.
+
+    With a sloped background plane, ``resid`` (float32) receives the frame minus the plane and
+    ``det`` (float32) its 3×3 binomial smoothing, NaN where ``resid <= 0`` (prefilter);
+    clustering runs on ``det`` (or ``resid`` without the prefilter), the moments on ``resid``
+    with background 0. With a constant background ``b0`` (no slope, a given threshold or
+    background) the same is done on the frame itself against ``threshold + b0``.
+    ``thr_in``/``bg_in`` NaN mean automatic/estimated; a given ``thr_in`` is absolute (ADU).
+    """
+    ny, nx = frame.shape
+    med, sigma, sigma_raw, ns, region = _local_stats(
+        frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf,
+        det_buf, aux, plane,
+    )
+    b0 = plane[0]
+    sx = plane[1]
+    sy = plane[2]
+    rc = plane[3]
+    cc = plane[4]
+    if ns == 0:
+        b0 = bg_in if math.isfinite(bg_in) else 0.0
+        sx = 0.0
+        sy = 0.0
+        thr = thr_in - b0 if math.isfinite(thr_in) or math.isinf(thr_in) else np.inf
+    elif math.isnan(thr_in) and math.isnan(bg_in):
+        thr = med + k_sigma * sigma
+    else:  # a constant background
+        b0 = bg_in if not math.isnan(bg_in) else np.median(raw_buf[:ns].copy())
+        sx = 0.0
+        sy = 0.0
+        if math.isnan(thr_in):
+            thr = np.median(det_buf[:ns] - b0) + k_sigma * sigma
+        else:
+            thr = thr_in - b0
+    npx = ny * nx
+    if sx == 0.0 and sy == 0.0:
+        # a constant background: work on the frame itself (no residual pass)
+        thr_abs = thr + b0
+        if prefilter:
+            _smooth_into(frame, fbuf, det, True, b0)
+            n, _, _ = _grow(det, thr_abs, start_y, start_x, half, min_density, max_tries,
+                            max_r2, stamp, gen, ibuf, fbuf)
+        else:
+            n, _, _ = _grow(frame, thr_abs, start_y, start_x, half, min_density, max_tries,
+                            max_r2, stamp, gen, ibuf, fbuf)
+        _measure(frame, ibuf[npx : 2 * npx], n, b0, res)
+    else:
+        for r in range(ny):
+            off = b0 + sy * (r - rc) - sx * cc
+            for c in range(nx):
+                resid[r, c] = float(frame[r, c]) - (off + sx * c)
+        if prefilter:
+            _smooth_into(resid, fbuf, det, True, 0.0)
+            n, _, _ = _grow(det, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                            stamp, gen, ibuf, fbuf)
+        else:
+            n, _, _ = _grow(resid, thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                            stamp, gen, ibuf, fbuf)
+        _measure(resid, ibuf[npx : 2 * npx], n, 0.0, res)
+    extra[0] = thr
+    extra[1] = med
+    extra[2] = sigma
+    extra[3] = ns
+    extra[4] = region
+    extra[5] = b0
+    extra[6] = sx
+    extra[7] = sy
+    extra[8] = rc
+    extra[9] = cc
+    extra[10] = sigma_raw
+
+
+class _LocalBuffers:
+    """Per-thread buffers of :func:`track_frame_local`."""
+
+    def __init__(self) -> None:
+        self.res = np.empty(_NRES, dtype=np.float64)
+        self.extra = np.empty(_EXTRA, dtype=np.float64)
+        self.raw = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
+        self.det = np.empty(LOCAL_MAX_SAMPLES, dtype=np.float64)
+        self.aux = np.empty((LOCAL_MAX_SAMPLES, 3), dtype=np.float64)
+        self.plane = np.empty(5, dtype=np.float64)
+
+
+def _local_buffers_for_thread() -> _LocalBuffers:
+    buf: _LocalBuffers | None = getattr(_tls, "local_buffers", None)
+    if buf is None:
+        buf = _tls.local_buffers = _LocalBuffers()
+    return buf
+
+
+def track_frame_local(
+    frame: np.ndarray,
+    stagnation_px: tuple[float, float],
+    pixel_um: float,
+    threshold: float | None = None,
+    neighborhood: int = DEFAULT_NEIGHBORHOOD,
+    min_density: int = DEFAULT_MIN_DENSITY,
+    *,
+    k_sigma: float = DEFAULT_DETECT_K_SIGMA,
+    prefilter: bool = True,
+    box: tuple[int, int, int, int] | None = None,
+    start_px: tuple[float, float] | None = None,
+    background: float | None = None,
+    max_start_tries: int = DEFAULT_MAX_START_TRIES,
+    max_start_radius_px: float | None = None,
+    gap_px: int = DEFAULT_ANNULUS_GAP_PX,
+    width_px: int = DEFAULT_ANNULUS_WIDTH_PX,
+    border_px: int = DEFAULT_BORDER_PX,
+    workspace: ClusterWorkspace | None = None,
+) -> Measurement:
+    """One frame with a *local* background and threshold (the default tracker, numba).
+
+    1. Detection image: the frame smoothed by a 3×3 binomial kernel ([1, 2, 1]/4 along rows
+       and columns; ``prefilter=True``), or the raw frame.
+    2. Local background from the pixels around the object: the rectangular annulus
+       ``gap_px … gap_px + width_px`` outside ``box`` (the last frame's bounding box), or the
+       frame's border (``border_px`` wide) without a box; see
+       :func:`ekstretch.tracking.threshold.local_stats`. The background ``b(x, y)`` is a plane
+       fitted robustly to the raw pixels there (a constant — ``background``, or their median
+       — when ``threshold`` or ``background`` is given); the detection image's noise sigma is
+       the robust sigma of its residuals from that plane (a gradient does not inflate it).
+    3. Threshold, relative to ``b``: the detection image's median residual there +
+       ``k_sigma`` · its sigma (or the given absolute ``threshold``). With the prefilter,
+       pixels whose raw value is not above ``b`` are never bright (a hot pixel spread over
+       3×3 by the smoothing has no density).
+    4. The paper's density clustering on the detection image from ``start_px``; centroid,
+       intensity and extensions from the **raw** pixels of the cluster minus ``b``
+       (see :func:`measure_cluster`).
+
+    Returns:
+        The :class:`Measurement`; ``background`` and ``threshold`` are the plane and the
+        threshold at the centroid (at the start point if no object), ADU; ``noise_sigma`` is
+        the detection image's local sigma.
+
+    Raises:
+        TypeError, ValueError: on bad input.
+    """
+    frame = check_frame(frame)
+    xs, ys = check_start(stagnation_px, "stagnation_px")
+    sx, sy = (xs, ys) if start_px is None else check_start(start_px, "start_px")
+    pixel_um = _check_pixel_um(pixel_um)
+    if threshold is None:
+        thr_in = math.nan
+    else:
+        thr_in = float(threshold)
+        if math.isnan(thr_in):
+            raise ValueError("threshold must be a number (ADU), got NaN")
+    if not (math.isfinite(k_sigma) and k_sigma >= 0):
+        raise ValueError(f"k_sigma must be a finite number >= 0, got {k_sigma!r}")
+    if background is None:
+        bg_in = math.nan
+    else:
+        bg_in = float(background)
+        if not math.isfinite(bg_in):
+            raise ValueError(f"background must be finite (ADU), got {background!r}")
+    for name, v in (("gap_px", gap_px), ("width_px", width_px), ("border_px", border_px)):
+        if not isinstance(v, int | np.integer) or v < (0 if name == "gap_px" else 1):
+            raise ValueError(f"{name} must be a non-negative integer (px), got {v!r}")
+    has_box, r0, r1, c0, c1 = check_box(box)
+    half, max_r2 = check_cluster_params(
+        neighborhood, min_density, max_start_tries, max_start_radius_px
+    )
+    ws = workspace_for(frame.shape) if workspace is None else workspace
+    if ws.shape != frame.shape:
+        raise ValueError(f"workspace is for shape {ws.shape}, frame has shape {frame.shape}")
+    ws.reserve(2 * half + 1)
+    buf = _local_buffers_for_thread()
+    _track_local(
+        frame, ws.resid_image(), ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in,
+        has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
+        buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, int(min_density),
+        int(max_start_tries), max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, buf.res,
+        buf.extra,
+    )  # fmt: skip
+    thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()
+    res = buf.res
+    at_x, at_y = (res[_CX], res[_CY]) if res[_N] > 0 else (sx, sy)
+    bg = b0 + slope_x * (at_x - cc) + slope_y * (at_y - rc)
+    if not math.isfinite(bg):
+        bg = b0
+    res[_BG] = bg  # the plane at the object (the moments were taken relative to the plane)
+    return _to_measurement(res, frame.shape, (xs, ys), pixel_um, thr + bg, sigma)
