@@ -59,6 +59,13 @@ def common_fields(run: RunData) -> dict[str, Any]:
     else:
         out.update(stop_reason="killed", error="the run has no stop record (killed?)",
                    frames=int(len(run.frames)))
+    if "track_flags" in run.frames:
+        fl = run.frames["track_flags"].astype(str)
+        st = run.frames["track_status"].astype(str)
+        out.update(frames_merged=int(fl.str.contains("merged").sum()),
+                   frames_jumped=int(fl.str.contains("jumped").sum()),
+                   frames_recovered=int(fl.str.contains("recovered").sum()),
+                   frames_lost_merged=int((st == "lost_merged").sum()))
     ctl = run.of_kind("control")
     out.update(controls=len(ctl), controls_refused=sum(1 for d in ctl if not d.get("accepted")))
     cp = run.frames["control_path_us"].to_numpy(float) if "control_path_us" in run.frames \

@@ -38,6 +38,7 @@ FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
     "state": ("str", None),
     "found": ("bool", None),
     "track_status": ("str", None),
+    "track_flags": ("str", None),
     "x_um": ("float64", "um"),
     "y_um": ("float64", "um"),
     "extension_um": ("float64", "um"),
@@ -61,8 +62,9 @@ FRAME_COLUMNS: dict[str, tuple[str, str | None]] = {
 exposure, ``t_available_s`` when it reached the host, ``t_written_s`` when its voltages were
 written (on the run's clock). ``state`` is the protocol state the
 frame was taken in (its decision may move to the next state; V1_V/V2_V are the voltages that
-decision wrote). ``true_*`` hold the twin's ground truth of the object nearest to the
-measurement (−1 / NaN on hardware)."""
+decision wrote). ``track_flags`` is the tracker's identity check
+("merged", "jumped", "recovered", joined by "|"; "" when clean). ``true_*`` hold the twin's
+ground truth of the object nearest to the measurement (−1 / NaN on hardware)."""
 
 
 def json_safe(value: Any) -> Any:

@@ -116,4 +116,4 @@ class Follower:
             self.roi_request = res.next_roi.as_tuple()
         usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
         return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
-                           status=res.status.value, measurement=res)
+                           status=res.status.value, measurement=res, flags=res.flags.names)
