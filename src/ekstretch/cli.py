@@ -8,6 +8,7 @@ from ekstretch import __version__
 from ekstretch.commands.analyze import analyze, report
 from ekstretch.commands.bench import bench
 from ekstretch.commands.calibrate import calibrate
+from ekstretch.commands.classify import classify
 from ekstretch.commands.config_show import config
 from ekstretch.commands.hardware import hardware
 from ekstretch.commands.simulate import simulate
@@ -41,6 +42,7 @@ main.add_command(tune)
 main.add_command(analyze)
 main.add_command(report)
 main.add_command(view)
+main.add_command(classify)
 
 if __name__ == "__main__":  # pragma: no cover
     main()
