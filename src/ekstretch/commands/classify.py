@@ -27,7 +27,8 @@ def classify(run_dir, as_json, fraction, model_path, replay_truth) -> None:
     and RUN_DIR/conformations.parquet. On a twin run with its truth, reports the accuracy."""
     from ekstretch.conformations.apply import ClassifyError, classify_run, summary_dict
     from ekstretch.conformations.model import ModelError, load_model
-    from ekstretch.conformations.twin import ReplayError, replay_truth as replay
+    from ekstretch.conformations.twin import ReplayError
+    from ekstretch.conformations.twin import replay_truth as replay
 
     t0 = time.perf_counter()
     try:
