@@ -90,11 +90,14 @@ def frame_profile(image: npt.ArrayLike, center_px: tuple[float, float],
     ok = sizes[lab[rr, cc]] >= 6
     if not ok.any():
         return np.zeros(0), 0
-    k = int(lab[rr[ok][np.argmin(d2[ok])], cc[ok][np.argmin(d2[ok])]])
-    comp = ndimage.binary_dilation(lab == k, iterations=3)
-    cols = np.flatnonzero(comp.any(axis=0))
-    a, b = int(cols[0]), int(cols[-1]) + 1
-    prof = (band[:, a:b] * comp[:, a:b]).sum(axis=0).astype(float)
+    j = int(np.argmin(np.where(ok, d2, np.inf)))
+    k = int(lab[rr[j], cc[j]])
+    sl_r, sl_c = ndimage.find_objects(lab, max_label=k)[k - 1]
+    pad = 3
+    ra, rb = max(sl_r.start - pad, 0), min(sl_r.stop + pad, band.shape[0])
+    a, b = max(sl_c.start - pad, 0), min(sl_c.stop + pad, w)
+    comp = ndimage.binary_dilation(lab[ra:rb, a:b] == k, iterations=pad)
+    prof = (band[ra:rb, a:b] * comp).sum(axis=0).astype(float)
     return prof, a
 
 

@@ -36,19 +36,26 @@ def _calibration(data: Path, preset: str):
     return cal
 
 
-def generate(data: Path, split: str | None = None, limit: int | None = None) -> None:
-    """Run the plan's missing runs into ``data``."""
+def generate(data: Path, split: str | None = None, limit: int | None = None,
+             reverse: bool = False) -> None:
+    """Run the plan's missing runs into ``data`` (in plan order, or ``reverse``d; a run another
+    live generator is writing — its ``generating.pid`` — is skipped)."""
+    import os
+
     from ekstretch.conformations.twin import generate_run
 
     data.mkdir(parents=True, exist_ok=True)
     plan = default_plan()
     write_plan(data / "plan.json", plan)
     done = 0
-    for spec in plan:
+    for spec in (reversed(plan) if reverse else plan):
         if split is not None and spec.split != split:
             continue
         out = data / spec.name
         if (out / "summary.json").exists():
+            continue
+        pid_file = out / "generating.pid"
+        if pid_file.exists() and _alive(int(pid_file.read_text() or 0)):
             continue
         if out.exists():  # an interrupted run: start it again
             import shutil
@@ -56,13 +63,28 @@ def generate(data: Path, split: str | None = None, limit: int | None = None) -> 
             shutil.rmtree(out)
         cal = _calibration(data, spec.preset)
         t0 = time.perf_counter()
+        out.mkdir(parents=True)
+        pid_file.write_text(str(os.getpid()))
         sm = generate_run(out, spec.preset, spec.seed, spec.duration_s, spec.stretch_V, cal,
                           spec.overrides)
+        pid_file.unlink()
         print(f"{spec.name}: {sm['molecules_recorded']} molecules, "
               f"{time.perf_counter() - t0:.1f} s", flush=True)
         done += 1
         if limit is not None and done >= limit:
             break
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,12 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--data", type=Path, required=True)
     g.add_argument("--split", choices=("train", "test", "perturb"), default=None)
     g.add_argument("--limit", type=int, default=None)
+    g.add_argument("--reverse", action="store_true", help="last runs of the plan first")
     f = sub.add_parser("fit", help="train the model on the plan's training runs")
     f.add_argument("--data", type=Path, required=True)
     f.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.what == "generate":
-        generate(args.data, args.split, args.limit)
+        generate(args.data, args.split, args.limit, args.reverse)
     else:
         from ekstretch.conformations.fit import fit_and_save
 

@@ -1,0 +1,135 @@
+"""The learned conformation classifier against the twin's truth, the rules, and optics changes.
+
+    python benchmarks/bench_conformations.py evaluate --data DIR [--model M.npz] [--json]
+    python benchmarks/bench_conformations.py timing --run RUN
+
+``evaluate`` (DIR made by ``python -m ekstretch.conformations.train generate --data DIR``):
+on the held-out test runs (seeds never trained on) the model and the rule-based image
+classifier (:func:`ekstretch.analysis.stretching.classify_conformation`) on the same frames —
+every labelled frame, the *moments* (first frames at 30/50/70 % of the true final extension,
+where docs/analysis.md measured the rules at 64.2 %), and per molecule (the label at the frame
+where the tracked extension first reaches 50 % of its final one); accuracy (exact and coarse),
+recall per class, confusion, Brier score and reliability. Then the transfer study: the same
+seeds (7000, 7001; T4, 50 V) re-run with the PSF width ±20 %, the background ×2 and the
+bleaching rate ×2, against the nominal runs of those seeds.
+
+``timing``: wall time of ``ekstretch classify RUN --json`` (in-process), with its output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ekstretch.conformations.features import feature_names
+from ekstretch.conformations.fit import (
+    LabelledSet,
+    combine,
+    evaluate_model,
+    full_proba,
+    metrics,
+    plan_runs,
+    run_set,
+)
+from ekstretch.conformations.labels import CLASSES
+from ekstretch.conformations.model import load_model
+
+
+def molecule_metrics(model: Any, s: LabelledSet, fraction: float = 0.5) -> dict[str, Any]:
+    """Per molecule: truth, model and rules at the first frame whose tracked extension reaches
+    ``fraction`` of the final one (the classify command's conformation moment)."""
+    col = feature_names().index("track_ext_over_final")
+    pred = np.array(CLASSES)[full_proba(model, s.X).argmax(axis=1)]
+    yt, yp, yr = [], [], []
+    for _, g in s.info.groupby(["run", "molecule_id"]):
+        idx = g.index.to_numpy()
+        hits = idx[s.X[idx, col] >= fraction]
+        if not hits.size:
+            continue
+        k = hits[0]
+        yt.append(s.y[k])
+        yp.append(pred[k])
+        yr.append(s.info["rule"].iloc[k])
+    return {"model": metrics(np.array(yt), np.array(yp)),
+            "rules": metrics(np.array(yt), np.array(yr))}
+
+
+def _brief(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: m.get(k) for k in ("n", "accuracy", "accuracy_coarse", "brier", "ece")}
+
+
+def evaluate(data: Path, model_path: Path | None) -> dict[str, Any]:
+    model = load_model(model_path)
+    test_runs = plan_runs(data, "test")
+    test = combine([run_set(r) for r in test_runs])
+    out: dict[str, Any] = {"model_sha256": model.card.get("sha256", "")[:16],
+                           "test_runs": [r.name for r in test_runs]}
+    ev = evaluate_model(model, test)
+    out["nominal"] = ev
+    out["nominal_molecules"] = molecule_metrics(model, test)
+    for preset in ("t4", "lambda"):
+        m = test.info["run"].str.contains(f"_{preset}_").to_numpy()
+        if m.any():
+            sub = test.subset(m)
+            e = evaluate_model(model, sub)
+            out[f"nominal_{preset}"] = {k: _brief(v) if isinstance(v, dict) else v
+                                        for k, v in e.items()}
+    # transfer: paired seeds
+    base_runs = [r for r in test_runs if "_s700" in r.name]
+    base = combine([run_set(r) for r in base_runs]) if base_runs else None
+    transfer: dict[str, Any] = {}
+    if base is not None:
+        e = evaluate_model(model, base)
+        transfer["nominal (seeds 7000-7001)"] = {k: _brief(v) if isinstance(v, dict) else v
+                                                 for k, v in e.items()}
+    plan = json.loads((data / "plan.json").read_text())
+    conds = sorted({r["condition"] for r in plan if r["split"] == "perturb"})
+    for cond in conds:
+        runs = plan_runs(data, "perturb", cond)
+        if not runs:
+            continue
+        s = combine([run_set(r) for r in runs])
+        e = evaluate_model(model, s)
+        transfer[cond] = {k: _brief(v) if isinstance(v, dict) else v for k, v in e.items()}
+        transfer[cond]["recall"] = e["frames"]["recall"]
+    out["transfer"] = transfer
+    return out
+
+
+def timing(run: Path) -> dict[str, Any]:
+    from click.testing import CliRunner
+
+    from ekstretch.commands.classify import classify
+
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(classify, [str(run), "--json"], catch_exceptions=False)
+    wall = time.perf_counter() - t0
+    if res.exit_code:
+        raise SystemExit(res.output)
+    out = json.loads(res.output)
+    out["bench_wall_s"] = wall
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    e = sub.add_parser("evaluate")
+    e.add_argument("--data", type=Path, required=True)
+    e.add_argument("--model", type=Path, default=None)
+    t = sub.add_parser("timing")
+    t.add_argument("--run", type=Path, required=True)
+    args = ap.parse_args(argv)
+    out = evaluate(args.data, args.model) if args.what == "evaluate" else timing(args.run)
+    print(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
