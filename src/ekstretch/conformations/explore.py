@@ -4,9 +4,9 @@ Each molecule is described by what it did, not by a class: its extension-time cu
 extension over the final one, on a common grid of times since field-on) and, optionally, the
 kymograph of its shape (the mirror-canonical normalised profile of
 :mod:`ekstretch.conformations.features`, averaged over the same time bins). The descriptors
-are standardised, projected by PCA (SVD) and grouped by k-means (k given, or the k in 2…6 of
-best silhouette). Pure functions of arrays (:func:`cluster_dynamics`) and a matplotlib figure
-(:func:`figure_dynamics`); :func:`run_dynamics` reads a run folder.
+are standardised, projected by PCA (SVD) and grouped by k-means (numpy, k-means++ starts; k
+given, or the k in 2…6 of best silhouette). Pure functions of arrays (:func:`cluster_dynamics`)
+and a matplotlib figure (:func:`figure_dynamics`); :func:`run_dynamics` reads a run folder.
 """
 
 from __future__ import annotations
@@ -51,6 +51,51 @@ def resample_curve(t_s: npt.ArrayLike, values: npt.ArrayLike, t_grid: npt.ArrayL
     return np.interp(np.asarray(t_grid, float), t[ok], v[ok])
 
 
+def kmeans(P: npt.ArrayLike, k: int, seed: int = 0, n_init: int = 10, n_iter: int = 100
+           ) -> np.ndarray:
+    """Lloyd's k-means with k-means++ starts (``n_init`` seeded restarts, the lowest
+    within-cluster sum of squares wins); returns the cluster of each row."""
+    X = np.asarray(P, float)
+    n = X.shape[0]
+    rng = np.random.default_rng(seed)
+    best, best_sse = np.zeros(n, int), np.inf
+    for _ in range(n_init):
+        cent = [X[rng.integers(n)]]
+        for _ in range(1, k):
+            d2 = np.min(((X[:, None, :] - np.array(cent)[None]) ** 2).sum(-1), axis=1)
+            cent.append(X[rng.choice(n, p=d2 / d2.sum())] if d2.sum() > 0 else X[rng.integers(n)])
+        C = np.array(cent)
+        lab = np.zeros(n, int)
+        for _ in range(n_iter):
+            lab_new = ((X[:, None, :] - C[None]) ** 2).sum(-1).argmin(axis=1)
+            if np.array_equal(lab_new, lab) and _ > 0:
+                break
+            lab = lab_new
+            C = np.array([X[lab == j].mean(axis=0) if np.any(lab == j) else C[j]
+                          for j in range(k)])
+        sse = float(((X - C[lab]) ** 2).sum())
+        if sse < best_sse:
+            best, best_sse = lab, sse
+    return best
+
+
+def silhouette(P: npt.ArrayLike, labels: npt.ArrayLike) -> float:
+    """Mean silhouette (Rousseeuw 1987) with Euclidean distances; 0 for singleton clusters."""
+    X = np.asarray(P, float)
+    lab = np.asarray(labels)
+    D = np.sqrt(((X[:, None, :] - X[None]) ** 2).sum(-1))
+    ks = np.unique(lab)
+    s = np.zeros(X.shape[0])
+    for i in range(X.shape[0]):
+        own = lab == lab[i]
+        if own.sum() <= 1:
+            continue
+        a = D[i, own].sum() / (own.sum() - 1)
+        b = min(D[i, lab == k].mean() for k in ks if k != lab[i])
+        s[i] = (b - a) / max(a, b) if max(a, b) > 0 else 0.0
+    return float(s.mean())
+
+
 def cluster_dynamics(curves: npt.ArrayLike, shapes: npt.ArrayLike | None = None,
                      k: int | None = None, seed: int = 0) -> DynamicsClusters:
     """PCA + k-means of molecules' dynamics.
@@ -61,9 +106,6 @@ def cluster_dynamics(curves: npt.ArrayLike, shapes: npt.ArrayLike | None = None,
         k: clusters; None → best silhouette for k = 2 … min(6, n − 1).
         seed: k-means seed.
     """
-    from sklearn.cluster import KMeans
-    from sklearn.metrics import silhouette_score
-
     c = np.asarray(curves, float)
     if c.ndim != 2 or c.shape[0] < 2:
         raise ValueError("curves must be (n >= 2, n_t)")
@@ -86,9 +128,8 @@ def cluster_dynamics(curves: npt.ArrayLike, shapes: npt.ArrayLike | None = None,
     best = None
     for kk in candidates:
         kk = int(min(kk, n))
-        km = KMeans(n_clusters=kk, n_init=10, random_state=seed).fit(P)
-        lab = km.labels_
-        sil = (float(silhouette_score(P, lab)) if 1 < len(set(lab)) < n else float("nan"))
+        lab = kmeans(P, kk, seed)
+        sil = silhouette(P, lab) if 1 < len(set(lab)) < n else float("nan")
         if best is None or (np.isfinite(sil) and not sil <= best[1]):
             best = (lab, sil, kk)
     lab, sil, kk = best

@@ -13,8 +13,10 @@ Per frame (pure functions on arrays):
    maximum), oriented so that the brighter half is on the left (the classes are mirror
    symmetric): the profile resampled to :data:`N_BINS` bins normalised by its mean, the
    positions (fraction of the extent) where the cumulative intensity reaches 5 … 95 %, peak /
-   median level, the extent in µm and / contour, and the 13 features and the label of the
-   rule-based :func:`ekstretch.analysis.stretching.classify_conformation`.
+   median level, the extent in µm and / contour, the contour stored at each end (the image
+   analogue of the truth rule's end excess: intensity fraction within 1–3 µm of a tip × the
+   contour − the window, / contour), and the features and the label of the rule-based
+   :func:`ekstretch.analysis.stretching.classify_conformation`.
 3. **time** (:func:`molecule_features`): the tracked extension over the molecule's final one
    (median of the last 1 s), its rate of change (per s, central difference over ±2 frames),
    time since field-on, total intensity over the molecule's median, and the mean of the
@@ -47,6 +49,10 @@ RULE_FEATURES = (
     "single_strand_level", "excess_left", "excess_middle", "excess_right",
     "excess_width_left_um", "excess_width_middle_um", "excess_width_right_um",
 )
+END_WINDOWS_UM = (1.0, 1.5, 2.0, 3.0)
+N_SCALARS = 8 + 2 * len(END_WINDOWS_UM) + 2
+N_CONTEXT = N_BINS + len(QUANTILES) + N_SCALARS
+"""Leading shape features that are also averaged over the neighbouring frames."""
 _SMOOTH_PX = 1.5
 # noise of a Gaussian-smoothed white field relative to the raw one: 1/(2 √π σ)
 _SMOOTH_NOISE = 1.0 / (2.0 * math.sqrt(math.pi) * _SMOOTH_PX)
@@ -108,17 +114,20 @@ def feature_names() -> list[str]:
              + ["peak_over_level", "end_peak_left", "end_peak_right", "mid_peak",
                 "support_um", "support_over_contour", "ext_over_contour",
                 "intensity_over_median"]
+             + [f"end_excess_{side}_{w:g}um" for side in ("left", "right")
+                for w in END_WINDOWS_UM]
+             + ["end_excess_max_1.5um", "end_excess_min_1.5um"]
              + [f"rule_{n}" for n in RULE_FEATURES]
              + [f"rule_is_{c}" for c in CLASSES])
     time = ["track_ext_over_final", "track_ext_rate_per_s", "t_since_on_s",
             "track_ext_over_contour", "frame_fraction"]
-    ctx = [f"ctx_{n}" for n in shape[: N_BINS + len(QUANTILES) + 8]]
+    ctx = [f"ctx_{n}" for n in shape[:N_CONTEXT]]
     return shape + time + ctx
 
 
 def _shape_vector(prof: np.ndarray, pixel_um: float, contour_um: float,
                   intensity_ref: float) -> np.ndarray:
-    n_shape = N_BINS + len(QUANTILES) + 8 + len(RULE_FEATURES) + len(CLASSES)
+    n_shape = N_CONTEXT + len(RULE_FEATURES) + len(CLASSES)
     out = np.full(n_shape, np.nan)
     p = np.clip(prof, 0.0, None)
     if p.size < 2 or not p.max() > 0:
@@ -163,9 +172,45 @@ def _shape_vector(prof: np.ndarray, pixel_um: float, contour_um: float,
                      support_um, support_um / contour_um, ext / contour_um,
                      total / intensity_ref if intensity_ref > 0 else np.nan]
     i += 8
+    ends = _end_excess(p, level, pixel_um, contour_um)
+    out[i: i + ends.size] = ends
+    i += ends.size
     out[i: i + len(RULE_FEATURES)] = rule
     i += len(RULE_FEATURES)
     out[i: i + len(CLASSES)] = onehot
+    return out
+
+
+def _end_excess(p: np.ndarray, level: float, pixel_um: float, contour_um: float) -> np.ndarray:
+    """Stored contour at each end, the image analogue of the truth rule's end excess: with the
+    tips at the outermost crossings of half the single-strand level, the intensity fraction
+    within ``w`` of a tip times the contour, minus ``w``, over the contour — per window of
+    :data:`END_WINDOWS_UM` and end, then the larger and smaller of the two at 1.5 µm."""
+    n = p.size
+    half = 0.5 * level
+    idx = np.flatnonzero(p >= half)
+    out = np.full(2 * len(END_WINDOWS_UM) + 2, np.nan)
+    if not idx.size or not p.sum() > 0:
+        return out
+    i, j = int(idx[0]), int(idx[-1])
+    left = 0.0 if i == 0 else (i - 0.5) + (half - p[i - 1]) / max(p[i] - p[i - 1], 1e-12)
+    right = float(n) if j == n - 1 else (j + 0.5) + (p[j] - half) / max(p[j] - p[j + 1], 1e-12)
+    cum0 = np.concatenate([[0.0], np.cumsum(p)])
+    pos = np.arange(n + 1, dtype=float)
+    total = float(cum0[-1])
+    vals = []
+    for a_side in (0, 1):
+        for w in END_WINDOWS_UM:
+            wp = w / pixel_um
+            if a_side == 0:
+                frac = np.interp(left + wp, pos, cum0) / total
+            else:
+                frac = (total - np.interp(right - wp, pos, cum0)) / total
+            vals.append((frac * contour_um - w) / contour_um)
+    out[: len(vals)] = vals
+    k = END_WINDOWS_UM.index(1.5)
+    a, b = vals[k], vals[len(END_WINDOWS_UM) + k]
+    out[-2:] = (max(a, b), min(a, b))
     return out
 
 
@@ -218,7 +263,7 @@ def molecule_features(mol: MoleculeInput, context: int = 2) -> np.ndarray:
     rate = (ext[k2] - ext[k0]) / dt / final
     time = np.column_stack([ext / final, rate, t - t[0], ext / mol.contour_um,
                             np.arange(n) / max(n - 1, 1)])
-    n_ctx = N_BINS + len(QUANTILES) + 8
+    n_ctx = N_CONTEXT
     ctx = np.empty((n, n_ctx))
     base = shape[:, :n_ctx]
     for k in range(n):
