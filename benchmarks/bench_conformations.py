@@ -10,8 +10,8 @@ every labelled frame, the *moments* (first frames at 30/50/70 % of the true fina
 where docs/analysis.md measured the rules at 64.2 %), and per molecule (the label at the frame
 where the tracked extension first reaches 50 % of its final one); accuracy (exact and coarse),
 recall per class, confusion, Brier score and reliability. Then the transfer study: the same
-seeds (7000, 7001; T4, 50 V) re-run with the PSF width ±20 %, the background ×2 and the
-bleaching rate ×2, against the nominal runs of those seeds.
+seed (7000, and 7001 for the narrower PSF; T4, 50 V) re-run with the PSF width ±20 %, the background ×2 and the
+bleaching rate ×2, against the nominal run of seed 7000.
 
 ``timing``: wall time of ``ekstretch classify RUN --json`` (in-process), with its output.
 """
@@ -80,13 +80,13 @@ def evaluate(data: Path, model_path: Path | None) -> dict[str, Any]:
             e = evaluate_model(model, sub)
             out[f"nominal_{preset}"] = {k: _brief(v) if isinstance(v, dict) else v
                                         for k, v in e.items()}
-    # transfer: paired seeds
-    base_runs = [r for r in test_runs if "_s700" in r.name]
+    # transfer: the same seed under changed optics
+    base_runs = [r for r in test_runs if r.name.endswith("_s7000")]
     base = combine([run_set(r) for r in base_runs]) if base_runs else None
     transfer: dict[str, Any] = {}
     if base is not None:
         e = evaluate_model(model, base)
-        transfer["nominal (seeds 7000-7001)"] = {k: _brief(v) if isinstance(v, dict) else v
+        transfer["nominal (seed 7000)"] = {k: _brief(v) if isinstance(v, dict) else v
                                                  for k, v in e.items()}
     plan = json.loads((data / "plan.json").read_text())
     conds = sorted({r["condition"] for r in plan if r["split"] == "perturb"})

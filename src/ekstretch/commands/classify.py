@@ -49,6 +49,8 @@ def classify(run_dir, as_json, fraction, model_path, replay_truth) -> None:
     if as_json:
         click.echo(json.dumps(out, indent=2, sort_keys=True))
         return
+    for w in out["warnings"]:
+        click.echo(f"warning: {w}", err=True)
     counts = ", ".join(f"{k} {v}" for k, v in sorted(out["conformation_counts"].items()))
     click.echo(f"{out['molecules_labelled']} molecules ({out['frames_labelled']} frames) "
                f"labelled in {out['wall_s']:.1f} s: {counts or 'none'}")

@@ -66,6 +66,7 @@ class RunLabels:
 
     molecules: list[MoleculeLabels] = field(default_factory=list)
     truth: dict[str, Any] | None = None
+    preset: str = ""
 
     def table(self) -> pd.DataFrame:
         """The per-run table (one row per molecule)."""
@@ -148,7 +149,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
     model = model or load_model()
     mp = run_dir / "molecules.parquet"
     mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()
-    out = RunLabels()
+    out = RunLabels(preset=str(meta.get("settings", {}).get("object", {}).get("name", "")))
     folders = [f for f in sorted((run_dir / "molecules").glob("mol_*"))
                if (f / "trajectory.parquet").exists() and (f / "video.ome.tif").exists()]
     if not folders:
@@ -217,7 +218,13 @@ def summary_dict(labels: RunLabels, model: TreeModel) -> dict[str, Any]:
                   "sha256": str(model.card.get("sha256", ""))[:16],
                   "trained_frames": model.card.get("trained_on", {}).get("frames")},
         "truth": labels.truth is not None,
+        "warnings": [],
     }
+    trained = model.card.get("trained_on", {}).get("presets")
+    if trained and labels.preset not in trained:
+        out["warnings"].append(f"the model was trained on {', '.join(trained)} runs only; "
+                               f"labels of this {labels.preset or 'unknown'} run are "
+                               "unvalidated")
     if labels.truth is not None:
         out.update(labels.truth)
     return json.loads(json.dumps(out, default=_clean), parse_constant=lambda c: None)

@@ -197,6 +197,39 @@ def fit_trees(train: LabelledSet, params: dict[str, Any] | None = None) -> Any:
     return clf
 
 
+def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
+    """Softmax temperature minimising the log loss of out-of-fold raw scores (folds by run, so
+    no run is scored by a model trained on it); 1 = the trees' own probabilities."""
+    from scipy.optimize import minimize_scalar
+
+    from ekstretch.conformations.model import _from_arrays, export_trees
+
+    runs = np.array(sorted(set(train.info["run"])))
+    folds = np.arange(runs.size) % n_folds
+    scores, ys = [], []
+    for k in range(n_folds):
+        test_runs = set(runs[folds == k])
+        te = train.info["run"].isin(test_runs).to_numpy()
+        clf = fit_trees(train.subset(~te))
+        m = _from_arrays(export_trees(clf, feature_names()), {})
+        z = np.full((int(te.sum()), len(CLASSES)), -50.0)
+        raw = m.raw_scores(train.X[te])
+        for j, c in enumerate(m.classes):
+            z[:, CLASSES.index(c)] = raw[:, j]
+        scores.append(z)
+        ys.append(train.y[te])
+    z = np.concatenate(scores)
+    idx = np.array([CLASSES.index(v) for v in np.concatenate(ys)])
+
+    def nll(log_t: float) -> float:
+        zz = z / np.exp(log_t)
+        zz = zz - zz.max(axis=1, keepdims=True)
+        return float(np.mean(np.log(np.exp(zz).sum(axis=1)) - zz[np.arange(idx.size), idx]))
+
+    res = minimize_scalar(nll, bounds=(np.log(0.3), np.log(10.0)), method="bounded")
+    return float(np.exp(res.x))
+
+
 def evaluate_model(model: Any, s: LabelledSet) -> dict[str, Any]:
     """Metrics of a :class:`~ekstretch.conformations.model.TreeModel` on a set: all frames,
     the moments, and the rule-based labels on the same rows."""
@@ -234,17 +267,21 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
     clf = fit_trees(train)
     t_fit = time.perf_counter() - t0 - t_feat
     arrays = export_trees(clf, feature_names(), train.X[:2000])
+    arrays["temperature"] = np.array(fit_temperature(train))
+    t_cal = time.perf_counter() - t0 - t_feat - t_fit
     out = out or package_model_path()
     out.parent.mkdir(parents=True, exist_ok=True)
     from ekstretch.conformations.model import _from_arrays
 
     model = _from_arrays(arrays, {})
+    presets = sorted({run_meta(r)["settings"]["object"]["name"] for r in train_runs})
     test = combine([run_set(r) for r in plan_runs(data, "test")])
     ev = evaluate_model(model, test)
     counts = pd.Series(train.y).value_counts().to_dict()
     card = {
         "trained_on": {"runs": [r.name for r in train_runs], "frames": int(len(train.y)),
                        "molecules": int(train.info.groupby(["run", "molecule_id"]).ngroups),
+                       "presets": presets,
                        "label_counts": {str(k): int(v) for k, v in counts.items()}},
         "fit_params": FIT_PARAMS,
         "features": feature_names(),
@@ -255,7 +292,10 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
                      "accuracy_moments": ev.get("moments", {}).get("accuracy"),
                      "accuracy_coarse_moments": ev.get("moments", {}).get("accuracy_coarse"),
                      "rules_accuracy_moments": ev.get("rules_moments", {}).get("accuracy")},
-        "feature_s": t_feat, "fit_s": t_fit,
+        "temperature": float(arrays["temperature"]),
+        "held_out_brier_frames": ev.get("frames", {}).get("brier"),
+        "held_out_ece_frames": ev.get("frames", {}).get("ece"),
+        "feature_s": t_feat, "fit_s": t_fit, "calibration_s": t_cal,
         "command": f"python -m ekstretch.conformations.train fit --data {data}",
     }
     save_model(out, arrays, card)

@@ -2,8 +2,8 @@
 
 A scikit-learn :class:`~sklearn.ensemble.HistGradientBoostingClassifier` is exported
 (:func:`export_trees`) into flat node arrays — split feature, threshold, where missing values
-go, children, leaf values — plus the baseline score, the class and feature names. The file is
-an ``.npz`` read with ``allow_pickle=False`` (nothing in it can run code); its SHA-256 is
+go, children, leaf values — plus the baseline score, the class and feature names and a
+softmax temperature. The file is an ``.npz`` read with ``allow_pickle=False`` (nothing in it can run code); its SHA-256 is
 recorded in the JSON card beside it and checked on load (:class:`ModelError` on a mismatch),
 so a modified or truncated model is refused. Prediction (:meth:`TreeModel.predict_proba`)
 walks all trees at once with numpy and equals scikit-learn's ``predict_proba`` (the export
@@ -65,6 +65,7 @@ class TreeModel:
     features: tuple[str, ...]
     max_depth: int
     card: dict[str, Any]
+    temperature: float = 1.0
 
     def raw_scores(self, X: np.ndarray) -> np.ndarray:
         """(n, n_classes) summed leaf values plus the baseline."""
@@ -86,8 +87,9 @@ class TreeModel:
         return vals + self.baseline[None, :]
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """(n, n_classes) class probabilities (softmax of the raw scores)."""
-        z = self.raw_scores(X)
+        """(n, n_classes) class probabilities: softmax of the raw scores / temperature (fitted
+        on out-of-fold scores of the training runs, see ``fit.fit_temperature``)."""
+        z = self.raw_scores(X) / self.temperature
         z = z - z.max(axis=1, keepdims=True)
         e = np.exp(z)
         return e / e.sum(axis=1, keepdims=True)
@@ -152,6 +154,7 @@ def _from_arrays(a: Any, card: dict[str, Any]) -> TreeModel:
         classes=tuple(str(c) for c in a["classes"]),
         features=tuple(str(f) for f in a["features"]),
         max_depth=int(a["max_depth"]), card=card,
+        temperature=float(a["temperature"]) if "temperature" in a else 1.0,
     )
 
 
