@@ -10,8 +10,8 @@ every labelled frame, the *moments* (first frames at 30/50/70 % of the true fina
 where docs/analysis.md measured the rules at 64.2 %), and per molecule (the label at the frame
 where the tracked extension first reaches 50 % of its final one); accuracy (exact and coarse),
 recall per class, confusion, Brier score and reliability. Then the transfer study: the same
-seed (7000, and 7001 for the narrower PSF; T4, 50 V) re-run with the PSF width ±20 %, the background ×2 and the
-bleaching rate ×2, against the nominal run of seed 7000.
+seed (7000, and 7001 for the narrower PSF; T4, 50 V) re-run with the PSF width ±20 %, the
+background ×2 and the bleaching rate ×2, against the nominal run of seed 7000.
 
 ``timing``: wall time of ``ekstretch classify RUN --json`` (in-process), with its output.
 """
