@@ -5,9 +5,9 @@ A scikit-learn :class:`~sklearn.ensemble.HistGradientBoostingClassifier` is expo
 go, children, leaf values — plus the baseline score, the class and feature names and a
 softmax temperature. The file is an ``.npz`` read with ``allow_pickle=False`` (nothing in it
 can run code); its SHA-256 is recorded in the JSON card beside it and checked on load
-(:class:`ModelError` on a mismatch), so a modified or truncated model is refused. Prediction (:meth:`TreeModel.predict_proba`)
-walks all trees at once with numpy and equals scikit-learn's ``predict_proba`` (the export
-checks it to 1e-9 on the training features).
+(:class:`ModelError` on a mismatch), so a modified or truncated model is refused. Prediction
+(:meth:`TreeModel.predict_proba`) walks all trees at once with numpy and equals
+scikit-learn's ``predict_proba`` (the export checks it to 1e-9 on the training features).
 """
 
 from __future__ import annotations
