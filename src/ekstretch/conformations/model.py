@@ -6,7 +6,7 @@ go, children, leaf values — plus the baseline score, the class and feature nam
 softmax temperature. The file is an ``.npz`` read with ``allow_pickle=False`` (nothing in it
 can run code); its SHA-256 is recorded in the JSON card beside it and checked on load
 (:class:`ModelError` on a mismatch), so a modified or truncated model is refused. Prediction
-(:meth:`TreeModel.predict_proba`) walks all trees at once with numpy and equals
+(:meth:`TreeModel.predict_proba`) walks the trees in a numba kernel and equals
 scikit-learn's ``predict_proba`` (the export checks it to 1e-9 on the training features).
 """
 
@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 MODEL_FORMAT = "ekstretch-conformation-trees"
 MODEL_VERSION = 1
@@ -72,19 +73,10 @@ class TreeModel:
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != len(self.features):
             raise ValueError(f"X must be (n, {len(self.features)}), got {X.shape}")
-        n = X.shape[0]
-        n_iter, n_cls = self.roots.shape
-        node = np.broadcast_to(self.roots.reshape(1, -1), (n, n_iter * n_cls)).copy()
-        rows = np.arange(n)[:, None]
-        for _ in range(self.max_depth + 1):
-            leaf = self.is_leaf[node]
-            if leaf.all():
-                break
-            x = X[rows, self.feature[node]]
-            go_left = (x <= self.threshold[node]) | (np.isnan(x) & self.missing_left[node])
-            node = np.where(leaf, node, np.where(go_left, self.left[node], self.right[node]))
-        vals = self.value[node].reshape(n, n_iter, n_cls).sum(axis=1)
-        return vals + self.baseline[None, :]
+        out = np.zeros((X.shape[0], self.roots.shape[1]))
+        _sum_trees(np.ascontiguousarray(X), self.roots, self.feature, self.threshold,
+                   self.missing_left, self.left, self.right, self.is_leaf, self.value, out)
+        return out + self.baseline[None, :]
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(n, n_classes) class probabilities: softmax of the raw scores / temperature (fitted
@@ -97,6 +89,26 @@ class TreeModel:
     def predict(self, X: np.ndarray) -> list[str]:
         """Most probable class per row."""
         return [self.classes[i] for i in np.argmax(self.predict_proba(X), axis=1)]
+
+
+@njit(cache=True)
+def _sum_trees(X, roots, feature, threshold, missing_left, left, right, is_leaf, value, out):
+    """out[i, k] += leaf value of every tree of class k for row i (sklearn's traversal: left
+    when x ≤ threshold, NaN to the side learned for missing values)."""
+    n_iter, n_cls = roots.shape
+    for i in range(X.shape[0]):
+        for t in range(n_iter):
+            for k in range(n_cls):
+                node = roots[t, k]
+                while not is_leaf[node]:
+                    x = X[i, feature[node]]
+                    if np.isnan(x):
+                        node = left[node] if missing_left[node] else right[node]
+                    elif x <= threshold[node]:
+                        node = left[node]
+                    else:
+                        node = right[node]
+                out[i, k] += value[node]
 
 
 def export_trees(clf: Any, feature_names: list[str], X_check: np.ndarray | None = None
