@@ -50,7 +50,8 @@ def default_plan() -> list[RunSpec]:
     """Training: T4 at 30–80 V (12 runs of 4 min) and λ at 80 and 120 V (2); test: held-out
     seeds, T4 at 30, 50 and 80 V (7 runs) and λ at 80 and 120 V (2); perturbation: seed 7000
     (T4, 50 V) with each optics change of :func:`optics_conditions` (paired with the nominal
-    test run of that seed; the PSF −20 % condition also with seed 7001). Sized for a shared 2-core machine (≈ 25 CPU-minutes)."""
+    test run of that seed; the PSF −20 % condition also with seed 7001). Sized for a shared
+    2-core machine (≈ 25 CPU-minutes)."""
     runs: list[RunSpec] = []
     t4_train = {30.0: 7, 40.0: 2, 50.0: 1, 65.0: 1, 80.0: 1}
     for vi, (v, n) in enumerate(t4_train.items()):
