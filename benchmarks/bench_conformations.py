@@ -1,6 +1,6 @@
 """The learned conformation classifier against the twin's truth, the rules, and optics changes.
 
-    python benchmarks/bench_conformations.py evaluate --data DIR [--model M.npz] [--json]
+    python benchmarks/bench_conformations.py evaluate --data DIR [--model M.npz] [--markdown]
     python benchmarks/bench_conformations.py timing --run RUN
 
 ``evaluate`` (DIR made by ``python -m ekstretch.conformations.train generate --data DIR``):
@@ -102,6 +102,52 @@ def evaluate(data: Path, model_path: Path | None) -> dict[str, Any]:
     return out
 
 
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:.1f} %"
+
+
+def markdown(out: dict[str, Any]) -> str:
+    """The tables of docs/analysis.md §5 from :func:`evaluate`'s result."""
+    lines = ["| held-out | frames | model exact | model coarse | rules exact | rules coarse |",
+             "|---|---|---|---|---|---|"]
+    for key, name in (("nominal", "all"), ("nominal_t4", "T4"), ("nominal_lambda", "λ")):
+        if key not in out:
+            continue
+        ev = out[key]
+        for part, label in (("frames", "frames"), ("moments", "moments")):
+            m, r = ev[part], ev[f"rules_{part}"]
+            lines.append(f"| {name}, {label} | {m['n']} | {_pct(m['accuracy'])} | "
+                         f"{_pct(m['accuracy_coarse'])} | {_pct(r['accuracy'])} | "
+                         f"{_pct(r['accuracy_coarse'])} |")
+    mm = out["nominal_molecules"]
+    lines.append(f"| all, molecules at 50 % | {mm['model']['n']} | {_pct(mm['model']['accuracy'])}"
+                 f" | {_pct(mm['model']['accuracy_coarse'])} | {_pct(mm['rules']['accuracy'])} |"
+                 f" {_pct(mm['rules']['accuracy_coarse'])} |")
+    fr = out["nominal"]["frames"]
+    lines += ["", "recall: " + ", ".join(f"{c} {_pct(v)} ({fr['support'][c]})"
+                                          for c, v in fr["recall"].items()),
+              f"Brier {fr['brier']:.3f}, ECE {fr['ece']:.3f}", "",
+              "| truth \\ model | " + " | ".join(CLASSES) + " |",
+              "|---" * (len(CLASSES) + 1) + "|"]
+    for t, row in fr["confusion"].items():
+        lines.append(f"| {t} | " + " | ".join(str(row.get(c, 0)) for c in CLASSES) + " |")
+    lines += ["", "| top p | " + " | ".join(f"{r['p_lo']:.1f}–{r['p_hi']:.1f}"
+                                             for r in fr["reliability"]) + " |",
+              "|---" * (len(fr["reliability"]) + 1) + "|",
+              "| frames | " + " | ".join(str(r["n"]) for r in fr["reliability"]) + " |",
+              "| mean p | " + " | ".join(f"{r['mean_p']:.2f}" for r in fr["reliability"]) + " |",
+              "| accuracy | " + " | ".join(f"{r['accuracy']:.2f}" for r in fr["reliability"])
+              + " |", "",
+              "| condition | frames | exact | coarse | Brier | moments exact | rules exact |",
+              "|---|---|---|---|---|---|---|"]
+    for cond, ev in out["transfer"].items():
+        f, mo, r = ev["frames"], ev["moments"], ev["rules_frames"]
+        lines.append(f"| {cond} | {f['n']} | {_pct(f['accuracy'])} | "
+                     f"{_pct(f['accuracy_coarse'])} | {f['brier']:.3f} | "
+                     f"{_pct(mo['accuracy'])} ({mo['n']}) | {_pct(r['accuracy'])} |")
+    return "\n".join(lines)
+
+
 def timing(run: Path) -> dict[str, Any]:
     from click.testing import CliRunner
 
@@ -123,11 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("evaluate")
     e.add_argument("--data", type=Path, required=True)
     e.add_argument("--model", type=Path, default=None)
+    e.add_argument("--markdown", action="store_true", help="print the docs' tables")
     t = sub.add_parser("timing")
     t.add_argument("--run", type=Path, required=True)
     args = ap.parse_args(argv)
     out = evaluate(args.data, args.model) if args.what == "evaluate" else timing(args.run)
-    print(json.dumps(out, indent=1, default=str))
+    if getattr(args, "markdown", False):
+        print(markdown(out))
+    else:
+        print(json.dumps(out, indent=1, default=str))
     return 0
 
 
