@@ -5,7 +5,7 @@ Per frame (pure functions on arrays):
 1. **profile** (:func:`frame_profile`): the molecule's intensity profile along x — the row of
    the molecule's kymograph. Background = median of the frame; a band of rows
    ``±band_px`` around the tracked y is smoothed (Gaussian 1.5 px) and thresholded at
-   ``median + 4 σ`` of the smoothed band (σ robust, from the whole frame scaled by the
+   ``median + 6 σ`` of the smoothed band (σ robust, from the whole frame scaled by the
    smoothing's noise reduction); the connected component nearest the tracked position,
    dilated by 3 px, is the molecule; the profile is the column sum of the
    background-subtracted band inside it (other molecules in the band are left out).
@@ -59,14 +59,15 @@ _SMOOTH_NOISE = 1.0 / (2.0 * math.sqrt(math.pi) * _SMOOTH_PX)
 
 
 def frame_profile(image: npt.ArrayLike, center_px: tuple[float, float],
-                  band_px: int = 32, k_sigma: float = 4.0) -> tuple[np.ndarray, int]:
+                  band_px: int = 32, k_sigma: float = 6.0) -> tuple[np.ndarray, int]:
     """The molecule's profile along x in one frame.
 
     Args:
         image: (H, W) frame (ADU).
         center_px: tracked position in the frame, (col, row) pixel index (NaN: the centre).
         band_px: half-height of the band of rows searched.
-        k_sigma: detection threshold in robust σ of the smoothed band.
+        k_sigma: detection threshold in robust σ of the smoothed band (the frame's robust σ
+            times the smoothing's white-noise factor 1/(2√π·1.5)).
 
     Returns:
         ``(profile, col0)``: the profile (background-subtracted ADU per column, zeros outside
@@ -85,7 +86,7 @@ def frame_profile(image: npt.ArrayLike, center_px: tuple[float, float],
     r0, r1 = max(int(r) - band_px, 0), min(int(r) + band_px + 1, h)
     band = img[r0:r1] - med
     sm = ndimage.gaussian_filter(band, _SMOOTH_PX, mode="nearest")
-    mask = sm > k_sigma * sigma * _SMOOTH_NOISE * 1.5
+    mask = sm > k_sigma * sigma * _SMOOTH_NOISE
     lab, n = ndimage.label(mask)
     if n == 0:
         return np.zeros(0), 0
