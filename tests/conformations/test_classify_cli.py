@@ -1,4 +1,4 @@
-"""A tiny twin run with its truth: replay is exact, ``ekstretch classify`` labels it."""
+"""A tiny twin run (45 s, one molecule) with its truth: replay is exact, ``ekstretch classify`` labels it."""
 
 import json
 
@@ -21,7 +21,7 @@ def tiny_run(tmp_path_factory):
     s = load_settings("t4", overrides={"seed": 4242})
     cal = truth_calibration(SimulatedMicroscope(s, inflow=False, prefill=False))
     run = tmp_path_factory.mktemp("conf") / "run"
-    generate_run(run, "t4", 4242, 32.0, 50.0, cal)
+    generate_run(run, "t4", 4242, 45.0, 50.0, cal)
     return run
 
 
@@ -32,7 +32,7 @@ def _folders(run):
 
 def test_truth_files_are_consistent_and_the_replay_is_exact(tiny_run):
     folders = _folders(tiny_run)
-    assert folders, "the 32 s run recorded no molecule"
+    assert folders, "the 45 s run recorded no molecule"
     before = {}
     for f in folders:
         traj = pd.read_parquet(f / "trajectory.parquet")

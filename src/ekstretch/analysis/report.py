@@ -120,7 +120,7 @@ def _trap_sections(ds: TrapDataset | TableDataset, s: TrapSummary) -> list[tuple
     d = s.to_dict()
     if isinstance(ds, TrapDataset) and "x_um" in ds.records.columns and "t_s" in ds.records:
         rec = ds.records
-        held = (rec["phase"] == "hold").to_numpy() if "phase" in rec.columns \
+        held = (rec["state"] == "hold").to_numpy() if "state" in rec.columns \
             else np.ones(len(rec), bool)
         traj_fig = figures.trap_trajectories(
             rec["t_s"].to_numpy(float), rec["x_um"].to_numpy(float),
@@ -147,7 +147,8 @@ def _trap_sections(ds: TrapDataset | TableDataset, s: TrapSummary) -> list[tuple
     return [("trap", "Trapping (Fig. 3)", text + "".join(figs))]
 
 
-def _sweep_sections(ds: SweepDataset, s: SweepSummary) -> list[tuple[str, str, str]]:
+def _sweep_sections(ds: SweepDataset, s: SweepSummary, timing: str = ""
+                    ) -> list[tuple[str, str, str]]:
     d = s.to_dict()
     figs = [
         _png_figure(figures.sweep_rms(s), "Positional RMS in both axes vs gain.",
@@ -164,7 +165,9 @@ def _sweep_sections(ds: SweepDataset, s: SweepSummary) -> list[tuple[str, str, s
             + (f"γ_eff changes sign at {_fmt(g)} ± "
                f"{_fmt(d['instability_gain_err_V_per_um'])} V/µm (predicted instability)."
                if g is not None else html.escape(d["fit_error"] or "no fit")) + "</p>")
-    return [("sweep", "Gain sweep (Fig. 4)", text + _row_table(d["gains"]) + "".join(figs))]
+    figs = [f.replace('id="fig-sweep', f'id="fig-{timing}-sweep') for f in figs]
+    return [(f"sweep-{timing}", f"Gain sweep (Fig. 4), {timing} timing",
+             text + _row_table(d["gains"]) + "".join(figs))]
 
 
 def pick_examples(summary: StretchSummary) -> list[MoleculeAnalysis]:
@@ -233,7 +236,13 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
     sections = [("stretch", "Stretching (Fig. 5)", text + "".join(figs))]
     sort_col = next((c for c in SORT_COLUMNS if c in ds.molecules.columns), None)
     if sort_col is not None:
-        sections.append(("sort", "Sorting (Fig. 6)", _sort_inner(ds, sort_col)))
+        sm = ds.summary or {}
+        keys = [k for k in ("sorted", "sent_left", "sent_right", "purity", "purity_left",
+                            "purity_right", "recovery", "misclassified", "unsorted",
+                            "move_rms_error_um_median", "molecules_per_hour") if k in sm]
+        recov = sorted(k for k in sm if k.startswith("recovery_"))
+        table = _kv_table({k: sm[k] for k in keys + recov}) if keys else ""
+        sections.append(("sort", "Sorting (Fig. 6)", table + _sort_inner(ds, sort_col)))
     return sections
 
 
@@ -256,7 +265,8 @@ def _sort_inner(ds: StretchDataset, sort_col: str) -> str:
 def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSummary) -> str:
     """The HTML text of the report of ``ds`` with its ``summary``."""
     d = summary.to_dict()
-    title = f"ekstretch report — {ds.kind}: {Path(ds.path).name}"
+    kind = (getattr(ds, "run", None) or {}).get("run_kind", ds.kind)
+    title = f"ekstretch report — {kind}: {Path(ds.path).name}"
     intro = (f'<p class="note">Source: {html.escape(str(Path(ds.path).resolve()))}; generated '
              f"{time.strftime('%Y-%m-%d %H:%M:%S')} by ekstretch {__version__}.</p>")
     if isinstance(ds, TrapDataset | TableDataset):
@@ -265,7 +275,13 @@ def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSumma
         table = _kv_table(d)
     elif isinstance(ds, SweepDataset):
         assert isinstance(summary, SweepSummary)
-        sections = _sweep_sections(ds, summary)
+        sections = _sweep_sections(ds, summary, ds.timing)
+        for tm, other in ds.others.items():
+            from ekstretch.analysis.summary import sweep_summary
+
+            s2 = sweep_summary(other.held, voltage_V=other.voltage_V,
+                               temperature_K=other.temperature_K)
+            sections += _sweep_sections(other, s2, tm)
         table = _kv_table(d, skip=("gains",))
     elif isinstance(ds, StretchDataset):
         assert isinstance(summary, StretchSummary)
@@ -273,7 +289,11 @@ def build_report(ds: Dataset, summary: TrapSummary | SweepSummary | StretchSumma
         table = _kv_table(d)
     else:
         raise TypeError(f"not a dataset: {type(ds).__name__}")
-    sections.insert(0, ("summary", "Summary", table))
+    sections.insert(0, ("summary", "Analysis", table))
+    run_summary = getattr(ds, "summary", None)
+    if run_summary:  # the run's one summary (summary.json), the same names everywhere
+        sections.insert(0, ("run-summary", "Run summary (summary.json)",
+                            _kv_table(run_summary)))
     raw = json.dumps(d, indent=1, default=str)
     sections.append(("numbers", "Numbers (JSON)", f"<pre>{html.escape(raw)}</pre>"))
     return render_html(title, intro, sections)

@@ -663,17 +663,22 @@ class StretchSummary:
         outcomes: dict[str, int] = {}
         for m in self.molecules:
             outcomes[m.outcome] = outcomes.get(m.outcome, 0) + 1
+        done = [m for m in self.molecules if m.outcome == "stretched"]
+        n_done = len(done)
+        me = np.array([m.max_extension_um for m in done], dtype=float)
         out: dict[str, Any] = {
             "kind": "stretch",
             "molecules_in_table": self.n_in_table,
             "molecules_recorded": len(self.molecules),
             "molecules_clean": len(clean),
-            "clean_fraction": _f(len(clean) / len(self.molecules)) if self.molecules else None,
+            "intact_unperturbed_fraction": _f(len(clean) / n_done) if n_done else None,
             "outcomes": outcomes,
             "median_extension_time_s": _f(np.nanmedian(et)) if np.isfinite(et).any() else None,
             "mean_extension_time_s": _f(np.nanmean(et)) if np.isfinite(et).any() else None,
             "extension_time_never_reached": int((~np.isfinite(et)).sum()),
             "median_final_extension_um": _f(np.nanmedian(fe)) if np.isfinite(fe).any()
+            else None,
+            "median_max_extension_um": _f(np.nanmedian(me)) if np.isfinite(me).any()
             else None,
             "run_duration_s": _f(self.run_duration_s),
             "seconds_per_molecule": _f(self.run_duration_s / (len(self.molecules) - 1))
@@ -730,13 +735,13 @@ def stretch_summary(
 
 def _seed_function(ds: StretchDataset, traj: Any) -> Any:
     """index → (col, row) of the molecule in its ROI image, from x/y and the calibration."""
-    if ds.stagnation_px is None or not {"roi_x0", "roi_y0", "y_um"} <= set(traj.columns):
+    if ds.stagnation_px is None or not {"roi_x0_px", "roi_y0_px", "y_um"} <= set(traj.columns):
         return None
     sx, sy = ds.stagnation_px
     x = traj["x_um"].to_numpy(float)
     y = traj["y_um"].to_numpy(float)
-    x0 = traj["roi_x0"].to_numpy(float)
-    y0 = traj["roi_y0"].to_numpy(float)
+    x0 = traj["roi_x0_px"].to_numpy(float)
+    y0 = traj["roi_y0_px"].to_numpy(float)
 
     def seed(k: int) -> tuple[float, float] | None:
         if not (math.isfinite(x[k]) and math.isfinite(y[k])):
@@ -752,7 +757,7 @@ def _analyze_loaded(ds: StretchDataset, m: MoleculeData, conformation_fraction: 
     t_abs = traj["t_s"].to_numpy(float)
     t_on = m.row.get("t_start_s")
     if t_on is None or not math.isfinite(float(t_on)):
-        phase = traj["phase"].to_numpy() if "phase" in traj.columns else np.array(["stretch"])
+        phase = traj["state"].to_numpy() if "state" in traj.columns else np.array(["stretch"])
         t_on = t_abs[int(np.flatnonzero(phase == "stretch")[0])] if (phase == "stretch").any() \
             else t_abs[0]
     t = t_abs - float(t_on)

@@ -11,8 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
-import pandas as pd
 from tqdm import tqdm
 
 from ekstretch import __version__
@@ -22,9 +20,16 @@ from ekstretch.config import Settings
 
 def experiment_options(f: Callable) -> Callable:
     """--timing, --frame-ms, --exposure-ms, --controller, --calibration, --backend,
-    --hardware, --json."""
+    --hardware, --force, --json."""
     opts = [
         click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON."),
+        click.option("--allow-unstable-gain", "allow_unstable_gain", is_flag=True,
+                     callback=_allow_unstable, expose_value=False,
+                     help="Accept a P gain above 1.5x the predicted instability gain (up to "
+                          "10x): for demonstrating the loss of stability."),
+        click.option("--force", is_flag=True,
+                     help="Write into a non-empty --out folder, replacing its run files "
+                          "(other files, e.g. a calibration.json, are kept)."),
         click.option("--hardware", type=str, default=None, callback=_load_hardware_profile,
                      metavar="PROFILE",
                      help="Hardware profile for --backend micromanager: a TOML file or a "
@@ -51,6 +56,19 @@ def experiment_options(f: Callable) -> Callable:
     return f
 
 
+def _allow_unstable(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+    """--allow-unstable-gain: read by :func:`unstable_override` (keeps the commands' signatures)."""
+    ctx.meta["ekstretch.allow_unstable_gain"] = bool(value)
+    return value
+
+
+def unstable_override() -> dict[str, Any]:
+    """The settings override of --allow-unstable-gain for the current command."""
+    ctx = click.get_current_context(silent=True)
+    on = bool(ctx is not None and ctx.meta.get("ekstretch.allow_unstable_gain"))
+    return {"control.allow_unstable_gain": True if on else None}
+
+
 def dashboard_options(f: Callable) -> Callable:
     """--dashboard, --host, --port, --realtime, passed on as one ``dashboard`` argument (a
     :class:`~ekstretch.dashboard.session.DashboardOptions`); use it with
@@ -59,9 +77,11 @@ def dashboard_options(f: Callable) -> Callable:
     @functools.wraps(f)
     def wrapper(*args: Any, dashboard_on: bool, dash_host: str, dash_port: int,
                 realtime: bool, **kwargs: Any) -> Any:
-        from ekstretch.dashboard.session import DashboardOptions
+        opts = None
+        if dashboard_on or realtime:  # the dashboard's modules only when asked for
+            from ekstretch.dashboard.session import DashboardOptions
 
-        opts = DashboardOptions(dashboard_on, dash_host, dash_port, realtime)
+            opts = DashboardOptions(dashboard_on, dash_host, dash_port, realtime)
         return f(*args, dashboard=opts, **kwargs)
 
     opts = [
@@ -92,8 +112,10 @@ def _load_hardware_profile(ctx: click.Context, param: click.Parameter,
         raise click.BadParameter(str(exc), ctx=ctx, param=param) from None
 
 
-def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
-    """The instrument for --backend/--hardware, with device failures as clear CLI errors."""
+def open_instrument(settings: Settings, backend: str, hardware: Any,
+                    run_dir: Path | None = None) -> Any:
+    """The instrument for --backend/--hardware, with device failures as clear CLI errors
+    (``run_dir``: where the output card and guardian log, on hardware)."""
     from ekstretch.hardware.base import HardwareError
     from ekstretch.protocols.backend import make_instrument
 
@@ -105,7 +127,7 @@ def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
     if backend == "sim":
         return make_instrument(settings, backend)
     try:
-        return make_instrument(settings, backend, hardware=hardware)
+        return make_instrument(settings, backend, hardware=hardware, run_dir=run_dir)
     except (HardwareError, ValueError) as exc:
         raise click.ClickException(f"cannot open hardware {hardware.name!r}: {exc}") from None
 
@@ -124,8 +146,12 @@ def timing_overrides(frame_ms: float | None, exposure_ms: float | None) -> dict[
 
 def fit_time_step(overrides: dict[str, Any], base: Settings) -> dict[str, Any]:
     """Adapt to a short --frame-ms: shrink the Brownian step (dt ≤ frame/4) and the search
-    and tracking ROIs so their rolling readout fits in the frame (noted on stderr)."""
+    and tracking ROIs so their rolling readout fits in the frame (noted on stderr). Also
+    applies --allow-unstable-gain."""
+    overrides.update(unstable_override())
     fs = overrides.get("timing.frame_s")
+    if fs is not None and not 1e-3 <= fs <= 1.0:
+        return overrides  # refused by the settings' bounds, in one line
     if fs is not None and base.timing.dt_s > fs / 4:
         overrides["timing.dt_s"] = fs / 8
     else:
@@ -169,7 +195,11 @@ def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
 
 
 class HoldProgress:
-    """A tqdm bar over the hold time, showing the protocol state."""
+    """A tqdm bar over the hold time showing the protocol state (a lossy sink: it reads frame
+    documents on its own thread)."""
+
+    name = "progress"
+    critical = False
 
     def __init__(self, hold_s: float, disable: bool, desc: str = "trap") -> None:
         self.bar = tqdm(total=round(hold_s, 1), unit="s", desc=desc, disable=disable,
@@ -179,11 +209,19 @@ class HoldProgress:
         self._t_hold: float | None = None
         self._n = 0.0
 
-    def __call__(self, state: str, t_s: float) -> None:
+    def __call__(self, doc: dict[str, Any]) -> None:
+        """Follow the frames' state and time."""
+        if doc["doc"] == "event" and doc.get("name") == "segment_start":
+            self._t_hold, self._n = None, 0.0
+            self.bar.reset()
+            return
+        if doc["doc"] != "frame":
+            return
+        state, t_s = doc["state"], doc["t_s"]
         if state != self._state:
             self._state = state
             self.bar.set_postfix_str(state)
-            if state == "hold":
+            if state == "hold" and self._t_hold is None:
                 self._t_hold = t_s
         if self._t_hold is not None:
             n = min(t_s - self._t_hold, self.bar.total)
@@ -192,40 +230,71 @@ class HoldProgress:
                 self._n = n
 
     def close(self) -> None:
+        """Close the bar."""
         self.bar.close()
-
-
-def save_trajectory(records: dict[str, np.ndarray], path: Path) -> None:
-    """Per-frame records → Parquet (written to a temp name, then renamed)."""
-    df = pd.DataFrame(records)
-    tmp = path.with_name(path.name + ".partial")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
 
 
 def finish(summary: dict[str, Any], out_dir: Path, as_json: bool, human: str) -> None:
     """Write summary.json, print, and exit non-zero when the run failed."""
-    summary = {k: _clean(v) for k, v in summary.items()}
+    from ekstretch.engine.documents import json_safe
+
+    summary = json_safe(summary)
     summary.setdefault("software_version", __version__)
     write_json(out_dir / "summary.json", summary)
     if as_json:
-        click.echo(json.dumps(summary, indent=2, sort_keys=True))
+        click.echo(json.dumps(summary, indent=2, sort_keys=True, allow_nan=False))
     else:
         click.echo(human)
+    from ekstretch.engine.engine import FAILURE_REASONS
+
     reason = summary.get("stop_reason")
-    if reason in ("error", "camera_timeout", "voltage_limit", "processing_overrun"):
+    if reason in FAILURE_REASONS or reason == "killed":
         click.echo(f"error: run stopped ({reason}): {summary.get('error')}; outputs at 0 V; "
                    f"data so far kept in {out_dir}", err=True)
         raise SystemExit(1)
     if reason in ("interrupted", "terminated"):
-        click.echo(f"stopped ({reason}); outputs at 0 V; data so far kept in {out_dir}",
-                   err=True)
-        raise SystemExit(130 if reason == "interrupted" else 143)
+        from ekstretch.engine.signals import received
+
+        click.echo(f"stopped ({summary.get('error') or reason}); outputs at 0 V; data so far "
+                   f"kept in {out_dir}", err=True)
+        signum = received()
+        raise SystemExit(130 if reason == "interrupted" else 128 + (signum or 15))
 
 
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    return v
+_DURATION_UNITS = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
+_DURATION_RE = r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)"
+
+
+def parse_duration(text: str) -> float:
+    """'4h', '30min', '90s', '1h30m' or a bare number of seconds → seconds (> 0, finite)."""
+    import re
+
+    t = str(text).strip().lower()
+    try:
+        total = float(t)
+    except ValueError:
+        parts = re.findall(_DURATION_RE, t)
+        if not parts or re.sub(_DURATION_RE, "", t).strip():
+            raise click.BadParameter(
+                f"{text!r}: use e.g. 30s, 5min, 4h, 1h30m, or a number of seconds") from None
+        total = sum(float(v) * _DURATION_UNITS[u] for v, u in parts)
+    if not math.isfinite(total) or total <= 0:
+        raise click.BadParameter(f"{text!r}: the duration must be a finite time > 0")
+    if total > 7 * 24 * 3600:
+        raise click.BadParameter(f"{text!r}: longer than a week; split the run")
+    return total
+
+
+class DurationType(click.ParamType):
+    """``--duration``: 30s, 5min, 4h, 1h30m, or a bare number (seconds)."""
+
+    name = "DURATION"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> float:
+        """Seconds."""
+        if isinstance(value, (int, float)):
+            value = str(value)
+        return parse_duration(value)
+
+
+DURATION = DurationType()

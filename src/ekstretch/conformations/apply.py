@@ -143,9 +143,9 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
         meta = run_meta(run_dir)
     except (OSError, ValueError) as exc:
         raise ClassifyError(f"{run_dir}: not a run folder (run.json: {exc})") from None
-    if meta.get("protocol") not in ("stretch", "sort"):
-        raise ClassifyError(f"{run_dir}: a {meta.get('protocol')!r} run; classify needs a "
-                            "stretch or sort run")
+    kind = meta.get("run_kind", meta.get("protocol"))
+    if kind not in ("stretch", "sort"):
+        raise ClassifyError(f"{run_dir}: a {kind!r} run; classify needs a stretch or sort run")
     model = model or load_model()
     mp = run_dir / "molecules.parquet"
     mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()

@@ -98,15 +98,17 @@ def _instrument_with_capture(settings: Any) -> tuple[Any, ChainCapture]:
 
 def truth_tables(traj: pd.DataFrame, capture: ChainCapture) -> tuple[pd.DataFrame,
                                                                      pd.DataFrame]:
-    """Per frame of a molecule's trajectory: the captured chain nearest the tracked position
-    (µm) → ``(truth_chain, truth_labels)`` tables (frames without a chain in view are left
+    """Per frame of a molecule's trajectory: the captured chain of the frame's ``true_id``
+    (when the trajectory has it; else the one nearest the tracked position, µm) →
+    ``(truth_chain, truth_labels)`` tables (frames without a chain in view are left
     out of both)."""
     chain_rows: list[pd.DataFrame] = []
     lab_rows: list[dict[str, Any]] = []
     chains, contours = [], []
-    for fnum, t_s, x, y in zip(traj["frame"].to_numpy(int), traj["t_s"].to_numpy(float),
-                               traj["x_um"].to_numpy(float), traj["y_um"].to_numpy(float),
-                               strict=True):
+    tids = traj["true_id"].to_numpy(float) if "true_id" in traj.columns else None
+    for i, (fnum, t_s, x, y) in enumerate(zip(
+            traj["frame"].to_numpy(int), traj["t_s"].to_numpy(float),
+            traj["x_um"].to_numpy(float), traj["y_um"].to_numpy(float), strict=True)):
         held = capture.frames.get(int(fnum), [])
         if not held:
             continue
@@ -114,7 +116,10 @@ def truth_tables(traj: pd.DataFrame, capture: ChainCapture) -> tuple[pd.DataFram
             d2 = [float(np.sum((p.mean(axis=0) - (x, y)) ** 2)) for _, _, p in held]
         else:  # not tracked in this frame: the nearest to the stagnation point
             d2 = [float(np.sum(p.mean(axis=0) ** 2)) for _, _, p in held]
-        oid, contour, pos = held[int(np.argmin(d2))]
+        k = int(np.argmin(d2))
+        if tids is not None and np.isfinite(tids[i]) and tids[i] >= 0:
+            k = next((j for j, h in enumerate(held) if h[0] == int(tids[i])), k)
+        oid, contour, pos = held[k]
         n = pos.shape[0]
         chain_rows.append(pd.DataFrame({"frame": np.full(n, fnum), "bead": np.arange(n),
                                         "x_um": pos[:, 0], "y_um": pos[:, 1]}))
@@ -164,19 +169,37 @@ def stretch_params(settings: Any, stretch_V: float = 50.0, search_V: float = 20.
     )
 
 
-def _run_protocol(instrument: Any, settings: Any, calibration: Any, params: Any, ds: Any,
-                  duration_s: float, timing: str) -> Any:
+def _run_protocol(root: Path, settings: Any, calibration: Any, params: Any,
+                  plan: dict[str, Any]) -> tuple[dict[str, Any], ChainCapture]:
+    """One session of the stretch protocol into ``root``, exactly as ``ekstretch stretch``
+    runs it (:func:`ekstretch.commands.dataset_run.run_session`), with the chains captured."""
+    from ekstretch.commands.dataset_run import OpenRun, run_session
     from ekstretch.control.controllers import controller_params, make_controller
-    from ekstretch.protocols.stretch import run_stretch
+    from ekstretch.protocols.stretch import StretchProtocol
 
     s = settings
+    ins, cap = _instrument_with_capture(s)
     ctrl = make_controller(s.control.controller, params.gain_V_per_um, params.search_V,
                            s.device.electronics.v_max_V,
                            **controller_params(s.control.controller, s, calibration))
-    try:
-        return run_stretch(instrument, s, calibration, params, ctrl, ds, duration_s, timing)
-    finally:
-        instrument.close()
+    run = OpenRun(Path(root), s, calibration, ins, plan, "sim", None, 1, 0.0, [], 1, [])
+
+    def machine(r: Any) -> Any:
+        t = s.tracking
+        return StretchProtocol(
+            r.instrument.camera.sensor_shape, tuple(calibration.stagnation_px),
+            r.instrument.camera.pixel_um, params, s.timing.frame_s,
+            s.device.electronics.v_max_V, t.threshold_adu, t.neighborhood, t.min_density,
+            r.next_molecule_id, r.t_offset_s)
+
+    return run_session(run, "stretch", None, True, ctrl, machine), cap
+
+
+def _plan(params: Any, duration_s: float) -> dict[str, Any]:
+    return {"params": params.__dict__, "duration_s": float(duration_s),
+            "search_V": params.search_V, "stretch_V": params.stretch_V,
+            "gain_V_per_um": params.gain_V_per_um, "equilibrate_s": params.equilibrate_s,
+            "generated_by": "ekstretch.conformations.twin"}
 
 
 def generate_run(out: str | Path, preset: str, seed: int, duration_s: float,
@@ -186,32 +209,20 @@ def generate_run(out: str | Path, preset: str, seed: int, duration_s: float,
     ``--calibration`` = ``calibration``; measured now when None) plus its truth files.
     ``overrides``: nested settings overrides (e.g. ``{"device": {"optics": {...}}}``).
     Returns the run's summary."""
-    from ekstretch import __version__
     from ekstretch.config import load_settings
-    from ekstretch.data.dataset import RunDataset
     from ekstretch.protocols.calibrate import calibrate_twin
-    from ekstretch.protocols.stretch import summarize_stretch
 
     s = load_settings(preset, overrides={**(overrides or {}), "seed": int(seed)})
     cal = calibration if calibration is not None else calibrate_twin(s)
     p = stretch_params(s, stretch_V)
-    meta = {"software_version": __version__, "protocol": "stretch", "seed": s.seed,
-            "backend": "sim", "settings": s.model_dump(mode="json"),
-            "calibration": cal.to_dict(), "duration_s": float(duration_s),
-            "timing": s.control.timing, "params": p.__dict__,
-            "generated_by": "ekstretch.conformations.twin.generate_run"}
-    ds = RunDataset.create(out, meta)
-    ins, cap = _instrument_with_capture(s)
-    try:
-        res = _run_protocol(ins, s, cal, p, ds, duration_s, s.control.timing)
-        sm = summarize_stretch(ds.molecules, duration_s)
-        sm.update(res.summary)
-        ds.write_summary({k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-                          for k, v in sm.items()})
-    finally:
-        ds.close()
+    Path(out).mkdir(parents=True, exist_ok=True)
+    sm, cap = _run_protocol(Path(out), s, cal, p, _plan(p, duration_s))
     write_truth(Path(out), cap)
     return sm
+
+
+def _run_kind(meta: dict[str, Any]) -> str | None:
+    return meta.get("run_kind", meta.get("protocol"))
 
 
 def replay_truth(run_dir: str | Path, check: bool = True) -> int:
@@ -219,7 +230,6 @@ def replay_truth(run_dir: str | Path, check: bool = True) -> int:
     ``run_dir`` and returns the number of molecules. With ``check`` every replayed trajectory
     must equal the recorded one (x, extension, frame numbers)."""
     from ekstretch.config import Settings
-    from ekstretch.data.dataset import RunDataset
     from ekstretch.protocols.stretch import StretchParams
     from ekstretch.tracking.calibration import Calibration
 
@@ -228,24 +238,22 @@ def replay_truth(run_dir: str | Path, check: bool = True) -> int:
         meta = json.loads((run_dir / "run.json").read_text())
     except (OSError, ValueError) as exc:
         raise ReplayError(f"{run_dir}: no readable run.json ({exc})") from None
-    if meta.get("backend", "sim") != "sim" or meta.get("protocol") != "stretch":
+    if meta.get("backend", "sim") != "sim" or _run_kind(meta) != "stretch":
         raise ReplayError(f"{run_dir}: only twin stretch runs can be replayed "
-                          f"(backend {meta.get('backend')!r}, protocol {meta.get('protocol')!r})")
+                          f"(backend {meta.get('backend')!r}, run {_run_kind(meta)!r})")
     if int(meta.get("sessions", 1)) != 1:
         raise ReplayError(f"{run_dir}: a resumed run ({meta['sessions']} sessions) cannot be "
                           "replayed")
+    if "plan" not in meta:
+        raise ReplayError(f"{run_dir}: written by an older ekstretch (no plan in run.json); "
+                          "it cannot be replayed by this version")
     s = Settings.model_validate(meta["settings"])
     cal = Calibration.from_dict(meta["calibration"])
-    p = StretchParams(**meta["params"])
+    plan = dict(meta["plan"])
+    p = StretchParams(**plan["params"])
     scratch = Path(tempfile.mkdtemp(prefix="ek_replay_"))
     try:
-        ds = RunDataset.create(scratch / "run", {k: v for k, v in meta.items()
-                                                 if k not in ("start_time", "sessions")})
-        ins, cap = _instrument_with_capture(s)
-        try:
-            _run_protocol(ins, s, cal, p, ds, float(meta["duration_s"]), meta["timing"])
-        finally:
-            ds.close()
+        _, cap = _run_protocol(scratch / "run", s, cal, p, plan)
         if check:
             _check_same(run_dir, scratch / "run")
         return write_truth(run_dir, cap, scratch / "run")
