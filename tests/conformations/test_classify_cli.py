@@ -1,4 +1,5 @@
-"""A tiny twin run (45 s, one molecule) with its truth: replay is exact, ``ekstretch classify`` labels it."""
+"""A tiny twin run (45 s, one molecule) with its truth: the replay is exact, and
+``ekstretch classify`` labels it."""
 
 import json
 
