@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-import tifffile
+import zarr
 
 from ekstretch.data.reader import open_run, read_events
 from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new, release_lock
@@ -61,7 +61,7 @@ def _write_run(root):
     return images
 
 
-def test_a_run_reads_back_with_pandas_pyarrow_and_tifffile(tmp_path):
+def test_a_run_reads_back_with_pandas_pyarrow_and_zarr(tmp_path):
     root = tmp_path / "run"
     images = _write_run(root)
     # per-frame records: chunks of ≤ chunk_s, integers as integers, units in the schema
@@ -75,9 +75,10 @@ def test_a_run_reads_back_with_pandas_pyarrow_and_tifffile(tmp_path):
     assert "image" not in frames.columns and "measurement" not in frames.columns
     # the molecule: its video holds exactly its frames, its trajectory its records
     mol = root / "molecules" / "mol_00001"
-    with tifffile.TiffFile(mol / "video.ome.tif") as tif:
-        stack = tif.asarray()
-    np.testing.assert_array_equal(stack, np.stack(images))
+    video = zarr.open_group(mol / "video.ome.zarr", mode="r")
+    assert video.attrs["ome"]["multiscales"][0]["datasets"][0]["coordinateTransformations"][0][
+        "scale"] == [0.1, 0.2, 0.2]
+    np.testing.assert_array_equal(video["0"][:], np.stack(images))
     traj = pd.read_parquet(mol / "trajectory.parquet")
     assert traj["frame"].tolist() == list(range(3, 9))
     mols = pd.read_parquet(root / "molecules.parquet")

@@ -8,7 +8,8 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
     DIR/frames/part-NNNNN.parquet   the per-frame records in chunks of ≤ 1 s (written whole,
                               then renamed: a kill loses at most the chunk being filled)
     DIR/molecules.parquet     one row per finished molecule (stretch, sort)
-    DIR/molecules/mol_NNNNN/  video.ome.tif + trajectory.parquet of each recorded molecule
+    DIR/molecules/mol_NNNNN/  video.ome.zarr (OME-Zarr, one compressed chunk per frame, written
+                              as the frames arrive) + trajectory.parquet of each recorded molecule
 
 A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
 and tabled second (molecules.parquet rewritten atomically), so a kill between the two loses
@@ -29,7 +30,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ekstretch.data.video import write_ome_tiff
+from ekstretch.data.zarr_video import VIDEO_NAME, ZarrVideoWriter, repair_video
 from ekstretch.engine.documents import FRAME_COLUMNS, serialisable
 
 MOLECULE_COLUMNS: dict[str, tuple[str, str | None]] = {
@@ -109,7 +110,8 @@ def repair_log(path: Path) -> int:
 
 
 class MoleculeRecording:
-    """Frames and records of the molecule being recorded (raw frames stream to disk)."""
+    """Frames and records of the molecule being recorded: each frame is compressed and written
+    as the next chunk of its OME-Zarr video as it arrives (:mod:`ekstretch.data.zarr_video`)."""
 
     def __init__(self, molecule_id: int, folder: Path, shape: tuple[int, int], pixel_um: float,
                  frame_s: float) -> None:
@@ -118,39 +120,36 @@ class MoleculeRecording:
         self.rows: list[dict[str, Any]] = []
         self.n_frames = 0
         folder.mkdir(parents=True, exist_ok=True)
-        self._raw = open(folder / "frames.partial", "wb")  # noqa: SIM115 - kept open
+        self._video: ZarrVideoWriter | None = ZarrVideoWriter(
+            folder / VIDEO_NAME, shape, pixel_um, frame_s)
 
     def add(self, image: np.ndarray, row: dict[str, Any]) -> None:
         """Append one frame (cropped/padded to the recording's shape) and its record."""
+        assert self._video is not None, "add() after finish() or abandon()"
         h, w = self.shape
         if image.shape == (h, w) and image.dtype == np.uint16:
-            self._raw.write(np.ascontiguousarray(image).tobytes())
+            self._video.add(image)
         else:
             img = np.zeros((h, w), np.uint16)
             ih, iw = min(h, image.shape[0]), min(w, image.shape[1])
             img[:ih, :iw] = image[:ih, :iw]
-            self._raw.write(img.tobytes())
+            self._video.add(img)
         self.rows.append(row)
         self.n_frames += 1
 
     def finish(self) -> None:
-        """Write video.ome.tif and trajectory.parquet; remove the raw partial file."""
-        self._raw.close()
-        raw = self.folder / "frames.partial"
-        h, w = self.shape
-        if self.n_frames:
-            mm = np.memmap(raw, dtype=np.uint16, mode="r", shape=(self.n_frames, h, w))
-            write_ome_tiff(self.folder / "video.ome.tif", (mm[i] for i in range(self.n_frames)),
-                           self.n_frames, (h, w), self.pixel_um, self.frame_s)
-            del mm
+        """Complete the video (its shape covers every frame) and write trajectory.parquet."""
+        if self._video is not None:
+            self._video.close()
+            self._video = None
         write_parquet_atomic(_frame_table(self.rows, TRAJECTORY_COLUMNS),
                              self.folder / "trajectory.parquet")
-        raw.unlink(missing_ok=True)
 
     def abandon(self) -> None:
-        """Close the raw file, keeping it (an incomplete molecule)."""
-        if not self._raw.closed:
-            self._raw.close()
+        """Close the video, keeping its frames (an incomplete molecule: no trajectory)."""
+        if self._video is not None:
+            self._video.close()
+            self._video = None
 
 
 def _frame_table(rows: list[dict[str, Any]], columns: tuple[str, ...] | None = None
@@ -212,6 +211,9 @@ class DatasetWriter:
         self._part = 1 + max((int(p.stem.split("-")[1]) for p in
                               (self.root / "frames").glob("part-*.parquet")), default=0)
         repair_log(self.root / "events.jsonl")
+        for video in (self.root / "molecules").glob(f"mol_*/{VIDEO_NAME}"):
+            if not (video.parent / "trajectory.parquet").exists():  # cut by a kill
+                repair_video(video)
         self._log = open(self.root / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._rows: list[dict[str, Any]] = []
         self._molecules = list(molecules or [])

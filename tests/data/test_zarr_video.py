@@ -1,0 +1,150 @@
+"""Molecule videos as OME-Zarr: lossless, readable by zarr-python and dask, with the OME-NGFF
+scale, and crash-safe (a SIGKILL leaves every completed chunk readable)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import dask.array as da
+import numpy as np
+import zarr
+
+from ekstretch.data.writer import DatasetWriter
+from ekstretch.data.zarr_video import (
+    ZarrVideoWriter,
+    read_video_frames,
+    repair_video,
+    video_frame_count,
+    video_scale,
+    write_zarr_video,
+)
+from ekstretch.engine import documents
+
+
+def _stack(n=7, h=40, w=56, seed=3):
+    """Camera-like frames: a Gaussian blob over Poisson background, the full 16-bit range at
+    the corners (0 and 65535) so that no bit pattern is special-cased."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[:h, :w]
+    blob = 3000.0 * np.exp(-((x - w / 2) ** 2 + (y - h / 2) ** 2) / 50.0)
+    v = rng.poisson(100.0 + blob, size=(n, h, w)).astype(np.uint16)
+    v[:, 0, 0], v[:, -1, -1] = 0, 65535
+    return v
+
+
+def test_video_reads_back_bit_identical_with_zarr_and_dask_and_has_the_ome_scale(tmp_path):
+    v = _stack()
+    path = tmp_path / "video.ome.zarr"
+    assert write_zarr_video(path, v, pixel_um=0.16, frame_s=0.02) == len(v)
+    group = zarr.open_group(path, mode="r")
+    arr = group["0"]
+    assert arr.shape == v.shape and arr.dtype == np.uint16 and arr.chunks == (1, 40, 56)
+    np.testing.assert_array_equal(arr[:], v)  # lossless, bit for bit
+    lazy = da.from_zarr(str(path), component="0")
+    assert lazy.chunks[0] == (1,) * len(v)
+    np.testing.assert_array_equal(lazy[2:5].compute(), v[2:5])
+    ms = group.attrs["ome"]["multiscales"][0]
+    assert [(a["name"], a["type"], a["unit"]) for a in ms["axes"]] == [
+        ("t", "time", "second"), ("y", "space", "micrometer"), ("x", "space", "micrometer")]
+    assert video_scale(path) == {"t_s": 0.02, "y_um": 0.16, "x_um": 0.16}
+    codecs = json.loads((path / "0" / "zarr.json").read_text())["codecs"]
+    assert codecs[1]["name"] == "blosc" and codecs[1]["configuration"]["cname"] == "zstd"
+    assert codecs[1]["configuration"]["shuffle"] == "shuffle"
+    # compressed on disk: Poisson noise of σ ≈ 10 ADU carries ≈ 5 of the 16 bits
+    on_disk = sum(p.stat().st_size for p in (path / "0" / "c").rglob("*") if p.is_file())
+    assert on_disk < 0.6 * v.nbytes
+    assert [f.tolist() for f in read_video_frames(path, [0, 6])] == [v[0].tolist(), v[6].tolist()]
+
+
+def test_the_shape_lags_the_chunks_and_repair_recovers_every_complete_chunk(tmp_path):
+    v = _stack(n=11)
+    path = tmp_path / "v.ome.zarr"
+    w = ZarrVideoWriter(path, v.shape[1:], 0.1, 0.05, shape_every=4)
+    for f in v:
+        w.add(f)
+    # no close(): as after a kill, the shape covers the frames up to the last advance (8)
+    assert video_frame_count(path) == 8
+    np.testing.assert_array_equal(zarr.open_array(path / "0", mode="r")[:], v[:8])
+    (path / "0" / "c" / "11" / "0").mkdir(parents=True)
+    (path / "0" / "c" / "11" / "0" / "0.tmp").write_bytes(b"half a chu")  # a torn write
+    assert repair_video(path) == 11
+    np.testing.assert_array_equal(zarr.open_array(path / "0", mode="r")[:], v)
+    assert not list(path.rglob("*.tmp"))
+    # a damaged chunk ends the recovered video before it
+    (path / "0" / "c" / "9" / "0" / "0").write_bytes(b"garbage")
+    meta = json.loads((path / "0" / "zarr.json").read_text())
+    meta["shape"][0] = 8
+    (path / "0" / "zarr.json").write_text(json.dumps(meta))
+    assert repair_video(path) == 9
+
+
+def test_a_sigkill_while_recording_leaves_every_completed_chunk_readable(tmp_path):
+    """A writer process is killed (SIGKILL) mid-molecule; a resuming writer repairs the video
+    and every frame it had written reads back bit-identical."""
+    root = tmp_path / "run"
+    root.mkdir()
+    script = textwrap.dedent(f"""
+        import numpy as np, sys, time
+        from ekstretch.data.writer import DatasetWriter
+        from ekstretch.engine import documents
+        w = DatasetWriter({str(root)!r}, pixel_um=0.2, frame_s=0.1)
+        w(documents.make("start", 0.0, run_kind="stretch", settings={{}}, calibration=None,
+                         software_version="x", seed=1, backend="sim", hardware_profile=None,
+                         plan={{}}, session=1, wall_time_iso="now"))
+        rng = np.random.default_rng(5)
+        for n in range(100000):
+            img = rng.integers(0, 60000, (24, 32), dtype=np.uint16)
+            w({{"doc": "frame", "seq": n, "t_s": 0.1 * n, "frame": n, "molecule_id": 1,
+               "recording": True, "image": img}})
+            print(n, flush=True)
+            if n >= 40:
+                time.sleep(0.01)
+    """)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            env=env)
+    try:
+        done = -1
+        while done < 45:  # frames 0..done have been handed to the writer and returned
+            done = int(proc.stdout.readline())
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+    video = root / "molecules" / "mol_00001" / "video.ome.zarr"
+    DatasetWriter(root, pixel_um=0.2, frame_s=0.1).close()  # a resume repairs the video
+    n = video_frame_count(video)
+    assert n >= done + 1
+    rng = np.random.default_rng(5)
+    expected = np.stack([rng.integers(0, 60000, (24, 32), dtype=np.uint16) for _ in range(n)])
+    np.testing.assert_array_equal(zarr.open_array(video / "0", mode="r")[:], expected)
+
+
+def test_the_dataset_writer_streams_the_molecule_video_frame_by_frame(tmp_path):
+    root = tmp_path / "run"
+    root.mkdir()
+    w = DatasetWriter(root, pixel_um=0.2, frame_s=0.1)
+    w(documents.make("start", 0.0, run_kind="stretch", settings={}, calibration=None,
+                     software_version="x", seed=1, backend="sim", hardware_profile=None,
+                     plan={}, session=1, wall_time_iso="now"))
+    v = _stack(n=5, h=6, w=8)
+    video = root / "molecules" / "mol_00002" / "video.ome.zarr"
+    for n, img in enumerate(v):
+        w({"doc": "frame", "seq": n, "t_s": 0.1 * n, "frame": n, "molecule_id": 2,
+           "recording": True, "image": img})
+        # the chunk of each frame is on disk as soon as the writer returns
+        assert (video / "0" / "c" / str(n) / "0" / "0").is_file()
+    row = {"molecule_id": 2, "t_start_s": 0.0, "t_end_s": 0.4, "max_extension_um": 8.0,
+           "extension_time_s": 0.4, "intensity_adu": 1003.0, "outcome": "stretched",
+           "flags": "", "n_frames": 5}
+    w(documents.make("molecule_end", 0.5, molecule_id=2, row=row))
+    w.close()
+    np.testing.assert_array_equal(zarr.open_array(video / "0", mode="r")[:], v)
+    assert not (root / "molecules" / "mol_00002" / "frames.partial").exists()
