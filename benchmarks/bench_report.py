@@ -39,6 +39,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ekstretch.data.zarr_video import video_path
+
 FRACTIONS = (0.3, 0.5, 0.7)
 
 
@@ -139,6 +141,9 @@ def conformation_report(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _link(src: Path, dst: Path) -> None:
+    if src.is_dir():  # an OME-Zarr video
+        shutil.copytree(src, dst, copy_function=_link)
+        return
     try:
         os.link(src, dst)
     except OSError:
@@ -163,7 +168,8 @@ def make_synthetic_run(source: Path, out: Path, n_molecules: int, seed: int = 0)
         sfolder = source / "molecules" / f"mol_{sid:05d}"
         folder = out / "molecules" / f"mol_{i:05d}"
         folder.mkdir(exist_ok=True)
-        _link(sfolder / "video.ome.tif", folder / "video.ome.tif")
+        video = video_path(sfolder)
+        _link(video, folder / video.name)
         traj = pd.read_parquet(sfolder / "trajectory.parquet")
         src_row = by_id.loc[sid].to_dict()
         t_on = 30.0 * i

@@ -162,19 +162,35 @@ def tiff_differences(a: Path, b: Path, where: str = "") -> list[str]:
     return [f"{where}: {n} of {xa.size} pixels differ"] if n else []
 
 
+def zarr_differences(a: Path, b: Path, where: str = "") -> list[str]:
+    """Differences between the pixels (shape, type) and attributes of two OME-Zarr videos."""
+    import zarr
+
+    ga, gb = zarr.open_group(a, mode="r"), zarr.open_group(b, mode="r")
+    out = [f"{where}: attributes differ"] if dict(ga.attrs) != dict(gb.attrs) else []
+    xa, xb = ga["0"][:], gb["0"][:]
+    if xa.shape != xb.shape or xa.dtype != xb.dtype:
+        return [*out, f"{where}: {xa.shape} {xa.dtype} vs {xb.shape} {xb.dtype}"]
+    n = int(np.count_nonzero(xa != xb))
+    return [*out, f"{where}: {n} of {xa.size} pixels differ"] if n else out
+
+
 def dataset_differences(a: str | Path, b: str | Path) -> list[str]:
     """Every difference between run folders ``a`` and ``b`` that is not a wall-clock field.
 
     Both folders must hold the same files; ``*.parquet`` compare as tables, ``*.json`` and
-    ``*.jsonl`` as JSON without wall-clock keys, ``*.tif``/``*.tiff`` by pixels, anything else
-    byte for byte. Returns [] when the datasets are identical."""
+    ``*.jsonl`` as JSON without wall-clock keys, ``*.tif``/``*.tiff`` and ``*.zarr`` videos by
+    pixels, anything else byte for byte. Returns [] when the datasets are identical."""
     a, b = Path(a), Path(b)
 
     def files(root: Path) -> set[Path]:
         # the lock names the writing process; the frame records are compared as one table
         # (their chunking follows the host's speed on the twin)
-        return {p.relative_to(root) for p in root.rglob("*") if p.is_file()
-                and p.name != ".lock" and p.parent.name != "frames"}
+        # an OME-Zarr video is one entry (compared by pixels, not by its chunk files)
+        zarrs = {p for p in root.rglob("*.zarr") if p.is_dir()}
+        return {p.relative_to(root) for p in root.rglob("*") if (p.is_file() or p in zarrs)
+                and p.name != ".lock" and p.parent.name != "frames"
+                and not any(z in p.parents for z in zarrs)}
 
     files_a, files_b = files(a), files(b)
     out = [f"{p}: only in {a if p in files_a else b}" for p in sorted(files_a ^ files_b)]
@@ -195,6 +211,8 @@ def dataset_differences(a: str | Path, b: str | Path) -> list[str]:
             _json_differences(strip_wall_clock(ja), strip_wall_clock(jb), where, out)
         elif name.endswith((".tif", ".tiff")):
             out += tiff_differences(pa, pb, where)
+        elif name.endswith(".zarr"):
+            out += zarr_differences(pa, pb, where)
         elif pa.read_bytes() != pb.read_bytes():
             out.append(f"{where}: bytes differ")
     return out
@@ -260,6 +278,8 @@ def test_dataset_differences_finds_one_flipped_bit_and_ignores_wall_clock(tmp_pa
     extra file and a changed JSON value are all reported; wall-clock keys are not."""
     import tifffile
 
+    from ekstretch.data.zarr_video import write_zarr_video
+
     rng = np.random.default_rng(0)
     x = rng.normal(size=50)
     video = rng.integers(0, 4000, size=(3, 8, 8), dtype=np.uint16)
@@ -268,6 +288,7 @@ def test_dataset_differences_finds_one_flipped_bit_and_ignores_wall_clock(tmp_pa
         (d / "molecules" / "mol_00001").mkdir(parents=True)
         _write_table(d / "molecules.parquet", x_um=x, frame=np.arange(50), processing_us=x * wall)
         tifffile.imwrite(d / "molecules" / "mol_00001" / "video.ome.tif", video)
+        write_zarr_video(d / "molecules" / "mol_00001" / "video.ome.zarr", video, 0.2, 0.1)
         (d / "summary.json").write_text(json.dumps(
             {"molecules": 3, "wall_s": wall, "stats": {"start_time": str(wall), "f": 0.1},
              "loop_overhead_us": [wall]}))
@@ -281,17 +302,21 @@ def test_dataset_differences_finds_one_flipped_bit_and_ignores_wall_clock(tmp_pa
     v2 = video.copy()
     v2[1, 2, 3] += 1
     tifffile.imwrite(b / "molecules" / "mol_00001" / "video.ome.tif", v2)
+    v3 = video.copy()
+    v3[2, 7, 7] -= 1
+    write_zarr_video(b / "molecules" / "mol_00001" / "video.ome.zarr", v3, 0.2, 0.1)
     (b / "summary.json").write_text(json.dumps(
         {"molecules": 3, "wall_s": 0.0, "stats": {"f": 0.1 + 1e-17 + 2e-17}}))
     (b / "extra.txt").write_text("x")
     diffs = dataset_differences(tmp_path / "a", b)
     text = "\n".join(diffs)
     assert "molecules.parquet:x_um: 50 of 50 values differ" in text
-    assert "1 of 192 pixels differ" in text
+    assert "video.ome.tif: 1 of 192 pixels differ" in text
+    assert "video.ome.zarr: 1 of 192 pixels differ" in text
     assert "extra.txt: only in" in text
     assert "summary.json.stats.f" in text
     assert "processing_us" not in text and "wall_s" not in text
-    assert len(diffs) == 4
+    assert len(diffs) == 5
 
 
 # ============================================================================ the runs

@@ -13,7 +13,7 @@ COMMANDS = {
     "sweep": "sweep:sweep", "stretch": "stretch:stretch", "sort": "sort:sort",
     "track": "track:track", "bench": "bench:bench", "calibrate": "calibrate:calibrate",
     "hardware": "hardware:hardware", "tune": "tune:tune", "analyze": "analyze:analyze",
-    "report": "analyze:report", "view": "view:view",
+    "report": "analyze:report", "view": "view:view", "export": "export:export",
 }
 """Command name → ``module:attribute`` under ``ekstretch.commands`` (imported when used, so a
 refused option costs no import of numba, pandas or the dashboard)."""

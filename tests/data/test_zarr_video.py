@@ -148,3 +148,21 @@ def test_the_dataset_writer_streams_the_molecule_video_frame_by_frame(tmp_path):
     w.close()
     np.testing.assert_array_equal(zarr.open_array(video / "0", mode="r")[:], v)
     assert not (root / "molecules" / "mol_00002" / "frames.partial").exists()
+
+
+def test_export_writes_ome_tiffs_with_the_same_pixels_and_scale(tmp_path):
+    import tifffile
+    from click.testing import CliRunner
+
+    from ekstretch.cli import main
+
+    v = _stack(n=4, h=10, w=12)
+    mol = tmp_path / "run" / "molecules" / "mol_00003"
+    write_zarr_video(mol / "video.ome.zarr", v, pixel_um=0.16, frame_s=0.02)
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "run"), "--ome-tiff", "--out",
+                                    str(tmp_path / "fiji")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    with tifffile.TiffFile(tmp_path / "fiji" / "mol_00003.ome.tif") as tif:
+        np.testing.assert_array_equal(tif.asarray(), v)
+        pixels = tif.ome_metadata
+    assert 'PhysicalSizeX="0.16"' in pixels and 'TimeIncrement="0.02"' in pixels

@@ -58,11 +58,10 @@ def test_state_machine_records_stretched_molecules(twin, tmp_path, run_machine):
         assert traj["state"].iloc[0] == EQUILIBRATE and set(traj["state"][1:]) == {STRETCH}
         assert np.all(np.diff(traj["t_s"]) > 0)
         # the video holds exactly the recorded frames
-        import tifffile
+        from ekstretch.data.zarr_video import video_frame_count
 
-        with tifffile.TiffFile(tmp_path / "run" / "molecules" / f"mol_{mid:05d}" /
-                               "video.ome.tif") as tif:
-            assert len(tif.pages) == len(traj)
+        assert video_frame_count(tmp_path / "run" / "molecules" / f"mol_{mid:05d}" /
+                                 "video.ome.zarr") == len(traj)
     # the event log shows the protocol's path with reasons
     states = [e["to_state"] for e in data.of_kind("transition")]
     first = states.index(STRETCH)
@@ -146,12 +145,12 @@ def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp
                         str(run_dir), "--duration", "4min"], capture_output=True, text=True,
                        env=env, timeout=400)
     # every finished molecule's video is intact: as many frames as its trajectory
-    import tifffile
+    from ekstretch.data.zarr_video import video_frame_count
 
     for mid in finished:
         folder = run_dir / "molecules" / f"mol_{mid:05d}"
-        with tifffile.TiffFile(folder / "video.ome.tif") as tif:
-            assert len(tif.pages) == len(pd.read_parquet(folder / "trajectory.parquet"))
+        assert video_frame_count(folder / "video.ome.zarr") == len(
+            pd.read_parquet(folder / "trajectory.parquet"))
     assert r.returncode == 0, r.stderr[-2000:]
     after = pd.read_parquet(run_dir / "molecules.parquet")
     ids = list(after["molecule_id"])

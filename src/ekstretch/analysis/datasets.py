@@ -313,25 +313,21 @@ class MoleculeData:
 
     @property
     def video_path(self) -> Path:
-        """The recorded stretch, ``video.ome.tif`` (TYX)."""
-        return self.folder / "video.ome.tif"
+        """The recorded stretch, ``video.ome.zarr`` (TYX; ``video.ome.tif`` in older runs)."""
+        from ekstretch.data.zarr_video import VIDEO_NAME, video_path
+
+        return video_path(self.folder) or self.folder / VIDEO_NAME
 
     def frames(self, indices: list[int]) -> list[np.ndarray]:
         """Video frames by index (uint16 images); raises AnalysisInputError if unreadable."""
-        import tifffile
+        from ekstretch.data.zarr_video import read_video_frames
 
+        if not self.video_path.exists():
+            raise AnalysisInputError(f"{self.video_path} is missing")
         try:
-            with tifffile.TiffFile(self.video_path) as tif:
-                n = len(tif.pages)
-                out = []
-                for k in indices:
-                    if not 0 <= k < n:
-                        raise AnalysisInputError(
-                            f"{self.video_path}: frame {k} out of range (0..{n - 1})")
-                    out.append(np.asarray(tif.pages[k].asarray()))
-                return out
-        except FileNotFoundError:
-            raise AnalysisInputError(f"{self.video_path} is missing") from None
+            return read_video_frames(self.video_path, indices)
+        except IndexError as exc:
+            raise AnalysisInputError(str(exc)) from None
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ekstretch.data.zarr_video import VideoReader, video_path
+
 
 class ViewerError(ValueError):
     """A request the viewer cannot answer; ``status`` is the HTTP status to send."""
@@ -89,7 +91,7 @@ class DatasetViewer:
         for r in df.to_dict("records"):
             row = {k: _clean(v) for k, v in r.items()}
             row["molecule_id"] = int(row["molecule_id"])
-            row["has_video"] = (self._folder(row["molecule_id"]) / "video.ome.tif").exists()
+            row["has_video"] = video_path(self._folder(row["molecule_id"])) is not None
             rows.append(row)
         return rows
 
@@ -115,32 +117,30 @@ class DatasetViewer:
                 "trajectory": traj}
 
     def _tif(self, molecule_id: int) -> Any:
-        import tifffile
-
         with self._lock:
             tif = self._tifs.get(molecule_id)
             if tif is None:
-                path = self._folder(molecule_id) / "video.ome.tif"
-                if not path.exists():
+                path = video_path(self._folder(molecule_id))
+                if path is None:
                     raise ViewerError(f"molecule {molecule_id} has no video")
-                tif = tifffile.TiffFile(path)
+                tif = VideoReader(path)
                 self._tifs[molecule_id] = tif
             return tif
 
     def _n_frames(self, molecule_id: int) -> int:
         try:
-            return len(self._tif(molecule_id).pages)
+            return len(self._tif(molecule_id))
         except ViewerError:
             return 0
 
     def frame(self, molecule_id: int, k: int) -> tuple[np.ndarray, dict[str, Any]]:
         """Frame ``k`` of the molecule's video and its overlay (centroid in image px)."""
         tif = self._tif(molecule_id)
-        n = len(tif.pages)
+        n = len(tif)
         if not 0 <= k < n:
             raise ViewerError(f"frame {k} outside 0…{n - 1}", 400)
         with self._lock:
-            img = tif.pages[k].asarray()
+            img = tif.frame(k)
         meta: dict[str, Any] = {"molecule_id": molecule_id, "k": k, "n_frames": n,
                                 "width": int(img.shape[1]), "height": int(img.shape[0]),
                                 "centroid_px": None, "bbox_px": None, "stagnation_px": None}

@@ -256,3 +256,35 @@ def video_frame_count(path: str | Path) -> int:
 
     with tifffile.TiffFile(path) as tif:
         return len(tif.pages)
+
+
+class VideoReader:
+    """An open video (OME-Zarr or legacy OME-TIFF): ``len()``, :meth:`frame`, :meth:`close`."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._tif: Any = None
+        if self.path.name.endswith(".zarr"):
+            self._arr: Any = open_video(self.path)
+            self._n = int(self._arr.shape[0])
+        else:
+            import tifffile
+
+            self._tif = tifffile.TiffFile(self.path)
+            self._n = len(self._tif.pages)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def frame(self, k: int) -> np.ndarray:
+        """Frame ``k`` (uint16 image)."""
+        if not 0 <= k < self._n:
+            raise IndexError(f"{self.path}: frame {k} out of range (0..{self._n - 1})")
+        if self._tif is not None:
+            return np.asarray(self._tif.pages[k].asarray())
+        return np.asarray(self._arr[int(k)])
+
+    def close(self) -> None:
+        """Release the file (an OME-TIFF's handle)."""
+        if self._tif is not None:
+            self._tif.close()
