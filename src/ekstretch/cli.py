@@ -14,6 +14,7 @@ COMMANDS = {
     "track": "track:track", "bench": "bench:bench", "calibrate": "calibrate:calibrate",
     "hardware": "hardware:hardware", "tune": "tune:tune", "analyze": "analyze:analyze",
     "report": "analyze:report", "view": "view:view", "export": "export:export",
+    "study": "study:study",
 }
 """Command name → ``module:attribute`` under ``ekstretch.commands`` (imported when used, so a
 refused option costs no import of numba, pandas or the dashboard)."""
