@@ -381,3 +381,69 @@ def run_study(cells: list[Cell], study_dir: str | Path, *, workers: int | None =
     write_parquet_atomic(table, root / "study.parquet")
     failed = sum(r["status"] != "ok" for r in results.values())
     return StudyResult(table, len(todo), len(cells) - len(todo), failed, link)
+
+
+# ------------------------------------------------------------------------------ sweeps
+def trap_cell_sweep_row(cell_dir: str | Path, segment: int) -> dict[str, Any]:
+    """A sweep.parquet row of one trap cell (the columns of
+    :func:`ekstretch.analysis.run_summary.sweep_rows`: the trap summary keys, ringing_hz,
+    segment, stop_reason, error)."""
+    import numpy as np
+
+    from ekstretch.analysis.run_summary import _f, _trap_like
+    from ekstretch.analysis.spectra import ringing_frequency_hz
+    from ekstretch.data.reader import open_run
+
+    run = open_run(cell_dir)
+    fr = run.frames
+    r = _trap_like(run, fr, run.meta.get("plan") or {})
+    hold = fr[fr["state"] == "hold"] if len(fr) else fr
+    x = hold["x_um"].to_numpy(float) if len(hold) else np.zeros(0)
+    x = x[np.isfinite(x)]
+    frame_s = float(run.settings["timing"]["frame_s"])
+    r["ringing_hz"] = _f(ringing_frequency_hz(x, frame_s)) if x.size >= 256 else None
+    stop = run.stop or {}
+    r.update(segment=int(segment), stop_reason=stop.get("stop_reason"), error=stop.get("error"))
+    return r
+
+
+def sweep_cells(segments: list[tuple[str, float]], *, voltage_V: float, hold: str,
+                options: dict[str, Any], seed: int) -> list[Cell]:
+    """The trap cells of a gain sweep: one per (timing, gain) segment, in the sweep's order."""
+    cells = []
+    for timing, gain in segments:
+        opts = {**{_option_name(k): v for k, v in options.items() if v is not None},
+                "--gain": gain, "--timing": timing, "--voltage": voltage_V, "--duration": hold}
+        cells.append(Cell("trap", dict(sorted(opts.items())), {}, int(seed),
+                          {"timing": timing, "gain_V_per_um": gain}))
+    return cells
+
+
+def run_sweep_study(out_dir: str | Path, segments: list[tuple[str, float]], *,
+                    voltage_V: float, hold: str, options: dict[str, Any], seed: int,
+                    base_config: str | Path | None = None, workers: int | None = None,
+                    scheduler: str | None = None,
+                    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
+                    on_start: Callable[[str | None], None] | None = None
+                    ) -> tuple[pd.DataFrame, StudyResult]:
+    """``ekstretch sweep --workers/--scheduler``: the sweep's segments as trap cells of a study
+    in ``out_dir`` (cells/, study.parquet) and its ``sweep.parquet`` (one row per segment that
+    ran; a failed cell's row has its stop_reason ``failed`` and the error)."""
+    from ekstretch.data.writer import write_parquet_atomic
+
+    cells = sweep_cells(segments, voltage_V=voltage_V, hold=hold, options=options, seed=seed)
+    res = run_study(cells, out_dir, workers=workers, scheduler=scheduler,
+                    base_config=base_config, progress=progress, on_start=on_start)
+    rows = []
+    for seg, (cell, status, error) in enumerate(zip(cells, res.table["status"],
+                                                    res.table["error"], strict=True)):
+        if status == "ok":
+            rows.append(trap_cell_sweep_row(Path(out_dir) / "cells" / cell.name, seg))
+        else:
+            rows.append({"timing": cell.grid["timing"], "voltage_V": voltage_V,
+                         "gain_V_per_um": cell.grid["gain_V_per_um"], "segment": seg,
+                         "stop_reason": "failed", "error": error})
+    df = pd.DataFrame(rows)
+    df["cell"] = [c.name for c in cells]
+    write_parquet_atomic(df, Path(out_dir) / "sweep.parquet")
+    return df, res

@@ -127,3 +127,87 @@ def study(study_file, out, command, grid, sets, opts, seeds, config_path, worker
         click.echo(f"cell {r['cell']} failed: {r['error']}", err=True)
     if res.failed:
         raise SystemExit(1)
+
+
+def sweep_as_study(*, out: str, settings, preset, config_path, seed, voltage, segments,
+                   duration, calibration_path, controller, exposure_ms, frame_ms, backend,
+                   hardware, as_json, workers, scheduler) -> None:
+    """``ekstretch sweep … --workers N | --scheduler URL``: one trap cell per (timing, gain) of
+    the sweep, run as a study in OUT (cells/, study.parquet, calibration.json) and tabled in
+    OUT/sweep.parquet. The twin is calibrated once (OUT/calibration.json, reused by a re-run,
+    which skips the finished cells), unless --calibration is given."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from ekstretch.commands.experiment import obtain_calibration, open_instrument
+    from ekstretch.data.runfolder import RunFolderError, acquire_lock, release_lock
+    from ekstretch.study import run_sweep_study
+
+    if backend != "sim" or hardware is not None:
+        raise click.UsageError("--workers/--scheduler run the twin only (no --hardware, "
+                               "--backend sim)")
+    root = Path(out)
+    if (root / "run.json").exists():
+        raise click.UsageError(f"{root} holds a run; a sweep with --workers writes a study "
+                               "folder (choose another --out)")
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        acquire_lock(root)
+    except RunFolderError as exc:
+        raise click.UsageError(str(exc)) from None
+    try:
+        if calibration_path is None:
+            calibration_path = str(root / "calibration.json")
+            if not Path(calibration_path).exists():
+                ins = open_instrument(settings, backend, hardware)
+                try:
+                    obtain_calibration(ins, settings, None, as_json).to_json(calibration_path)
+                finally:
+                    ins.close()
+        options = {"preset": preset, "calibration": str(Path(calibration_path).resolve()),
+                   "controller": controller, "exposure_ms": exposure_ms, "frame_ms": frame_ms}
+        bar = tqdm(total=len(segments), unit="gain", desc="sweep", disable=as_json)
+
+        def progress(done: int, total: int, r: dict) -> None:
+            bar.n = done
+            bar.set_postfix_str(f"{done}/{total} cells done")
+            bar.refresh()
+
+        def on_start(link: str | None) -> None:
+            if link and not as_json:
+                click.echo(f"Dask dashboard: {link}", err=True)
+
+        try:
+            df, res = run_sweep_study(root, segments, voltage_V=voltage, hold=f"{duration}s",
+                                      options=options, seed=settings.seed,
+                                      base_config=config_path, workers=workers,
+                                      scheduler=scheduler, progress=progress,
+                                      on_start=on_start)
+        finally:
+            bar.close()
+    finally:
+        release_lock(root)
+    if as_json:
+        for row in df.to_dict("records"):
+            click.echo(json.dumps({k: (None if isinstance(v, float) and v != v else v)
+                                   for k, v in row.items()}, allow_nan=False))
+    else:
+        lines = [f"gain sweep as a study of {len(segments)} trap cells ({res.ran} run, "
+                 f"{res.skipped} already done, {res.failed} failed):",
+                 "  timing  G (V/µm)  σx (µm)  σy (µm)  ringing (Hz)  stop"]
+        for r in df.to_dict("records"):
+            lines.append(f"  {r['timing']:6s}  {r['gain_V_per_um']:8.2f}  "
+                         f"{_n(r.get('sigma_x_um'))}  {_n(r.get('sigma_y_um'))}  "
+                         f"{_n(r.get('ringing_hz'), 12)}  {r['stop_reason']}")
+        lines.append(f"wrote {root}/sweep.parquet and {root}/study.parquet")
+        click.echo("\n".join(lines))
+    for r in res.table.to_dict("records"):
+        if r["status"] != "ok":
+            click.echo(f"cell {r['cell']} failed: {r['error']}", err=True)
+    if res.failed:
+        raise SystemExit(1)
+
+
+def _n(v, width: int = 7) -> str:
+    return f"{'—':>{width}s}" if v is None or v != v else f"{v:{width}.3f}"

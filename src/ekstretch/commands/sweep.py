@@ -51,9 +51,14 @@ def parse_gains(text: str) -> list[float]:
               default=None, help="Continue an interrupted sweep with its next gain.")
 @experiment_options
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Output folder.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Run the gains as a study: one trap run per gain on a local Dask cluster "
+                   "of N processes (ekstretch study).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Run the gains as a study on an existing Dask cluster.")
 def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_json, force,
           hardware, backend, calibration_path, controller, exposure_ms, frame_ms, timing,
-          out) -> None:
+          out, workers, scheduler) -> None:
     """Trap and hold at each gain in turn (one segment of the run per gain and timing); writes
     the run's dataset and sweep.parquet (one row per gain and timing: the trap summary keys plus
     gain_V_per_um and ringing_hz).
@@ -76,6 +81,9 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
 
     if (out is None) == (resume_dir is None):
         raise click.UsageError("give either --out DIR (a new sweep) or --resume DIR")
+    if resume_dir is not None and (workers is not None or scheduler is not None):
+        raise click.UsageError("--resume continues a one-process sweep; a sweep with --workers "
+                               "resumes by running it again with the same --out")
     done: set[int] = set()
     try:
         if resume_dir is not None:
@@ -102,6 +110,16 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
                        "control.controller": controller})
             s = build_settings(preset, config_path, seed, **ov)
             _check_gains(s, gain_list, timings, voltage)
+            if workers is not None or scheduler is not None:
+                from ekstretch.commands.study import sweep_as_study
+
+                return sweep_as_study(
+                    out=out, settings=s, preset=preset, config_path=config_path, seed=seed,
+                    voltage=voltage, segments=[(tm, g) for tm in timings for g in gain_list],
+                    duration=duration, calibration_path=calibration_path,
+                    controller=controller, exposure_ms=exposure_ms, frame_ms=frame_ms,
+                    backend=backend, hardware=hardware, as_json=as_json, workers=workers,
+                    scheduler=scheduler)
             out_dir = prepare_new(out, force)
             plan = {"voltage_V": voltage, "timings": timings, "gains_V_per_um": gain_list,
                     "hold_s": duration, "controller": s.control.controller,
