@@ -154,19 +154,35 @@ def _analyze_table(path: str, exposure_ms: float | None, frame_ms: float | None,
 
 
 @click.command()
-@click.argument("path", type=click.Path(exists=True))
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True))
 @_analysis_options
 @click.option("--temperature-K", "temperature_K", type=float, default=None,
               help="Tables: temperature for k_BT, K (0 < T ≤ 1000) [default: 293.15]. Run "
                    "folders use their settings.")
 @click.option("--json", "as_json", is_flag=True, help="Print the numbers as JSON.")
-def analyze(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
-            conformation_fraction, temperature_K, as_json) -> None:
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Several run folders: write the combined tables here (runs.parquet, "
+                   "molecules.parquet).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Several run folders: analyse them on a local Dask cluster of N processes.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Several run folders: analyse them on an existing Dask cluster.")
+def analyze(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
+            conformation_fraction, temperature_K, as_json, out_dir, workers, scheduler) -> None:
     """Analyse a run folder (trap, sweep, stretch) or a trajectory table (CSV/TSV/Parquet with
     t_s, x_um[, y_um], or one column of x_um with --frame-ms): positional RMS, stiffness
     (equipartition and from the PSD fit, with the motion-blur correction), corner frequency,
     diffusion coefficient, confinement estimate; gain-sweep spectra, γ_eff fit and
-    instability gain; extension times and conformations."""
+    instability gain; extension times and conformations.
+
+    Several run folders (or --out/--workers/--scheduler) are a batch: one row per run and one
+    per recorded molecule of every run, as Dask tasks with --workers/--scheduler (the same
+    numbers as one after another)."""
+    if len(paths) > 1 or out_dir or workers or scheduler:
+        return _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg,
+                      no_conformations, conformation_fraction, as_json, out_dir, workers,
+                      scheduler)
+    path = paths[0]
     if Path(path).is_file():
         from ekstretch.analysis.theory import DEFAULT_TEMPERATURE_K
 
@@ -188,6 +204,58 @@ def analyze(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conf
     else:
         click.echo(f"{ds.kind}: {path}")
         click.echo(_human({k: v for k, v in d.items() if k not in ("path", "kind")}))
+
+
+def _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
+           conformation_fraction, as_json, out_dir, workers, scheduler) -> None:
+    """``ekstretch analyze DIR DIR …``: the combined tables of many run folders."""
+    from ekstretch.batch import batch_analyze
+
+    if workers is not None and scheduler is not None:
+        raise click.UsageError("give --workers (a local cluster) or --scheduler, not both")
+    files = [p for p in paths if Path(p).is_file()]
+    if files:
+        raise click.UsageError(f"{files[0]}: a batch analyses run folders, not tables")
+    options = {"confinement_radius_um": radius_um, "nperseg": nperseg,
+               "latency_s": None if latency_ms is None else latency_ms / 1e3,
+               "conformation_fraction": conformation_fraction, "classify": not no_conformations,
+               "exposure_s": None if exposure_ms is None else exposure_ms / 1e3,
+               "frame_s": None if frame_ms is None else frame_ms / 1e3}
+    client = None
+    if workers or scheduler:
+        from ekstretch.study import open_client
+
+        client = open_client(workers, scheduler)
+        if not as_json:
+            click.echo(f"Dask dashboard: {client.dashboard_link}", err=True)
+    try:
+        runs, mols = batch_analyze(list(paths), options, client)
+    finally:
+        if client is not None:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None and scheduler is None:
+                cluster.close()
+    if out_dir:
+        from ekstretch.data.writer import write_parquet_atomic
+
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        write_parquet_atomic(runs, Path(out_dir) / "runs.parquet")
+        write_parquet_atomic(mols, Path(out_dir) / "molecules.parquet")
+    if as_json:
+        for row in runs.to_dict("records"):
+            click.echo(json.dumps({k: (None if isinstance(v, float) and v != v else v)
+                                   for k, v in row.items()}, allow_nan=False, default=str))
+    else:
+        cols = [c for c in ("path", "kind", "error") if c in runs.columns]
+        click.echo(runs[cols].to_string(index=False))
+        click.echo(f"{len(runs)} runs, {len(mols)} molecules"
+                   + (f"; wrote {out_dir}/runs.parquet and molecules.parquet" if out_dir else ""))
+    bad = runs[runs["error"].notna()] if "error" in runs.columns else runs.iloc[:0]
+    for r in bad.to_dict("records"):
+        click.echo(f"{r['path']}: {r['error']}", err=True)
+    if len(bad):
+        raise SystemExit(1)
 
 
 @click.command()
