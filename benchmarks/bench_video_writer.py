@@ -11,7 +11,9 @@ each molecule is written
   as it arrives, then at the molecule's end streamed into ``video.ome.tif`` and the raw file
   removed;
 * ``zarr``: as :class:`ekstretch.data.writer.MoleculeRecording` does now — each frame
-  blosc-zstd-compressed and written as its own chunk of ``video.ome.zarr`` as it arrives.
+  blosc-zstd-compressed (bit shuffle, the default codec) and written as its own chunk of
+  ``video.ome.zarr`` as it arrives;
+* ``zarr_byteshuffle``: the same with byte shuffle (smaller files, more CPU).
 
 Reported: CPU per frame (``time.process_time``: user + system of this process, so blosc's
 threads and the kernel's write work count) and wall per frame, the median over repeats, the
@@ -76,8 +78,8 @@ def _disk_bytes(path: Path) -> int:
 WRITERS = {
     "tiff": _tiff_writer,
     "zarr": _zarr_writer,
-    "zarr_bitshuffle": lambda folder, frames, px, dt: _zarr_writer(
-        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle"}),
+    "zarr_byteshuffle": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "shuffle"}),
 }
 
 

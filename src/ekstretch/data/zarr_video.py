@@ -3,7 +3,7 @@
 Layout of ``mol_NNNNN/video.ome.zarr``::
 
     zarr.json        the group: OME-NGFF ``multiscales`` (axes t [s], y, x [µm], the scale)
-    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, blosc-zstd + shuffle
+    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, blosc-zstd + bitshuffle
     0/c/T/0/0        one compressed chunk per frame
 
 The writer encodes each chunk with the same Blosc library zarr-python uses and writes it under
@@ -39,9 +39,12 @@ LEGACY_VIDEO_NAME = "video.ome.tif"
 ARRAY = "0"
 """The full-resolution array of the multiscales group."""
 
-CODEC: dict[str, Any] = {"cname": "zstd", "clevel": 1, "shuffle": "shuffle"}
-"""The lossless codec (zarr's blosc codec configuration): zstd level 1 on byte-shuffled
-16-bit pixels (≈ 4.7× on the twin's stretched-molecule frames)."""
+CODEC: dict[str, Any] = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle",
+                         "blocksize": 1 << 18}
+"""The lossless codec (zarr's blosc codec configuration): zstd level 1 on bit-shuffled 16-bit
+pixels in 256 KiB blocks. On the twin's stretched-molecule frames (448×448) it gives ≈ 3.9×
+for the CPU of the raw + OME-TIFF writer it replaced; byte shuffle (``"shuffle"``) gives
+≈ 4.7× for ≈ 1.7× that CPU (benchmarks/bench_video_writer.py, docs/benchmarks.md)."""
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE,
             "bitshuffle": Blosc.BITSHUFFLE}
 
@@ -80,7 +83,8 @@ def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any]) -> dict[st
         "codecs": [{"name": "bytes", "configuration": {"endian": "little"}},
                    {"name": "blosc", "configuration": {
                        "typesize": 2, "cname": codec["cname"], "clevel": int(codec["clevel"]),
-                       "shuffle": codec["shuffle"], "blocksize": 0}}],
+                       "shuffle": codec["shuffle"],
+                       "blocksize": int(codec.get("blocksize", 0))}}],
         "attributes": {},
         "zarr_format": 3,
         "node_type": "array",
@@ -118,7 +122,8 @@ class ZarrVideoWriter:
         self._meta = _array_metadata(self.shape_yx, self.codec)
         self._write_shape(0, sync=False)
         self._blosc = Blosc(cname=self.codec["cname"], clevel=int(self.codec["clevel"]),
-                            shuffle=_SHUFFLE[self.codec["shuffle"]])
+                            shuffle=_SHUFFLE[self.codec["shuffle"]],
+                            blocksize=int(self.codec.get("blocksize", 0)))
         self.n_frames = 0
         self._shape_frames = 0
         self.bytes_written = 0
