@@ -22,13 +22,18 @@ def _runs(tmp_path):
 
 
 def test_batch_on_a_local_cluster_equals_the_serial_path_and_each_run_alone(tmp_path):
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import LocalCluster
+
+    from ekstretch.study import open_client
 
     paths = [*_runs(tmp_path), tmp_path / "missing"]
     runs, mols = batch_analyze(paths)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=":0") as cluster, Client(cluster) as client:
-        d_runs, d_mols = batch_analyze(paths, client=client)
+                      dashboard_address=":0") as cluster:
+        # through its address, as `--scheduler tcp://HOST:PORT` connects
+        with open_client(scheduler=cluster.scheduler_address) as client:
+            assert len(client.scheduler_info()["workers"]) == 2
+            d_runs, d_mols = batch_analyze(paths, client=client)
     pd.testing.assert_frame_equal(d_runs, runs)
     pd.testing.assert_frame_equal(d_mols, mols)
     assert runs["kind"].tolist()[:4] == ["trap", "trap", "stretch", "stretch"]
