@@ -198,7 +198,7 @@ class DatasetWriter:
     critical = True
 
     def __init__(self, root: str | Path, pixel_um: float, frame_s: float,
-                 molecules: list[dict[str, Any]] | None = None, chunk_s: float = 1.0,
+                 molecules: list[dict[str, Any]] | None = None, chunk_s: float = 0.5,
                  realtime: bool = True, chunk_rows: int = 8192) -> None:
         self.root = Path(root)
         self.pixel_um, self.frame_s = pixel_um, frame_s
