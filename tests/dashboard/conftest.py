@@ -158,35 +158,46 @@ def trap_rig(_warm_jit, tmp_path):
 
 
 def make_dataset(root: Path, n_molecules: int = 2, n_frames: int = 12) -> Path:
-    """A small stretch dataset written through RunDataset (synthetic molecules: a bright line
-    that lengthens frame by frame); molecule 2 is flagged 'perturbed'."""
-    from ekstretch.data.dataset import RunDataset
+    """A small stretch dataset written by the real dataset writer (synthetic molecules: a
+    bright line that lengthens frame by frame); molecule 2 is flagged 'perturbed'."""
+    import json
+
+    from ekstretch.data.writer import DatasetWriter
+    from ekstretch.engine import documents
 
     pixel_um, side = 0.5, 48
-    meta = {"seed": 7, "backend": "sim", "settings": {"object": {"name": "t4"}},
-            "calibration": {"stagnation_px": [100.5, 80.5], "pixel_um": pixel_um},
-            "params": {}, "duration_s": 60.0, "timing": "asap"}
-    ds = RunDataset.create(root, meta)
+    root.mkdir(parents=True, exist_ok=True)
+    w = DatasetWriter(root, pixel_um, 0.05, realtime=False)
+    w(documents.make("start", 0.0, run_kind="stretch", seed=7, backend="sim",
+                     settings={"object": {"name": "t4"}, "timing": {"frame_s": 0.05,
+                                                                    "exposure_s": 0.05}},
+                     calibration={"stagnation_px": [100.5, 80.5], "pixel_um": pixel_um},
+                     software_version="test", hardware_profile=None,
+                     plan={"duration_s": 60.0}, session=1, wall_time_iso="now"))
     yy, xx = np.mgrid[0:side, 0:side]
     for mid in range(1, n_molecules + 1):
-        rec = ds.start_molecule(mid, (side, side), pixel_um, 0.05)
+        w(documents.make("molecule_start", 10.0 * mid, molecule_id=mid))
         for k in range(n_frames):
             half = 2 + k * 1.5  # px
             cx, cy = side / 2 + 3.0, side / 2 - 2.0
             img = 100 + 900 * np.exp(-((yy - cy) ** 2) / 2.0) * (np.abs(xx - cx) <= half)
             x0, y0 = 100 - side // 2, 80 - side // 2
-            rec.add(img.astype(np.uint16), {
-                "t_s": 10.0 * mid + 0.05 * k, "frame": k, "x_um": (x0 + cx - 100.0) * pixel_um,
-                "y_um": (y0 + cy - 80.0) * pixel_um, "extension_um": 2 * half * pixel_um,
-                "intensity": 5e4, "V1": 50.0 + k, "V2": 50.0 - k, "phase": "stretch",
-                "roi_x0": x0, "roi_y0": y0, "roi_x0_px": x0, "roi_y0_px": y0})
-        ds.finish_molecule(rec, {
+            w({"doc": "frame", "t_s": 10.0 * mid + 0.05 * k, "frame": k, "segment": 0,
+               "state": "stretch", "found": True, "track_status": "ok",
+               "x_um": (x0 + cx - 100.0) * pixel_um, "y_um": (y0 + cy - 80.0) * pixel_um,
+               "extension_um": 2 * half * pixel_um, "intensity_adu": 5e4,
+               "V1_V": 50.0 + k, "V2_V": 50.0 - k, "molecule_id": mid, "roi_x0_px": x0,
+               "roi_y0_px": y0, "roi_w_px": side, "roi_h_px": side, "recording": True,
+               "image": img.astype(np.uint16)})
+        w(documents.make("molecule_end", 10.0 * mid + 0.6, molecule_id=mid, row={
             "molecule_id": mid, "t_start_s": 10.0 * mid, "t_end_s": 10.0 * mid + 0.6,
             "max_extension_um": 2 * (2 + (n_frames - 1) * 1.5) * pixel_um,
-            "extension_time_s": 0.3, "intensity": 5e4, "outcome": "stretched",
-            "flags": "" if mid == 1 else "perturbed", "n_frames": n_frames})
-    ds.write_summary({"molecules": n_molecules, "stop_reason": "duration"})
-    ds.close()
+            "extension_time_s": 0.3, "intensity_adu": 5e4, "outcome": "stretched",
+            "flags": "" if mid == 1 else "perturbed", "n_frames": n_frames}))
+    w(documents.make("stop", 30.0, stop_reason="duration", frames=n_frames * n_molecules))
+    w.close()
+    (root / "summary.json").write_text(json.dumps({"molecules": n_molecules,
+                                                   "stop_reason": "duration"}))
     return root
 
 

@@ -25,7 +25,7 @@ def test_viewer_lists_molecules_trajectories_and_frames(dataset):
                                                                        for m in mols)
         m = v.molecule(2)
         assert m["flags"] == ["perturbed"] and m["n_frames"] == 12
-        assert len(m["trajectory"]["t_s"]) == 12 and m["trajectory"]["V1"][3] == 53.0
+        assert len(m["trajectory"]["t_s"]) == 12 and m["trajectory"]["V1_V"][3] == 53.0
         img, meta = v.frame(2, 5)
         assert img.shape == (48, 48) and img.max() > 900
         # the centroid overlay lands on the drawn line's centre (27, 22) in the frame

@@ -332,7 +332,7 @@ class MoleculeData:
 
 @dataclass(frozen=True, eq=False)
 class StretchDataset:
-    """A stretch run (``ekstretch stretch``; :mod:`ekstretch.data.dataset`).
+    """A stretch run (``ekstretch stretch`` or ``sort``; the layout of :mod:`ekstretch.data.writer`).
 
     Attributes:
         path: the run folder.

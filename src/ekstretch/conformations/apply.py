@@ -43,6 +43,7 @@ from ekstretch.conformations.fit import full_proba, metrics
 from ekstretch.conformations.labels import CLASSES, COARSE
 from ekstretch.conformations.model import TreeModel, load_model
 from ekstretch.conformations.twin import TRUTH_LABELS
+from ekstretch.data.zarr_video import video_path
 
 PER_MOLECULE = "conformations.parquet"
 
@@ -151,7 +152,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
     mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()
     out = RunLabels(preset=str(meta.get("settings", {}).get("object", {}).get("name", "")))
     folders = [f for f in sorted((run_dir / "molecules").glob("mol_*"))
-               if (f / "trajectory.parquet").exists() and (f / "video.ome.tif").exists()]
+               if (f / "trajectory.parquet").exists() and video_path(f) is not None]
     if not folders:
         raise ClassifyError(f"{run_dir}: no recorded molecule (molecules/mol_*/ with a "
                             "trajectory and a video)")

@@ -283,10 +283,13 @@ def _stagnation_px(meta: dict[str, Any]) -> tuple[float, float]:
 def load_molecule(folder: Path, meta: dict[str, Any], t_start_s: float | None = None
                   ) -> tuple[MoleculeInput, pd.DataFrame]:
     """A molecule folder of a dataset → (:class:`MoleculeInput`, its trajectory)."""
-    import tifffile
+    from ekstretch.data.zarr_video import open_video, video_path
 
     traj = pd.read_parquet(folder / "trajectory.parquet")
-    video = tifffile.imread(folder / "video.ome.tif")
+    vp = video_path(folder)
+    if vp is None:
+        raise FileNotFoundError(f"{folder}: no video (video.ome.zarr or video.ome.tif)")
+    video = np.asarray(open_video(vp)[:])
     if video.ndim == 2:
         video = video[None]
     n = min(len(traj), video.shape[0])

@@ -1,5 +1,5 @@
 """Read-only access to a recorded stretch dataset for ``ekstretch view`` (the layout of
-:mod:`ekstretch.data.dataset`): the molecule list, each molecule's trajectory and flags, and
+:mod:`ekstretch.data.writer`): the molecule list, each molecule's trajectory and flags, and
 single frames of its video, read page by page (a video is never loaded whole)."""
 
 from __future__ import annotations
