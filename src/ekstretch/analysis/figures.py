@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -235,6 +236,20 @@ def extension_time_histogram(summary: StretchSummary) -> Figure:
     ax.set_ylabel("molecules")
     note = f"n = {h.n_used}" + (f", {h.n_dropped} never reached" if h.n_dropped else "")
     ax.set_title(note, fontsize=9)
+    return fig
+
+
+def time_budget(time_in_state_s: dict[str, Any]) -> Figure:
+    """Where a stretch or sort run's time goes: mean time per finished molecule in each state
+    (summary.json ``time_in_state_s``), one horizontal bar per state."""
+    names = [k for k, v in time_in_state_s.items() if (v or {}).get("per_molecule_s") is not None]
+    vals = [float(time_in_state_s[k]["per_molecule_s"]) for k in names]
+    fig = _fig(4.5, 0.4 + 0.3 * max(len(names), 1))
+    ax = fig.add_subplot()
+    ax.barh(names, vals, color="0.6", edgecolor="0.3", lw=0.4)
+    ax.invert_yaxis()
+    ax.set_xlabel("mean time per molecule (s)")
+    ax.set_title(f"{sum(vals):.1f} s per molecule", fontsize=9)
     return fig
 
 

@@ -208,6 +208,11 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
         _png_figure(figures.extension_time_histogram(s), "Histogram of the extension time "
                     "(first reaching 90 % of the final extension).", "fig-extension-time"),
     ]
+    budget = (ds.summary or {}).get("time_in_state_s") or {}
+    if any((v or {}).get("per_molecule_s") is not None for v in budget.values()):
+        figs.append(_png_figure(figures.time_budget(budget), "Time budget: mean time per "
+                                "finished molecule in each state of the protocol "
+                                "(summary.json time_in_state_s).", "fig-time-budget"))
     examples = pick_examples(s)
     snaps = [(m, _snapshot_times(m)) for m in examples]
     if examples:

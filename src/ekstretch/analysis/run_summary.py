@@ -239,17 +239,24 @@ def experiment_time_s(run: RunData) -> float:
 
 
 def time_in_state(run: RunData, n_molecules: int) -> dict[str, Any]:
-    """``time_in_state_s``: per state, the total time and the mean per finished molecule."""
+    """``time_in_state_s``: per state, the total time (``total_s``, from each transition into
+    the state to the next transition or the session's stop), the mean per finished molecule
+    (``per_molecule_s`` = total / molecules: the time budget of one molecule, failures
+    included), the number of times the state was entered (``visits``) and the mean time of
+    one visit (``per_visit_s``)."""
     tr = [d for d in run.events if d["doc"] in ("transition", "stop")]
     total: dict[str, float] = {}
+    visits: dict[str, int] = {}
     for a, b in zip(tr, tr[1:], strict=False):
         if a["doc"] != "transition":
             continue
         st = a["to_state"]
         total[st] = total.get(st, 0.0) + max(float(b["t_s"]) - float(a["t_s"]), 0.0)
+        visits[st] = visits.get(st, 0) + 1
     return {"time_in_state_s": {k: {"total_s": v, "per_molecule_s": (v / n_molecules
                                                                         if n_molecules
-                                                                        else None)}
+                                                                        else None),
+                                    "visits": visits[k], "per_visit_s": v / visits[k]}
                                 for k, v in total.items()}}
 
 

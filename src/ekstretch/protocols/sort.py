@@ -131,9 +131,17 @@ class SortParams:
 
 def sort_stretch_params(**kw: Any) -> StretchParams:
     """Stretch parameters suited to sorting: no equilibration, classification within 8 s of
-    stretching whatever the plateau, no minimum extension, release beyond the targets."""
+    stretching whatever the plateau, no minimum extension, release beyond the targets.
+
+    With no equilibration the molecule must arrive coiled, so the sort captures at the search
+    voltage and gain over a 1-s window (not the stretch protocol's fast capture), releases at
+    the search voltage with a 10-V push from its outlet, and does no look-ahead."""
     base = {"equilibrate_s": 0.0, "stretch_timeout_s": 8.0, "min_extension_um": 0.0,
-            "release_um": 55.0}
+            "release_um": 55.0, "capture_V": None, "capture_gain_V_per_um": None,
+            "capture_max_push_V": None,
+            "capture_history_s": 1.0,
+            "release_V": kw.get("search_V", StretchParams.search_V), "release_push_V": 10.0,
+            "release_lost_frames": 10, "lookahead": False}
     base.update(kw)
     return StretchParams(**base)
 

@@ -67,21 +67,43 @@ class StretchParams:
     """Protocol parameters (V, µm, s, ADU).
 
     Attributes:
-        search_V: Vs while searching (molecules flow in) and capturing.
+        search_V: Vs while searching (molecules flow in).
         stretch_V: Vs while stretching.
-        gain_V_per_um: proportional gain in all tracking states.
+        gain_V_per_um: proportional gain in the equilibrate and stretch states.
+        capture_V: Vs while screening and capturing (None: search_V). Higher than the search
+            voltage: the compressional approach along y goes as exp(−ε̇t) with ε̇ ∝ Vs, so the
+            capture is shorter; the molecule is equilibrated afterwards anyway.
+        capture_gain_V_per_um: proportional gain while screening and capturing (None:
+            gain_V_per_um); raised with capture_V so that the loop stays well above ε̇.
+        capture_max_push_V: while screening and capturing, the gain is lowered for a
+            candidate far out in x so that |V1 − V2|/2 stays below this (None: no limit): the
+            drift per frame must stay within the tracker's jump limit (≈ 2.5 µm/(s·V) × 40 V ×
+            50 ms ≈ 5 µm < 8 µm on the t4 twin).
         min_intensity: screen: mean total intensity of an intact molecule must reach this.
         screen_frames: frames averaged by the screen.
-        trapped_rms_um, trapped_rms_y_um, history_s: trapped when the running RMS of x (y)
-            over history_s is below these.
+        trapped_rms_um, trapped_rms_y_um, capture_history_s: trapped when the running RMS
+            (about the stagnation point) of x (y) over the last capture_history_s is below these.
+        history_s: the full-extension test's window, s.
         equilibrate_s: field-off time before stretching.
         stretched_range_um, min_extension_um: fully stretched when the range of extension over
             the last history_s is below stretched_range_um and the extension exceeds
             min_extension_um.
-        release_push_V: (V2−V1)/2 magnitude used to push the molecule out.
+        release_V: Vs while releasing (None: the highest the push allows, v_max/2).
+        release_push_V: (V2−V1)/2 magnitude used to push the molecule out (None: the highest
+            safe one, min(release Vs, v_max − release Vs): one electrode at 0 V, the other at
+            v_max with the default release_V).
         release_um: release ends when |x| exceeds this.
         capture_timeout_s, stretch_timeout_s, release_timeout_s: timeouts.
         lost_frames: consecutive frames without the molecule that count as lost.
+        release_lost_frames: in RELEASE, consecutive frames without the molecule after which
+            it has left (a fast push moves it further than the tracker's jump limit per frame).
+        lookahead: when a molecule is done, look in its last frame for the next candidate
+            (outside the central band, at least lookahead_min_dx_um away along x from the
+            finished molecule) and screen it at once instead of releasing and searching: the
+            capture feedback centres the new candidate and the strain flow carries the
+            finished molecule out (their separation along x grows as exp(ε̇t)).
+        lookahead_min_dx_um: minimum x separation of a look-ahead candidate from the finished
+            molecule, µm.
         exclude_band_um: the search ignores |y| below this.
         search_px, roi_px, max_jump_um: see Follower.
         perturb_check_every: frames between checks for another molecule in the ROI.
@@ -92,20 +114,28 @@ class StretchParams:
     search_V: float = 20.0
     stretch_V: float = 50.0
     gain_V_per_um: float = 2.2
+    capture_V: float | None = 120.0
+    capture_gain_V_per_um: float | None = 4.4
+    capture_max_push_V: float | None = 40.0
     min_intensity: float = 0.0
     screen_frames: int = 3
     trapped_rms_um: float = 1.5
     trapped_rms_y_um: float = 3.0
+    capture_history_s: float = 0.5
     history_s: float = 1.0
     equilibrate_s: float = 10.0
     stretched_range_um: float = 1.5
     min_extension_um: float = 20.0
-    release_push_V: float = 10.0
+    release_V: float | None = None
+    release_push_V: float | None = None
     release_um: float = 30.0
     capture_timeout_s: float = 20.0
     stretch_timeout_s: float = 40.0
     release_timeout_s: float = 8.0
     lost_frames: int = 10
+    release_lost_frames: int = 3
+    lookahead: bool = True
+    lookahead_min_dx_um: float = 12.0
     exclude_band_um: float | None = 6.0
     search_px: int = 600
     roi_px: int = 448
@@ -156,7 +186,7 @@ class StretchProtocol(Machine):
         SCREEN: frozenset({CAPTURE, RELEASE, SEARCH}),
         CAPTURE: frozenset({EQUILIBRATE, RELEASE, SEARCH}),
         EQUILIBRATE: frozenset({STRETCH, SEARCH}),
-        STRETCH: frozenset({RELEASE, SEARCH}),
+        STRETCH: frozenset({RELEASE, SCREEN, SEARCH}),
         RELEASE: frozenset({SEARCH}),
     }
     initial = SEARCH
@@ -175,8 +205,10 @@ class StretchProtocol(Machine):
             sensor_shape, stagnation_px, pixel_um, p.search_px, p.roi_px, threshold,
             neighborhood, min_density, p.max_jump_um, p.exclude_band_um, 0.0,
         )
-        n = max(2, round(p.history_s / frame_s))
-        self._pos_hist: deque[tuple[float, float]] = deque(maxlen=n)
+        # the full-extension window spans history_s: n samples cover (n − 1) frame periods
+        n = max(2, round(p.history_s / frame_s) + 1)
+        nc = max(2, round(p.capture_history_s / frame_s) + 1)
+        self._pos_hist: deque[tuple[float, float]] = deque(maxlen=nc)
         self._ext_hist: deque[float] = deque(maxlen=n)
         self._next_id = first_molecule_id
         self.molecule: MoleculeState | None = None
@@ -187,6 +219,7 @@ class StretchProtocol(Machine):
         self._misses = 0
         self._frame_in_state = 0
         self._push_sign = 1.0
+        self._forget_id = False
         self.follower.to_search()
 
     def warmup(self) -> None:
@@ -208,6 +241,19 @@ class StretchProtocol(Machine):
             self.follower.to_search()
             self.molecule = None
             self.molecule_id = -1
+
+    @property
+    def capture_V(self) -> float:
+        """Vs while screening and capturing, V."""
+        p = self.params
+        v = p.search_V if p.capture_V is None else p.capture_V
+        return min(max(v, 0.0), self.v_max_V)
+
+    @property
+    def capture_gain_V_per_um(self) -> float:
+        """Gain while screening and capturing, V/µm."""
+        p = self.params
+        return p.gain_V_per_um if p.capture_gain_V_per_um is None else p.capture_gain_V_per_um
 
     def _end_recording(self, outcome: str, t_s: float) -> None:
         m = self.molecule
@@ -297,17 +343,50 @@ class StretchProtocol(Machine):
 
     def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str,
                       cmd: Command) -> Command:
-        """Fully stretched: end the recording and release."""
+        """Fully stretched: end the recording; screen the next candidate (look-ahead) or
+        release."""
         self._end_recording("stretched", t)
+        nxt = self._lookahead(frame, obs, t, reason)
+        if nxt is not None:
+            return nxt
         self._start_release(obs, t, reason)
         return self._release_command()
 
     def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float,
                             cmd: Command) -> Command:
-        """Stretch timeout: end the recording and release."""
+        """Stretch timeout: end the recording; screen the next candidate or release."""
         self._end_recording("timeout", t)
+        nxt = self._lookahead(frame, obs, t, "stretch timeout")
+        if nxt is not None:
+            return nxt
         self._start_release(obs, t, "stretch timeout")
         return self._release_command()
+
+    def _lookahead(self, frame: Frame, obs: Observation, t: float, why: str) -> Command | None:
+        """The next candidate in this (tracking-ROI) frame, screened at once: SCREEN on it with
+        the capture feedback, or None (no usable candidate: release and search)."""
+        p = self.params
+        if not p.lookahead:
+            return None
+        x0, y0 = frame.roi[:2]
+        sx, sy = self.follower.stagnation_index_px
+        cands = find_candidates(frame.image, (sx - x0, sy - y0), self.pixel_um, self.threshold,
+                                min_intensity=self.follower.min_intensity,
+                                exclude_band_um=p.exclude_band_um)
+        x_old = obs.x_um if np.isfinite(obs.x_um) else 0.0
+        ok = [c for c in cands if c.passed_intensity
+              and abs(c.x_um - x_old) >= p.lookahead_min_dx_um]
+        if not ok:
+            return None
+        c = ok[0]  # nearest the stagnation point
+        f = self.follower
+        f.tracker.reset((c.x_um, c.y_um))
+        f.roi_request = f.roi_policy.centred_on(c.x_px + x0, c.y_px + y0).as_tuple()
+        self.molecule = MoleculeState(self._next_id, t)
+        self._forget_id = True  # this frame still belongs to the finished molecule
+        self.go(SCREEN, t, f"{why}; look-ahead candidate at x={c.x_um:.1f}, "
+                f"y={c.y_um:.1f} µm")
+        return self._capture_fb(Observation(True, c.x_um, c.y_um))
 
     def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
         """Command for states a subclass adds (after loss handling); None: not one of them."""
@@ -319,9 +398,10 @@ class StretchProtocol(Machine):
 
     # ------------------------------------------------------------------ commands
     def _fb(self, vs: float, setpoint_um: float = 0.0, velocity_um_per_s: float = 0.0,
-            feedforward: tuple[float, float] | None = None) -> Command:
-        fb = Feedback(vs, setpoint_um, self.params.gain_V_per_um, velocity_um_per_s,
-                      feedforward)
+            feedforward: tuple[float, float] | None = None,
+            gain_V_per_um: float | None = None) -> Command:
+        g = self.params.gain_V_per_um if gain_V_per_um is None else gain_V_per_um
+        fb = Feedback(vs, setpoint_um, g, velocity_um_per_s, feedforward)
         return Command(feedback=fb, roi=self.follower.take_roi(), record=self._rec_cols())
 
     def _v(self, v1: float, v2: float) -> Command:
@@ -339,13 +419,17 @@ class StretchProtocol(Machine):
     def hold(self, frame: Frame, obs: Observation) -> Command:
         """Paused: keep the feedback on the held molecule (no recording, no transitions)."""
         self._recorded_now = False
-        vs = {SCREEN: self.params.search_V, CAPTURE: self.params.search_V,
-              EQUILIBRATE: 0.0, STRETCH: self.params.stretch_V}.get(self.state, 0.0)
+        if self.state in (SCREEN, CAPTURE):
+            return self._fb(self.capture_V, gain_V_per_um=self.capture_gain_V_per_um)
+        vs = {EQUILIBRATE: 0.0, STRETCH: self.params.stretch_V}.get(self.state, 0.0)
         return self._fb(vs)
 
     def decide(self, frame: Frame, obs: Observation) -> Command:
         """Voltages and transitions for this frame."""
         self._recorded_now = False
+        if self._forget_id:
+            self._forget_id = False
+            self.molecule_id = -1
         t = frame.t_exposure_end_s
         p = self.params
         self._frame_in_state += 1
@@ -354,11 +438,14 @@ class StretchProtocol(Machine):
             if obs.status == "found":
                 self.molecule = MoleculeState(self._next_id, t)
                 self.go(SCREEN, t, f"candidate at x={obs.x_um:.1f}, y={obs.y_um:.1f} µm")
-                return self._fb(p.search_V)
+                return self._capture_fb(obs)
             return self._v(p.search_V, p.search_V)
 
         # tracking states: count losses
         self._misses = 0 if obs.status == TrackStatus.OK.value else self._misses + 1
+        if self.state == RELEASE and self._misses >= p.release_lost_frames:
+            self.go(SEARCH, t, "released molecule out of view")
+            return self._v(p.search_V, p.search_V)
         if self._misses >= p.lost_frames:
             if self.state == RELEASE:
                 self.go(SEARCH, t, "released molecule out of view")
@@ -386,7 +473,7 @@ class StretchProtocol(Machine):
             elif dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "screen timeout")
                 return self._release_command()
-            return self._fb(p.search_V)
+            return self._capture_fb(obs)
 
         if self.state == CAPTURE:
             if obs.found:
@@ -395,12 +482,12 @@ class StretchProtocol(Machine):
                 rx, ry = np.sqrt(np.mean(np.square(self._pos_hist), axis=0))
                 if rx < p.trapped_rms_um and ry < p.trapped_rms_y_um:
                     self.go(EQUILIBRATE, t, f"trapped: running RMS x {rx:.2f}, y {ry:.2f} "
-                            "µm; field off")
+                            f"µm over {p.capture_history_s:g} s; field off")
                     return self._fb(0.0)
             if dt_state > p.capture_timeout_s:
                 self._start_release(obs, t, "capture timeout")
                 return self._release_command()
-            return self._fb(p.search_V)
+            return self._capture_fb(obs)
 
         if self.state == EQUILIBRATE:
             if dt_state >= p.equilibrate_s:
@@ -443,12 +530,29 @@ class StretchProtocol(Machine):
         self._push_sign = 1.0 if x >= 0 else -1.0
         self.go(RELEASE, t, reason)
 
+    def _capture_fb(self, obs: Observation | None = None) -> Command:
+        g = self.capture_gain_V_per_um
+        lim = self.params.capture_max_push_V
+        if lim is not None and obs is not None and np.isfinite(obs.x_um) and obs.x_um != 0:
+            g = min(g, lim / abs(obs.x_um))
+        return self._fb(self.capture_V, gain_V_per_um=g)
+
+    def release_voltages(self) -> tuple[float, float]:
+        """(Vs, push) of the release, V: by default the highest safe push, one electrode at
+        0 V and the other at v_max (Vs = v_max/2)."""
+        p = self.params
+        vs = 0.5 * self.v_max_V if p.release_V is None else p.release_V
+        vs = min(max(vs, 0.0), self.v_max_V)
+        room = min(vs, self.v_max_V - vs)
+        push = room if p.release_push_V is None else min(abs(p.release_push_V), room)
+        return vs, push
+
     def _release_command(self) -> Command:
         # drift along x is −c·(V1 − V2)/2: to push towards +x make V2 > V1
-        p = self.params
-        d = p.release_push_V * self._push_sign
-        v1 = min(max(p.search_V - d, 0.0), self.v_max_V)
-        v2 = min(max(p.search_V + d, 0.0), self.v_max_V)
+        vs, push = self.release_voltages()
+        d = push * self._push_sign
+        v1 = min(max(vs - d, 0.0), self.v_max_V)
+        v2 = min(max(vs + d, 0.0), self.v_max_V)
         return self._v(v1, v2)
 
     def _record(self, frame: Frame, obs: Observation) -> None:
