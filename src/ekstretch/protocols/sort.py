@@ -138,7 +138,7 @@ def sort_stretch_params(**kw: Any) -> StretchParams:
     the search voltage with a 10-V push from its outlet, and does no look-ahead."""
     base = {"equilibrate_s": 0.0, "stretch_timeout_s": 8.0, "min_extension_um": 0.0,
             "release_um": 55.0, "capture_V": None, "capture_gain_V_per_um": None,
-            "capture_max_push_V": None,
+            "capture_max_push_V": None, "trapped_rms_y_um": 3.0,
             "capture_history_s": 1.0,
             "release_V": kw.get("search_V", StretchParams.search_V), "release_push_V": 10.0,
             "release_lost_frames": 10, "lookahead": False}

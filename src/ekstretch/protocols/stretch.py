@@ -114,13 +114,13 @@ class StretchParams:
     search_V: float = 20.0
     stretch_V: float = 50.0
     gain_V_per_um: float = 2.2
-    capture_V: float | None = 120.0
-    capture_gain_V_per_um: float | None = 4.4
+    capture_V: float | None = 60.0
+    capture_gain_V_per_um: float | None = 3.3
     capture_max_push_V: float | None = 40.0
     min_intensity: float = 0.0
     screen_frames: int = 3
     trapped_rms_um: float = 1.5
-    trapped_rms_y_um: float = 3.0
+    trapped_rms_y_um: float = 8.0
     capture_history_s: float = 0.5
     history_s: float = 1.0
     equilibrate_s: float = 10.0
