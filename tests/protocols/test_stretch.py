@@ -74,7 +74,18 @@ def test_state_machine_records_stretched_molecules(twin, tmp_path, run_machine):
     sm = summarize_run(tmp_path / "run")
     assert sm["molecules"] == len(done)
     assert 0.0 <= sm["intact_unperturbed_fraction"] <= 1.0
-    assert sm["time_in_state_s"]["stretch"]["total_s"] > 0
+    tis = sm["time_in_state_s"]
+    assert tis["stretch"]["total_s"] > 0
+    # the time budget adds up to the run: every state's time, from the first transition on
+    assert sum(v["total_s"] for v in tis.values()) == pytest.approx(120.0, abs=0.2)
+    for v in tis.values():
+        assert v["per_visit_s"] * v["visits"] == pytest.approx(v["total_s"])
+        assert v["per_molecule_s"] == pytest.approx(v["total_s"] / len(done))
+    # an equilibration that ran to its end lasted equilibrate_s (to the frame)
+    eq = [(a, b) for a, b in zip(data.of_kind("transition"), data.of_kind("transition")[1:],
+                                 strict=False) if a["to_state"] == EQUILIBRATE
+          and b["to_state"] == STRETCH]
+    assert eq and all(2.0 <= b["t_s"] - a["t_s"] < 2.0 + 1.5 * s.timing.frame_s for a, b in eq)
 
 
 @pytest.mark.parametrize(("text", "seconds"), [("4h", 14400), ("30min", 1800), ("90s", 90),
@@ -292,3 +303,16 @@ def test_no_lookahead_when_off():
     frame = _frame((376, 376, 448, 448), [(0.0, 0.0, 25.0), (25.0, 20.0, 1.0)])
     m._on_stretched(frame, Observation(True, 0.0, 0.0, 50.0, 1e5), 1.0, "fully", None)
     assert m.state == RELEASE
+
+
+def test_time_budget_bar_shows_the_mean_time_per_molecule_of_each_state():
+    from ekstretch.analysis.figures import time_budget
+
+    tis = {"search": {"total_s": 30.0, "per_molecule_s": 3.0},
+           "equilibrate": {"total_s": 100.0, "per_molecule_s": 10.0},
+           "release": {"total_s": 0.0, "per_molecule_s": None}}
+    ax = time_budget(tis).axes[0]
+    bars = {t.get_text(): p.get_width() for t, p in zip(ax.get_yticklabels(), ax.patches,
+                                                        strict=True)}
+    assert bars == {"search": 3.0, "equilibrate": 10.0}
+    assert ax.get_title() == "13.0 s per molecule"

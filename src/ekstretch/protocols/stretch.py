@@ -21,11 +21,16 @@ that recovers to SEARCH::
                                            │   fully stretched (range of the last history_s
                                            │   of extension < thr and extension > min)
                                            │   or stretch timeout              │
-                                           └── |x| > release_um or timeout ────┘
+                                           │   (look-ahead: a candidate in the last frame
+                                           │    → SCREEN it at once, no release)
+                                           └── |x| > release_um, out of view or timeout
+                                                                               ┘
     lost (any tracking state) → SEARCH (a molecule being recorded ends as "lost")
 
-Release pushes the molecule out along its side of x with a drift offset (feedback off), so it
-leaves along the x axis — the band the search ignores.
+Release pushes the molecule out along its side of x with a drift offset (feedback off; by
+default the highest safe one: one electrode at 0 V, the other at v_max), so it leaves along the
+x axis — the band the search ignores. Screen and capture run at their own voltage and gain
+(``capture_V``, ``capture_gain_V_per_um``); see docs/stretch.md for the time budget.
 """
 
 from __future__ import annotations
@@ -70,9 +75,10 @@ class StretchParams:
         search_V: Vs while searching (molecules flow in).
         stretch_V: Vs while stretching.
         gain_V_per_um: proportional gain in the equilibrate and stretch states.
-        capture_V: Vs while screening and capturing (None: search_V). Higher than the search
-            voltage: the compressional approach along y goes as exp(−ε̇t) with ε̇ ∝ Vs, so the
-            capture is shorter; the molecule is equilibrated afterwards anyway.
+        capture_V: Vs while screening and capturing (None: search_V). Higher than the paper's
+            20 V: the compressional approach along y goes as exp(−ε̇t) with ε̇ ∝ Vs, so the
+            capture is shorter. Not much higher: the molecule stretches on its way in, and
+            10 s of equilibration (τ ≈ 6 s for T4) must still undo it (docs/stretch.md).
         capture_gain_V_per_um: proportional gain while screening and capturing (None:
             gain_V_per_um); raised with capture_V so that the loop stays well above ε̇.
         capture_max_push_V: while screening and capturing, the gain is lowered for a
