@@ -308,11 +308,11 @@ def test_no_lookahead_when_off():
 def test_time_budget_bar_shows_the_mean_time_per_molecule_of_each_state():
     from ekstretch.analysis.figures import time_budget
 
-    tis = {"search": {"total_s": 30.0, "per_molecule_s": 3.0},
-           "equilibrate": {"total_s": 100.0, "per_molecule_s": 10.0},
+    tis = {"equilibrate": {"total_s": 100.0, "per_molecule_s": 10.0},
+           "search": {"total_s": 30.0, "per_molecule_s": 3.0},
            "release": {"total_s": 0.0, "per_molecule_s": None}}
     ax = time_budget(tis).axes[0]
     bars = {t.get_text(): p.get_width() for t, p in zip(ax.get_yticklabels(), ax.patches,
                                                         strict=True)}
-    assert bars == {"search": 3.0, "equilibrate": 10.0}
+    assert list(bars.items()) == [("search", 3.0), ("equilibrate", 10.0)]  # protocol order
     assert ax.get_title() == "13.0 s per molecule"

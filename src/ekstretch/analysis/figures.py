@@ -241,8 +241,12 @@ def extension_time_histogram(summary: StretchSummary) -> Figure:
 
 def time_budget(time_in_state_s: dict[str, Any]) -> Figure:
     """Where a stretch or sort run's time goes: mean time per finished molecule in each state
-    (summary.json ``time_in_state_s``), one horizontal bar per state."""
-    names = [k for k, v in time_in_state_s.items() if (v or {}).get("per_molecule_s") is not None]
+    (summary.json ``time_in_state_s``), one horizontal bar per state in protocol order."""
+    order = ("search", "screen", "capture", "equilibrate", "stretch", "relax", "move",
+             "release")
+    names = sorted((k for k, v in time_in_state_s.items()
+                    if (v or {}).get("per_molecule_s") is not None),
+                   key=lambda k: (order.index(k) if k in order else len(order), k))
     vals = [float(time_in_state_s[k]["per_molecule_s"]) for k in names]
     fig = _fig(4.5, 0.4 + 0.3 * max(len(names), 1))
     ax = fig.add_subplot()
