@@ -55,9 +55,9 @@ class StretchProgress:
 @click.option("--duration", type=DURATION, default=None,
               help="Experiment time: 30s, 30min, 4h, … (a bare number is seconds; default "
                    "10min; with --resume: the run's planned total, or a new total).")
-@click.option("--search-voltage", type=click.FloatRange(min=0), default=80.0,
-              show_default=True, help="Vs while searching, V (molecules flow in at a rate "
-              "proportional to it; the paper's value was 20 V).")
+@click.option("--search-voltage", type=click.FloatRange(min=0), default=20.0,
+              show_default=True, help="Vs while searching, V (the paper's; molecules flow in "
+              "at a rate proportional to it, so a higher value finds them sooner).")
 @click.option("--stretch-voltage", type=click.FloatRange(min=0), default=50.0,
               show_default=True, help="Vs while stretching, V.")
 @click.option("--gain", type=click.FloatRange(min=0), default=None,
