@@ -369,6 +369,10 @@ class ControlConfig(_Model):
     watchdog_frames: float = Field(
         5.0, ge=1, le=1000, description="no frame for this many → 0 V (always on)"
     )
+    camera_rearms: int = Field(
+        3, ge=0, le=100,
+        description="camera timeouts re-armed (outputs at 0 V meanwhile) before a run stops",
+    )
     predictive_meas_noise_um: float = Field(
         0.03, ge=0, le=10,
         description="predictive: RMS localisation error of the tracked x, µm [est]",

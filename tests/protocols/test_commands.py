@@ -77,3 +77,25 @@ def test_sweep_rows_per_gain_and_timing(tmp_path):
 def test_bad_gain_list(tmp_path):
     r = CliRunner().invoke(main, ["sweep", "--gains", "5:1:1", "--out", str(tmp_path / "s")])
     assert r.exit_code != 0 and "start:stop:step" in r.output
+
+
+def test_sweep_resume_runs_the_next_gain_only(tmp_path):
+    """A sweep killed during its second gain (its log cut there, as a SIGKILL leaves it):
+    --resume redoes that gain in full and leaves the finished one alone."""
+    cal = write_truth_calibration(tmp_path / "cal.json", "bead190")
+    out = tmp_path / "sweep"
+    args = ["sweep", "--object", "bead190", "--voltage", "50", "--gains", "3,6", "--timing",
+            "asap", "--duration", "4", "--calibration", str(cal), "--seed", "1"]
+    r = CliRunner().invoke(main, [*args, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    log = (out / "events.jsonl").read_text().splitlines()
+    cut = next(i for i, line in enumerate(log)
+               if '"segment_end"' in line and '"plan_index": 1' in line)
+    (out / "events.jsonl").write_text("\n".join(log[:cut]) + "\n")
+    r = CliRunner().invoke(main, ["sweep", "--resume", str(out)])
+    assert r.exit_code == 0, r.output
+    df = pd.read_parquet(out / "sweep.parquet")
+    assert sorted(df["gain_V_per_um"]) == [3.0, 6.0] and (df["stop_reason"] == "completed").all()
+    assert sorted(df["segment"]) == [0, 1001]  # the second gain redone in session 2
+    r = CliRunner().invoke(main, ["sweep", "--resume", str(out)])
+    assert r.exit_code == 2 and "every gain of this sweep is done" in r.output

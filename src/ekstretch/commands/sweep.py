@@ -93,7 +93,8 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
                 raise click.UsageError(f"{resume_dir} is a {old.run_kind} run, not a sweep")
             plan = old.meta["plan"]
             s = Settings.model_validate(old.meta["settings"])
-            done = {d["data"]["segment"] for d in old.of_kind("event", "segment_end")
+            done = {d["data"].get("plan_index", d["data"]["segment"])
+                    for d in old.of_kind("event", "segment_end")
                     if d["data"].get("stop_reason") in ("completed", "escaped", "lost",
                                                         "no_object")}
             if len(done) == len(plan["segments"]):
@@ -153,16 +154,20 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
         with run_ctx as run:
             todo = [(i, tm, g) for i, (tm, g) in enumerate(plan["segments"]) if i not in done]
             bar = tqdm(todo, unit="gain", desc="sweep", disable=as_json, leave=False)
-            for seg, tm, g in bar:
+            for i, tm, g in bar:
+                # a new segment number per session: a gain cut by a kill is redone in full,
+                # its partial frames stay under the old number
+                seg = i + 1000 * (sessions - 1)
                 bar.set_postfix_str(f"{tm}, G={g:g} V/µm")
                 run.engine.settings = _with_timing(run.engine.settings, tm)
                 hold_gain = g if s.control.controller == "proportional" else None
                 params = trap_params(s, plan["voltage_V"], plan["hold_s"],
                                      capture_gain=s.control.gain_V_per_um)
-                run.event("segment_start", segment=seg, timing=tm, gain_V_per_um=g)
+                run.event("segment_start", segment=seg, plan_index=i, timing=tm,
+                          gain_V_per_um=g)
                 res = run.run(trap_machine(ins, s, cal, params, hold_gain), segment=seg)
-                run.event("segment_end", segment=seg, stop_reason=res.stop_reason,
-                          error=res.error)
+                run.event("segment_end", segment=seg, plan_index=i,
+                          stop_reason=res.stop_reason, error=res.error)
                 if res.failed or res.stop_reason in ("interrupted", "terminated",
                                                      "stopped by user"):
                     break

@@ -39,7 +39,7 @@ def engine_settings(settings: Any, timing: str | None = None) -> EngineSettings:
     c = settings.control
     return EngineSettings(frame_s=settings.timing.frame_s, timing=timing or c.timing,
                           processing_s=c.processing_s, watchdog_frames=c.watchdog_frames,
-                          camera_rearms=int(getattr(c, "camera_rearms", 3)))
+                          camera_rearms=c.camera_rearms)
 
 
 class ExperimentRun:
