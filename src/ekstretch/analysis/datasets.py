@@ -332,7 +332,7 @@ class MoleculeData:
 
 @dataclass(frozen=True, eq=False)
 class StretchDataset:
-    """A stretch run (``ekstretch stretch`` or ``sort``; the layout of :mod:`ekstretch.data.writer`).
+    """A stretch or sort run (the layout of :mod:`ekstretch.data.writer`).
 
     Attributes:
         path: the run folder.
