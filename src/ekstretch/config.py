@@ -580,7 +580,7 @@ def _field_info(loc: tuple[Any, ...]) -> Any:
     return None
 
 
-def allowed_range(loc: tuple[str, ...]) -> str | None:
+def allowed_range(loc: tuple[str | int, ...]) -> str | None:
     """``'lo <= name <= hi'`` for the settings field at ``loc`` (e.g. ``("timing",
     "frame_s")``), from its declared bounds; None if the field has none."""
     info = _field_info(loc)
@@ -743,8 +743,11 @@ def load_settings(
         raise ConfigError(format_validation_error(err)) from None
 
 
-def settings_for_preset(name: str, base: Settings) -> ObjectConfig:
-    """The object settings of another preset (for mixtures), validated."""
+def settings_for_preset(name: str, base: Settings | None = None) -> ObjectConfig:
+    """The object settings of another preset (for mixtures), validated.
+
+    ``base`` (the run's settings) is accepted for the callers' symmetry and not used: a
+    preset's object settings do not depend on the run's."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; allowed: {', '.join(preset_names())}")
     merged = _deep_update(ObjectConfig().model_dump(), PRESETS[name]["object"])
@@ -787,7 +790,7 @@ def _geometry_coefficients(g: GeometryConfig) -> tuple[float, float]:
 
     lc = linear_coefficients(solve_field(CrossSlotGeometry(
         g.arm_width_um, g.arm_length_um, g.solve_half_extent_um, g.grid_um,
-        tuple(g.arm_resistance_factors))))
+        g.arm_resistance_factors)))
     _COEFF_CACHE[key] = (lc.drift_per_V, lc.strain_rate_per_V)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -375,7 +375,8 @@ class StretchDataset:
         traj = pd.read_parquet(traj_path)
         _require(traj, ("t_s", "x_um", "extension_um"), str(traj_path))
         rows = self.molecules[self.molecules["molecule_id"] == molecule_id]
-        row = rows.iloc[0].to_dict() if len(rows) else {"molecule_id": molecule_id}
+        row: dict[str, Any] = ({str(k): v for k, v in rows.iloc[0].to_dict().items()}
+                               if len(rows) else {"molecule_id": molecule_id})
         return MoleculeData(int(molecule_id), row, traj, folder)
 
     def iter_molecules(self, progress: bool = True) -> Iterator[MoleculeData]:

@@ -86,8 +86,7 @@ def trap_trajectories(
 
 def trap_histograms(summary: TrapSummary) -> Figure:
     """Displacement histograms with their Gaussian fits (x elongational, y compressional)."""
-    fits = [("x", summary.fit_x), ("y", summary.fit_y)]
-    fits = [(a, f) for a, f in fits if f is not None]
+    fits = [(a, f) for a, f in (("x", summary.fit_x), ("y", summary.fit_y)) if f is not None]
     fig = _fig(3.2 * max(len(fits), 1), 2.8)
     if not fits:
         ax = fig.add_subplot()

@@ -185,7 +185,8 @@ def sweep_summary_fields(run: RunData) -> dict[str, Any]:
     for tm in plan.get("timings") or []:
         sub = df[(df["timing"] == tm) & (df["stop_reason"] == "completed")] if len(df) else df
         sub = sub[sub["sigma_x_um"].notna()] if len(sub) else sub
-        best = sub.loc[sub["sigma_x_um"].astype(float).idxmin()] if len(sub) else None
+        best = (sub.iloc[int(np.argmin(sub["sigma_x_um"].to_numpy(float)))] if len(sub)
+                else None)
         out[f"best_gain_V_per_um_{tm}"] = None if best is None else _f(best["gain_V_per_um"])
         out[f"best_sigma_x_um_{tm}"] = None if best is None else _f(best["sigma_x_um"])
     return out

@@ -277,7 +277,7 @@ def _relative_covariance(jac: FloatArray, s2: float) -> FloatArray:
     e = covariance_stderr(jac, s2)
     if not np.all(np.isfinite(e)):
         return np.full((jac.shape[1], jac.shape[1]), math.inf)
-    return np.linalg.inv(jac.T @ jac) * s2
+    return np.asarray(np.linalg.inv(jac.T @ jac) * s2, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -335,7 +335,7 @@ def _failed_oscillator(reason: str, n_points: int = 0) -> OscillatorFit:
                          failed(reason, OSCILLATOR_STDERR_METHOD))
 
 
-def _log_shape(w: FloatArray, omega0: FloatArray, gamma: FloatArray) -> FloatArray:
+def _log_shape(w: FloatArray, omega0: FloatArray | float, gamma: FloatArray | float) -> FloatArray:
     return -np.log((omega0**2 - w**2) ** 2 + (gamma * w) ** 2)
 
 

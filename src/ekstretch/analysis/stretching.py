@@ -184,7 +184,7 @@ def histogram(
     """Histogram of the finite ``values`` (e.g. extension times in s), NaN counted apart."""
     v = np.asarray(values, dtype=float).ravel()
     ok = np.isfinite(v)
-    counts, edges = np.histogram(v[ok], bins=bins, range=range_)  # type: ignore[arg-type]
+    counts, edges = np.histogram(v[ok], bins=bins, range=range_)
     return Histogram(
         edges=edges,
         counts=counts.astype(np.int64),

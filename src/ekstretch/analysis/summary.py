@@ -649,7 +649,7 @@ class StretchSummary:
     def conformation_counts(self, clean_only: bool = True) -> dict[str, int]:
         """Counts per label (all labels of the classifier, plus ``unclassified``)."""
         mols = self.clean if clean_only else self.molecules
-        counts = {c: 0 for c in stretching.CONFORMATIONS}
+        counts: dict[str, int] = {c: 0 for c in stretching.CONFORMATIONS}
         counts["unclassified"] = 0
         for m in mols:
             counts[m.conformation or "unclassified"] += 1
@@ -767,13 +767,14 @@ def _analyze_loaded(ds: StretchDataset, m: MoleculeData, conformation_fraction: 
         def frame_at(k: int) -> np.ndarray:
             return m.frames([int(k)])[0]
     truth = {k: v for k, v in m.row.items() if str(k).startswith("true_")}
+    flags = m.row.get("flags")
     return analyze_molecule(
         t, traj["extension_um"].to_numpy(float), traj["x_um"].to_numpy(float),
         frame_at=frame_at if n_frames else None, pixel_um=ds.pixel_um,
         seed_px_at=_seed_function(ds, traj.reset_index(drop=True)),
         conformation_fraction=conformation_fraction, molecule_id=m.molecule_id,
         outcome=str(m.row.get("outcome", "stretched")),
-        flags=m.row.get("flags") if isinstance(m.row.get("flags"), str) else "",
+        flags=flags if isinstance(flags, str) else "",
         truth=truth,
     )
 
@@ -795,7 +796,8 @@ def analyze_stretch(
     """
     mols = [_analyze_loaded(ds, m, conformation_fraction, classify)
             for m in ds.iter_molecules(progress)]
-    t_start = ds.molecules["t_start_s"].to_numpy(float) if "t_start_s" in ds.molecules else []
+    t_start: np.ndarray | list[float] = (ds.molecules["t_start_s"].to_numpy(float)
+                                         if "t_start_s" in ds.molecules else [])
     return stretch_summary(mols, len(ds.molecules), list(t_start), conformation_fraction)
 
 

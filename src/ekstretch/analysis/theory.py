@@ -88,7 +88,7 @@ def _out(value: npt.NDArray[Any]) -> Any:
     return float(value) if value.ndim == 0 else value
 
 
-def _expm1_over(rate: npt.NDArray[np.float64], time_s: npt.NDArray[np.float64]) -> Any:
+def _expm1_over(rate: npt.ArrayLike, time_s: npt.ArrayLike) -> Any:
     """``(exp(rate·t) − 1)/rate`` with the limit ``t`` at ``rate = 0`` (units of ``t``)."""
     rate = np.asarray(rate, dtype=float)
     time_s = np.asarray(time_s, dtype=float)

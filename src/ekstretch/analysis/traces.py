@@ -22,6 +22,7 @@ reason for failing.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -276,7 +277,7 @@ def read_trace(path: str | Path, frame_ms: float | None = None) -> Trace:
 
 def regular_samples(
     t_s: npt.ArrayLike,
-    columns: dict[str, npt.ArrayLike],
+    columns: Mapping[str, npt.ArrayLike],
     frame_s: float | None = None,
 ) -> tuple[dict[str, FloatArray], float, dict[str, Any]]:
     """Samples on a regular grid: ``(columns, step_s, info)``.

@@ -426,10 +426,10 @@ def _velocity_weights(
             kinks = sorted({0.0, te, *(min(max(v, 0.0), te) for v in (-b0, -b1, ts - b0,
                                                                         ts - b1))})
             s, ws = _gauss_pieces(kinks)
-            p = np.maximum(-s, b0)
-            q = np.minimum(ts - s, b1)
-            inner = np.where(q > p, np.exp(rate * (ts - s - q)) *
-                             _expm1_over(rate, np.maximum(q - p, 0.0)), 0.0)
+            p_arr = np.maximum(-s, b0)
+            q_arr = np.minimum(ts - s, b1)
+            inner = np.where(q_arr > p_arr, np.exp(rate * (ts - s - q_arr)) *
+                             _expm1_over(rate, np.maximum(q_arr - p_arr, 0.0)), 0.0)
             w = float(np.sum(ws * inner)) / te
         if w != 0.0:
             out[j] = w

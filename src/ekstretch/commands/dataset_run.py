@@ -49,7 +49,7 @@ def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | N
             ) -> OpenRun:
     from ekstretch.analysis.run_summary import experiment_time_s
     from ekstretch.config import Settings
-    from ekstretch.data.reader import open_run
+    from ekstretch.data.reader import open_run, table_records
     from ekstretch.data.runfolder import RunFolderError, acquire_lock
     from ekstretch.tracking.calibration import Calibration
 
@@ -77,7 +77,7 @@ def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | N
             "planned); nothing to resume (give a longer --duration to extend it)")
     session = int(old.meta.get("sessions", 1)) + 1
     s = s.model_copy(update={"seed": s.seed + 1000 * (session - 1)})
-    mols = old.molecules.to_dict("records") if len(old.molecules) else []
+    mols = table_records(old.molecules)
     known = {int(r["molecule_id"]) for r in mols}
     folders = sorted(int(f.name.split("_")[1]) for f in (old.root / "molecules").glob("mol_*"))
     incomplete = [m for m in folders if m not in known]
@@ -150,10 +150,10 @@ def run_session(run: OpenRun, kind: str, dashboard: Any, as_json: bool, controll
     finally:
         ins.close()
     # flags depend on the run-wide median intensity: re-evaluate them over the whole run
-    from ekstretch.data.reader import open_run
+    from ekstretch.data.reader import open_run, table_records
 
     data = open_run(run.root, frames=False)
-    rows = data.molecules.to_dict("records") if len(data.molecules) else []
+    rows = table_records(data.molecules)
     if rows:
         flags = m.flag_rows(rows)
         for r in rows:

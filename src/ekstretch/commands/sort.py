@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import asdict
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import click
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -25,6 +25,9 @@ from ekstretch.commands.experiment import (
     timing_overrides,
     unstable_override,
 )
+
+if TYPE_CHECKING:
+    from ekstretch.protocols.classify import Classifier
 
 DEFAULT_MIXTURE = "lambda:t4=1:1"
 
@@ -114,7 +117,8 @@ def load_sort_settings(
     return s, sort_cfg
 
 
-def _mixture_option(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
+def _mixture_option(ctx: click.Context | None, param: click.Parameter | None,
+                    value: str | None) -> Any:
     """--mixture callback: parsed and validated against the presets before anything runs."""
     if value is None:
         return None
@@ -131,7 +135,7 @@ def _mixture_option(ctx: click.Context, param: click.Parameter, value: str | Non
     return mix
 
 
-def _classifier_from_meta(meta: dict[str, Any]) -> Any:
+def _classifier_from_meta(meta: dict[str, Any]) -> Classifier:
     from ekstretch.protocols.classify import ThresholdClassifier, UserFunctionClassifier
 
     c = meta["classifier"]
@@ -187,6 +191,7 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.protocols.classify import (
         ClassifierError,
+        ThresholdClassifier,
         UserFunctionClassifier,
         intact_intensity_adu,
         make_classifier,
@@ -266,8 +271,12 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
             release_um=max(abs(sc.left_um), sc.right_um) + 15.0,
         )
         side_of_class = plan.side_of_class
-        clf_meta = ({"spec": clf.spec} if isinstance(clf, UserFunctionClassifier)
-                    else asdict(clf))
+        if isinstance(clf, UserFunctionClassifier):
+            clf_meta: dict[str, Any] = {"spec": clf.spec}
+        elif isinstance(clf, ThresholdClassifier):
+            clf_meta = asdict(clf)
+        else:
+            raise TypeError(f"cannot record classifier {clf!r} in the run's plan")
         run.plan = {"params": p.__dict__, "sort": asdict(sp), "classifier": clf_meta,
                     "side_of_class": plan.side_of_class, "expected_features": plan.expected,
                     "duration_s": total_s, "search_V": p.search_V, "stretch_V": p.stretch_V,

@@ -55,6 +55,13 @@ def read_parquet(path: Path) -> pd.DataFrame:
         raise RunFolderError(f"{path} is not a readable Parquet file ({exc})") from None
 
 
+def table_records(df: pd.DataFrame) -> list[dict[str, Any]]:
+    """The rows of a table as dicts keyed by column name (``[]`` for an empty table)."""
+    if not len(df):
+        return []
+    return [{str(k): v for k, v in r.items()} for r in df.to_dict("records")]
+
+
 def parquet_units(path: Path) -> dict[str, str]:
     """The ``units`` of a Parquet file written by ekstretch (column → unit)."""
     meta = pq.read_schema(path).metadata or {}

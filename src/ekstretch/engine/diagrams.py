@@ -6,8 +6,13 @@ shows them (a test checks the docs hold exactly this text).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
 
-def protocols() -> dict[str, type]:
+if TYPE_CHECKING:
+    from ekstretch.engine.machine import Machine
+
+
+def protocols() -> dict[str, type[Machine]]:
     """Protocol name → its Machine class."""
     from ekstretch.protocols.sort import SortProtocol
     from ekstretch.protocols.stretch import StretchProtocol

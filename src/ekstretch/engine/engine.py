@@ -50,6 +50,18 @@ SWITCH_INTERVAL_S = 2e-4
 thread holding the GIL can keep the loop waiting."""
 
 
+Timing = Literal["asap", "frame"]
+
+
+def parse_timing(value: str) -> Timing:
+    """``value`` as a :data:`Timing`; ValueError unless it is 'asap' or 'frame'."""
+    if value == "asap":
+        return "asap"
+    if value == "frame":
+        return "frame"
+    raise ValueError(f"timing must be 'asap' or 'frame', got {value!r}")
+
+
 @dataclass(frozen=True)
 class EngineSettings:
     """Timing of the loop (s) and its fault tolerance.
@@ -66,7 +78,7 @@ class EngineSettings:
     """
 
     frame_s: float
-    timing: Literal["asap", "frame"] = "asap"
+    timing: Timing = "asap"
     processing_s: float = 5e-5
     watchdog_frames: float = 5.0
     max_overruns: int = 3
@@ -159,6 +171,7 @@ class RunEngine:
         self._seq = 0
         self.segment = 0
         self.paused = False
+        self._t_pause = 0.0
         self.machine: Machine | None = None
         self.last_frame_doc: dict[str, Any] | None = None
 

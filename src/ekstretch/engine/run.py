@@ -29,7 +29,13 @@ from ekstretch.clock import VirtualClock
 from ekstretch.data.runfolder import acquire_lock, prepare_new, release_lock
 from ekstretch.data.writer import DatasetWriter
 from ekstretch.engine import documents
-from ekstretch.engine.engine import EngineSettings, RunEngine, RunResult, control_path_stats
+from ekstretch.engine.engine import (
+    EngineSettings,
+    RunEngine,
+    RunResult,
+    control_path_stats,
+    parse_timing,
+)
 from ekstretch.engine.machine import Machine
 from ekstretch.engine.sinks import Sink, SinkRunner
 
@@ -37,7 +43,7 @@ from ekstretch.engine.sinks import Sink, SinkRunner
 def engine_settings(settings: Any, timing: str | None = None) -> EngineSettings:
     """The engine's timing from validated :class:`~ekstretch.config.Settings`."""
     c = settings.control
-    return EngineSettings(frame_s=settings.timing.frame_s, timing=timing or c.timing,
+    return EngineSettings(frame_s=settings.timing.frame_s, timing=parse_timing(timing or c.timing),
                           processing_s=c.processing_s, watchdog_frames=c.watchdog_frames,
                           camera_rearms=int(getattr(c, "camera_rearms", 3)))
 

@@ -42,7 +42,8 @@ class CameraTiming:
         self.camera = camera
         self.exposure_s = float(exposure_s)
         self.frame_s = float(frame_s)
-        self.roi = tuple(int(v) for v in roi)
+        x0, y0, width, height = roi
+        self.roi: tuple[int, int, int, int] = (int(x0), int(y0), int(width), int(height))
         self.t0_s: float | None = None  # start of the running sequence (None: stopped)
         self.next_n = 0  # next frame of the sequence to expose
         self.frame_base = 0  # frames of earlier sequences (the image counter's offset)

@@ -684,7 +684,8 @@ def step_chains(
         stats,
         max_fraction_seen,
     )
-    return ChainStepStats(*(int(s) for s in stats), float(max_fraction_seen[0]))
+    return ChainStepStats(int(stats[0]), int(stats[1]), int(stats[2]), int(stats[3]),
+                          float(max_fraction_seen[0]))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -101,7 +101,7 @@ class SimulatedMicroscope:
             arm_length_um=g.arm_length_um,
             solve_half_extent_um=g.solve_half_extent_um,
             grid_um=g.grid_um,
-            arm_resistance_factors=tuple(g.arm_resistance_factors),
+            arm_resistance_factors=g.arm_resistance_factors,
         )
         self.field: FieldGrid = solve_field(self.geometry)
         coeffs = linear_coefficients(self.field)
@@ -344,9 +344,7 @@ class SimulatedMicroscope:
         duration_s at constant voltages, as float ADU above offset."""
         self.write_voltages(v1, v2)
         n = max(1, int(round(duration_s / self.frame_s)))
-        acc = None
-        for _ in range(n):
-            fr = self.next_frame()
-            img = fr.image.astype(np.float64) - self.sensor.offset_adu
-            acc = img if acc is None else acc + img
+        acc = self.next_frame().image.astype(np.float64) - self.sensor.offset_adu
+        for _ in range(n - 1):
+            acc += self.next_frame().image.astype(np.float64) - self.sensor.offset_adu
         return acc

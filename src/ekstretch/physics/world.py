@@ -53,6 +53,13 @@ class SimObject:
     t_created_s: float = 0.0
 
 
+def _chain_parameters(o: SimObject) -> dna.ChainParameters:
+    """The chain parameters of a DNA object; ValueError if it was made without them."""
+    if o.chain is None:
+        raise ValueError(f"object {o.object_id} ({o.kind}, {o.preset}) has no chain parameters")
+    return o.chain
+
+
 @dataclass
 class Packed:
     """The objects stacked for the numba kernels (rebuilt when the set of objects changes)."""
@@ -370,7 +377,7 @@ class World:
             p.chain_pos = np.ascontiguousarray(np.concatenate([c.pos for c in chains]))
             p.chain_start = np.cumsum([0] + [len(c.pos) for c in chains]).astype(np.int64)
             p.max_chain_beads = max(len(c.pos) for c in chains)
-            ca = dna.chain_arrays([c.chain for c in chains])
+            ca = dna.chain_arrays([_chain_parameters(c) for c in chains])
             chain_mu = np.array([c.mobility for c in chains], dtype=np.float64)
             p.chain_params = tuple(
                 np.ascontiguousarray(a, dtype=np.float64)

@@ -92,9 +92,15 @@ class Decision:
 class Classifier(Protocol):
     """Features of one stretched molecule → :class:`Decision`."""
 
-    name: str
-    uses: tuple[str, ...]
-    """The features the decision depends on (recorded with it; empty: unknown, all passed)."""
+    @property
+    def name(self) -> str:
+        """The classifier's name (recorded in the dataset)."""
+        ...
+
+    @property
+    def uses(self) -> tuple[str, ...]:
+        """The features the decision depends on (recorded with it; empty: unknown, all passed)."""
+        ...
 
     def classify(self, features: Mapping[str, float]) -> Decision:
         """Decide; raises :class:`ClassificationError` when no decision can be made."""
