@@ -1,4 +1,5 @@
 """ekstretch: automated electrokinetic stretcher with a physics digital twin."""
 
-__version__ = "0.1.0"
+__all__ = ["__version__"]
 
+__version__ = "0.1.0"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import click
-from tqdm import tqdm
 
 from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
@@ -14,40 +13,6 @@ from ekstretch.commands.experiment import (
     fit_time_step,
     timing_overrides,
 )
-
-
-class StretchProgress:
-    """Progress over experiment time with molecules so far, rate and state (a lossy sink)."""
-
-    name = "progress"
-    critical = False
-
-    def __init__(self, total_s: float, start_s: float, n0: int, disable: bool) -> None:
-        self.bar = tqdm(total=round(total_s), initial=round(start_s), unit="s", desc="stretch",
-                        disable=disable, leave=False,
-                        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}"
-                                   "{postfix}]")
-        self.start_s = start_s
-        self.n0 = n0
-        self._last = start_s
-        self._n = 0
-
-    def __call__(self, doc: dict) -> None:
-        """Follow the frames' time and the finished molecules."""
-        if doc["doc"] == "molecule_end":
-            self._n += 1
-            return
-        if doc["doc"] != "frame":
-            return
-        state, t_s, n = doc["state"], doc["t_s"], self._n
-        if t_s - self._last >= 5.0:
-            self.bar.update(t_s - self._last)
-            self._last = t_s
-            hours = max(t_s - self.start_s, 1e-9) / 3600
-            self.bar.set_postfix_str(f"{self.n0 + n} molecules, {n / hours:.0f}/h, {state}")
-
-    def close(self) -> None:
-        self.bar.close()
 
 
 @click.command()

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ekstretch.control.inputs import ControlInput
 from ekstretch.control.predictive import PredictiveController, predictive_params
 
 
@@ -27,29 +28,6 @@ def proportional_voltages(
     v1 = min(max(vs_V + u, 0.0), v_max_V)
     v2 = min(max(vs_V - u, 0.0), v_max_V)
     return v1, v2
-
-
-@dataclass(frozen=True)
-class ControlInput:
-    """What a controller sees each frame.
-
-    Attributes:
-        t_s: end of the frame's exposure, s.
-        found: whether the tracker found the object.
-        x_um, y_um: measured position relative to the stagnation point, µm (NaN if not found).
-        frame_s: frame period, s.
-        exposure_s: exposure of the frame, s (the position is its average over the exposure).
-        delay_s: time from the end of the exposure until the new voltages act, s (asap: readout
-            + transfer + processing; frame timing: one frame period).
-    """
-
-    t_s: float
-    found: bool
-    x_um: float
-    y_um: float
-    frame_s: float
-    exposure_s: float = 0.0
-    delay_s: float = 0.0
 
 
 class Controller(Protocol):

@@ -47,12 +47,11 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from ekstretch.control.controllers import ControlInput
+from ekstretch.control.inputs import ControlInput
 
 __all__ = [
     "PredictiveController",

@@ -1,1 +1,11 @@
-"""protocols subpackage."""
+"""The experiment protocols, each a declared state machine on the run engine.
+
+:mod:`.trap` (search → capture → hold), :mod:`.stretch` (high-throughput stretching),
+:mod:`.sort` (stretch, classify, move to an outlet), :mod:`.calibrate` (stagnation point,
+strain rate and drift per volt); with :mod:`.follow` (finding and following one object),
+:mod:`.classify` (the sort's classifiers) and :mod:`.backend` (the twin or real hardware).
+
+Public: the modules listed in ``__all__`` (import them by name; nothing is loaded here).
+"""
+
+__all__ = ["backend", "calibrate", "classify", "follow", "sort", "stretch", "trap"]
