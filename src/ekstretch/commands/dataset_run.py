@@ -116,7 +116,7 @@ def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | N
     known = {int(r["molecule_id"]) for r in mols}
     folders = sorted(int(f.name.split("_")[1]) for f in (old.root / "molecules").glob("mol_*"))
     incomplete = [m for m in folders if m not in known]
-    ins = open_instrument(s, old.meta.get("backend", "sim"), hardware)
+    ins = open_instrument(s, old.meta.get("backend", "sim"), hardware, run_dir=old.root)
     return OpenRun(old.root, s, cal, ins, plan, old.meta.get("backend", "sim"), hardware,
                    session, done_s, mols, max(known | set(folders), default=0) + 1, incomplete)
 
@@ -132,7 +132,7 @@ def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_
     except RunFolderError as exc:
         raise click.UsageError(str(exc)) from None
     try:
-        ins = open_instrument(settings, backend, hardware)
+        ins = open_instrument(settings, backend, hardware, run_dir=root)
     except BaseException:
         abandon_new(root)
         raise

@@ -112,8 +112,10 @@ def _load_hardware_profile(ctx: click.Context, param: click.Parameter,
         raise click.BadParameter(str(exc), ctx=ctx, param=param) from None
 
 
-def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
-    """The instrument for --backend/--hardware, with device failures as clear CLI errors."""
+def open_instrument(settings: Settings, backend: str, hardware: Any,
+                    run_dir: Path | None = None) -> Any:
+    """The instrument for --backend/--hardware, with device failures as clear CLI errors
+    (``run_dir``: where the output card and guardian log, on hardware)."""
     from ekstretch.hardware.base import HardwareError
     from ekstretch.protocols.backend import make_instrument
 
@@ -125,7 +127,7 @@ def open_instrument(settings: Settings, backend: str, hardware: Any) -> Any:
     if backend == "sim":
         return make_instrument(settings, backend)
     try:
-        return make_instrument(settings, backend, hardware=hardware)
+        return make_instrument(settings, backend, hardware=hardware, run_dir=run_dir)
     except (HardwareError, ValueError) as exc:
         raise click.ClickException(f"cannot open hardware {hardware.name!r}: {exc}") from None
 
@@ -168,23 +170,34 @@ def fit_time_step(overrides: dict[str, Any], base: Settings) -> dict[str, Any]:
 
 def obtain_calibration(instrument: Any, settings: Settings, path: str | None,
                        quiet: bool) -> Any:
-    """Load --calibration, or calibrate the instrument now (outputs at 0 V afterwards)."""
-    from ekstretch.tracking.calibration import Calibration
+    """Load --calibration, or calibrate the instrument now (outputs at 0 V afterwards).
+
+    On hardware (and the twin behind Micro-Manager): the instrument method with the sample in
+    the device (streak image + one held object, :func:`~ekstretch.protocols.calibrate_instrument.
+    calibrate_instrument`, at most 4 min). On the twin: tracer velocimetry on a separate tracer
+    sample of the same device (faster in wall time at equal accuracy; docs/calibration.md)."""
+    from ekstretch.calibration import Calibration
 
     if path is not None:
         try:
             return Calibration.load(path)
         except (OSError, ValueError) as exc:
             raise click.UsageError(f"cannot use --calibration {path}: {exc}") from None
-    from ekstretch.protocols.calibrate import calibrate_twin, run_calibration
-    from ekstretch.tracking.calibration import CalibrationError
+    from ekstretch.calibration import CalibrationError
+    from ekstretch.protocols.calibrate import calibrate_twin
+    from ekstretch.protocols.calibrate_instrument import (
+        CalibrationProgressBar,
+        calibrate_instrument,
+    )
 
     if not quiet:
         click.echo("calibrating (no --calibration given) …", err=True)
     try:
         if instrument.microscope is not None:  # the twin: calibrate on a tracer sample
             return calibrate_twin(settings)
-        return run_calibration(instrument.camera, instrument.output, instrument.clock, settings)
+        max_s = 240.0
+        return calibrate_instrument(instrument, settings, max_duration_s=max_s,
+                                    sinks=[CalibrationProgressBar(max_s, quiet)])
     except CalibrationError as exc:
         raise click.ClickException(
             f"calibration failed: {exc} (outputs at 0 V; check the sample and the field of "
@@ -251,9 +264,12 @@ def finish(summary: dict[str, Any], out_dir: Path, as_json: bool, human: str) ->
                    f"data so far kept in {out_dir}", err=True)
         raise SystemExit(1)
     if reason in ("interrupted", "terminated"):
-        click.echo(f"stopped ({reason}); outputs at 0 V; data so far kept in {out_dir}",
-                   err=True)
-        raise SystemExit(130 if reason == "interrupted" else 143)
+        from ekstretch.engine.signals import received
+
+        click.echo(f"stopped ({summary.get('error') or reason}); outputs at 0 V; data so far "
+                   f"kept in {out_dir}", err=True)
+        signum = received()
+        raise SystemExit(130 if reason == "interrupted" else 128 + (signum or 15))
 
 
 _DURATION_UNITS = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, "sec": 1.0}
