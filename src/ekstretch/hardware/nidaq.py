@@ -287,7 +287,9 @@ class _AOWatchdog:
             timeout_s: float) -> _AOWatchdog | None:
         """One watchdog task per device of the channels; None if the device (or the nidaqmx
         module) has no watchdog — logged, the guardian process still guards the outputs."""
-        system, types_ = getattr(nx, "system", None), getattr(nx, "types", None)
+        # the nidaqmx module is typed Any here: which parts it has is checked at run time
+        system: Any = getattr(nx, "system", None)
+        types_: Any = getattr(nx, "types", None)
         state = getattr(getattr(nx, "constants", None), "WatchdogAOExpirState", None)
         if not (hasattr(system, "WatchdogTask") and hasattr(types_, "AOExpirationState")
                 and state is not None):
