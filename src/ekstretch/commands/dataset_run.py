@@ -9,8 +9,43 @@ from pathlib import Path
 from typing import Any
 
 import click
+from tqdm import tqdm
 
 from ekstretch.commands.experiment import obtain_calibration, open_instrument
+
+
+class StretchProgress:
+    """Progress over experiment time with molecules so far, rate and state (a lossy sink)."""
+
+    name = "progress"
+    critical = False
+
+    def __init__(self, total_s: float, start_s: float, n0: int, disable: bool) -> None:
+        self.bar = tqdm(total=round(total_s), initial=round(start_s), unit="s", desc="stretch",
+                        disable=disable, leave=False,
+                        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}"
+                                   "{postfix}]")
+        self.start_s = start_s
+        self.n0 = n0
+        self._last = start_s
+        self._n = 0
+
+    def __call__(self, doc: dict) -> None:
+        """Follow the frames' time and the finished molecules."""
+        if doc["doc"] == "molecule_end":
+            self._n += 1
+            return
+        if doc["doc"] != "frame":
+            return
+        state, t_s, n = doc["state"], doc["t_s"], self._n
+        if t_s - self._last >= 5.0:
+            self.bar.update(t_s - self._last)
+            self._last = t_s
+            hours = max(t_s - self.start_s, 1e-9) / 3600
+            self.bar.set_postfix_str(f"{self.n0 + n} molecules, {n / hours:.0f}/h, {state}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 @dataclass
@@ -49,7 +84,7 @@ def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | N
             ) -> OpenRun:
     from ekstretch.analysis.run_summary import experiment_time_s
     from ekstretch.config import Settings
-    from ekstretch.data.reader import open_run
+    from ekstretch.data.reader import open_run, table_records
     from ekstretch.data.runfolder import RunFolderError, acquire_lock
     from ekstretch.tracking.calibration import Calibration
 
@@ -77,7 +112,7 @@ def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | N
             "planned); nothing to resume (give a longer --duration to extend it)")
     session = int(old.meta.get("sessions", 1)) + 1
     s = s.model_copy(update={"seed": s.seed + 1000 * (session - 1)})
-    mols = old.molecules.to_dict("records") if len(old.molecules) else []
+    mols = table_records(old.molecules)
     known = {int(r["molecule_id"]) for r in mols}
     folders = sorted(int(f.name.split("_")[1]) for f in (old.root / "molecules").glob("mol_*"))
     incomplete = [m for m in folders if m not in known]
@@ -116,7 +151,6 @@ def run_session(run: OpenRun, kind: str, dashboard: Any, as_json: bool, controll
 
     ``machine(run)`` builds the protocol for this session."""
     from ekstretch.analysis.run_summary import summarize_run
-    from ekstretch.commands.stretch import StretchProgress
     from ekstretch.dashboard.session import dashboard_session
     from ekstretch.data.writer import molecule_table, write_parquet_atomic
     from ekstretch.engine import documents
@@ -150,10 +184,10 @@ def run_session(run: OpenRun, kind: str, dashboard: Any, as_json: bool, controll
     finally:
         ins.close()
     # flags depend on the run-wide median intensity: re-evaluate them over the whole run
-    from ekstretch.data.reader import open_run
+    from ekstretch.data.reader import open_run, table_records
 
     data = open_run(run.root, frames=False)
-    rows = data.molecules.to_dict("records") if len(data.molecules) else []
+    rows = table_records(data.molecules)
     if rows:
         flags = m.flag_rows(rows)
         for r in rows:
