@@ -10,6 +10,7 @@ tasks return plain rows, so the tables are the same whichever way they ran.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +67,7 @@ def analyze_run(path: str, options: dict[str, Any] | None = None) -> dict[str, A
     return {"run": row, "molecules": mols}
 
 
-def batch_analyze(paths: list[str | Path], options: dict[str, Any] | None = None,
+def batch_analyze(paths: Sequence[str | Path], options: dict[str, Any] | None = None,
                   client: Any = None, progress: Any = None
                   ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Analyse every run folder (as Dask tasks on ``client``, else one after another).
@@ -74,22 +75,22 @@ def batch_analyze(paths: list[str | Path], options: dict[str, Any] | None = None
     Returns (runs, molecules): one row per run folder in the order given (``error`` set for
     one that could not be analysed), and one row per recorded molecule of every stretch/sort
     run (``path`` names its run)."""
-    paths = [str(p) for p in paths]
+    names: list[str] = [str(p) for p in paths]
     if client is None:
         results = []
-        for i, p in enumerate(paths):
+        for i, p in enumerate(names):
             results.append(analyze_run(p, options))
             if progress:
-                progress(i + 1, len(paths))
+                progress(i + 1, len(names))
     else:
         from dask.distributed import as_completed
 
-        futures = [client.submit(analyze_run, p, options, pure=False) for p in paths]
+        futures = [client.submit(analyze_run, p, options, pure=False) for p in names]
         done = 0
         for _ in as_completed(futures):
             done += 1
             if progress:
-                progress(done, len(paths))
+                progress(done, len(names))
         results = [f.result() for f in futures]
     runs = pd.DataFrame([r["run"] for r in results])
     mol_rows = [m for r in results for m in r["molecules"]]

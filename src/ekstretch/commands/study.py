@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 
 import click
 
@@ -82,7 +83,7 @@ def study(study_file, out, command, grid, sets, opts, seeds, config_path, worker
 
     if workers is not None and scheduler is not None:
         raise click.UsageError("give --workers (a local cluster) or --scheduler, not both")
-    spec = load_study(study_file) if study_file else {
+    spec: dict[str, Any] = load_study(study_file) if study_file else {
         "command": "trap", "options": {}, "settings": {}, "grid": {}, "seeds": [1]}
     if command:
         spec["command"] = command
