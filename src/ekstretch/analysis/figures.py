@@ -345,3 +345,19 @@ def held_trajectory_figure(traj: Trajectory) -> Figure:
     """x(t) (and y(t)) of a plain table, all samples treated as trapped."""
     return trap_trajectories(traj.t_s, traj.x_um, traj.y_um if traj.has_y else None,
                              np.ones(traj.t_s.size, bool))
+
+
+def extension_by_class(curves: list[tuple[str, np.ndarray, np.ndarray]]) -> Figure:
+    """Extension vs time since field-on, one panel per class (label, t_s, extension_um)."""
+    labels = sorted({c[0] for c in curves})
+    fig = _fig(3.2 * max(len(labels), 1), 2.8)
+    axes = fig.subplots(1, max(len(labels), 1), sharey=True, squeeze=False)[0]
+    for ax, label in zip(axes, labels, strict=False):
+        for lab, t, ext in curves:
+            if lab == label:
+                ax.plot(t, ext, lw=0.8, alpha=0.7)
+        n = sum(1 for c in curves if c[0] == label)
+        ax.set_title(f"{label} (n = {n})", fontsize=9)
+        ax.set_xlabel("time since field-on (s)")
+    axes[0].set_ylabel("extension (µm)")
+    return fig

@@ -239,6 +239,9 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
             f"{100 * s.conformation_fraction:g} % of the final extension): "
             f"{_fmt(d['conformation_counts'])}.</p>")
     sections = [("stretch", "Stretching (Fig. 5)", text + "".join(figs))]
+    learned = _learned_conformations(ds)
+    if learned:
+        sections.append(("conformations", "Conformations, learned (Fig. 5d–e)", learned))
     sort_col = next((c for c in SORT_COLUMNS if c in ds.molecules.columns), None)
     if sort_col is not None:
         sm = ds.summary or {}
@@ -249,6 +252,60 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary) -> list[tuple[str, 
         table = _kv_table({k: sm[k] for k in keys + recov}) if keys else ""
         sections.append(("sort", "Sorting (Fig. 6)", table + _sort_inner(ds, sort_col)))
     return sections
+
+
+def _learned_conformations(ds: StretchDataset) -> str:
+    """Labels of ``ekstretch classify`` (DIR/conformations.parquet): counts and extension time
+    per class, example trajectories per class, and the unsupervised view of the dynamics."""
+    path = Path(ds.path) / "conformations.parquet"
+    if not path.exists():
+        return ""
+    import pandas as pd
+
+    conf = pd.read_parquet(path)
+    if not len(conf) or "conformation" not in conf:
+        return ""
+    mols = ds.molecules.set_index("molecule_id")
+    conf = conf.set_index("molecule_id")
+    rows = []
+    for label, grp in conf.groupby("conformation"):
+        et = mols.reindex(grp.index)["extension_time_s"].astype(float)
+        rows.append({"conformation": label, "molecules": int(len(grp)),
+                     "mean_probability": float(grp["conformation_probability"].mean()),
+                     "median_extension_time_s": float(et.median()) if et.notna().any()
+                     else None})
+    html_out = ("<p>Labels of the classifier learned on the twin's ground truth "
+                "(<code>ekstretch classify</code>; docs/analysis.md §5), at 50 % of the final "
+                "extension.</p>" + _row_table(rows))
+    curves = []
+    for mid, row in conf.iterrows():
+        try:
+            tr = ds.molecule(int(mid)).trajectory
+        except ValueError:
+            continue
+        t = tr["t_s"].to_numpy(float)
+        curves.append((str(row["conformation"]), t - t[0], tr["extension_um"].to_numpy(float)))
+    if curves:
+        html_out += _png_figure(figures.extension_by_class(curves), "Extension vs time since "
+                                "field-on, one panel per learned class (Fig. 5d).",
+                                "fig-conformation-classes")
+    try:
+        from ekstretch.conformations.explore import (
+            cluster_dynamics,
+            figure_dynamics,
+            run_dynamics,
+        )
+
+        ids, t_grid, cv, shapes = run_dynamics(ds.path)
+        if len(ids) >= 4:
+            res = cluster_dynamics(cv, shapes, seed=0)
+            html_out += _png_figure(figure_dynamics(t_grid, cv, res), "Unsupervised view of "
+                                    "the stretching dynamics: PCA of the normalised extension "
+                                    "curves and profiles, k-means clusters (classes nobody "
+                                    "defined).", "fig-dynamics-clusters")
+    except (ValueError, OSError) as exc:
+        html_out += f"<p class=\"note\">No unsupervised view: {html.escape(str(exc))}</p>"
+    return html_out
 
 
 def _sort_inner(ds: StretchDataset, sort_col: str) -> str:
