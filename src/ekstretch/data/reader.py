@@ -52,7 +52,8 @@ def read_parquet(path: Path) -> pd.DataFrame:
     except FileNotFoundError:
         raise RunFolderError(f"{path} is missing") from None
     except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds for a corrupt file
-        raise RunFolderError(f"{path} is not a readable Parquet file ({exc})") from None
+        why = " ".join(str(exc).split())
+        raise RunFolderError(f"{path} is not a readable Parquet file ({why})") from None
 
 
 def table_records(df: pd.DataFrame) -> list[dict[str, Any]]:
@@ -110,12 +111,21 @@ class RunData:
         return read_parquet(self.molecule_folder(molecule_id) / "trajectory.parquet")
 
 
-def read_frames(root: Path) -> pd.DataFrame:
-    """All per-frame records of a run (chunks in order)."""
+def read_frames(root: Path, notes: list[str] | None = None) -> pd.DataFrame:
+    """All per-frame records of a run (chunks in order). A damaged chunk is left out and
+    named in ``notes`` (its ≤ 0.5 s of records are lost, the rest of the run is not)."""
     parts = sorted((root / "frames").glob("part-*.parquet"))
-    if not parts:
+    tables = []
+    for p in parts:
+        try:
+            tables.append(read_parquet(p))
+        except RunFolderError as exc:
+            if notes is None:
+                raise
+            notes.append(f"{exc}; its frame records are left out")
+    if not tables:
         return pd.DataFrame()
-    return pd.concat([read_parquet(p) for p in parts], ignore_index=True)
+    return pd.concat(tables, ignore_index=True)
 
 
 def open_run(root: str | Path, frames: bool = True) -> RunData:
@@ -138,5 +148,5 @@ def open_run(root: str | Path, frames: bool = True) -> RunData:
             notes.append(f"{exc}; molecules rebuilt from the journal (events.jsonl)")
     if mols is None or len(mols) < len(journal):
         mols = molecule_table(journal) if journal else pd.DataFrame()
-    return RunData(root, meta, events, read_frames(root) if frames else pd.DataFrame(), mols,
-                   bad, notes)
+    table = read_frames(root, notes) if frames else pd.DataFrame()
+    return RunData(root, meta, events, table, mols, bad, notes)
