@@ -14,7 +14,6 @@ from ekstretch.data.reader import open_run
 from ekstretch.data.runfolder import RunFolderError
 
 
-
 def _write_run(root):
     import importlib.util
     from pathlib import Path
