@@ -315,3 +315,33 @@ def test_time_budget_bar_shows_the_mean_time_per_molecule_of_each_state():
                                                         strict=True)}
     assert list(bars.items()) == [("search", 3.0), ("equilibrate", 10.0)]  # protocol order
     assert ax.get_title() == "13.0 s per molecule"
+
+
+@pytest.mark.slow
+def test_a_second_resume_is_refused_and_the_first_completes_with_every_video_intact(tmp_path):
+    from ekstretch.data.reader import open_run
+    from ekstretch.data.zarr_video import video_frame_count, video_path
+
+    cal = write_truth_calibration(tmp_path / "cal.json", "t4", seed=8)
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen([sys.executable, "-m", "ekstretch", "stretch", "--preset", "t4",
+                             "--seed", "8", "--duration", "150s", "--calibration", str(cal),
+                             "--out", str(run_dir)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env)
+    try:
+        assert _wait_for(lambda: "molecule_start" in _event_kinds(run_dir / "events.jsonl"),
+                         240), "nothing recorded in time"
+        second = subprocess.run([sys.executable, "-m", "ekstretch", "stretch", "--resume",
+                                 str(run_dir)], capture_output=True, text=True, env=env,
+                                timeout=120)
+        assert second.returncode == 2 and f"in use by pid {proc.pid}" in second.stderr
+        assert proc.wait(timeout=600) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    run = open_run(run_dir)
+    assert run.stop["stop_reason"] == "duration" and len(run.molecules) >= 1
+    for mid in run.molecules["molecule_id"]:
+        folder = run.molecule_folder(int(mid))
+        assert video_frame_count(video_path(folder)) == len(run.trajectory(int(mid)))
