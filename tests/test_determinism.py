@@ -423,7 +423,8 @@ def cal_files(tmp_path_factory):
                                             sample={"mixture": {"lambda": 1.0, "t4": 1.0}})}
 
 
-@pytest.mark.parametrize("kind", ["trap", "sweep", "stretch", "sort"])
+@pytest.mark.parametrize("kind", ["trap", "sweep", pytest.param("stretch", marks=pytest.mark.slow),
+                                  pytest.param("sort", marks=pytest.mark.slow)])
 def test_every_run_kind_twice_gives_the_same_dataset(kind, cal_files, tmp_path):
     """trap, sweep, stretch and sort, each run twice with the same seed: the same events,
     frame records, molecule tables, trajectories and video pixels (wall-clock fields aside)."""

@@ -57,6 +57,7 @@ def test_toml_of_the_cell_settings_reads_back():
     assert tomllib.loads(to_toml(nested)) == nested
 
 
+@pytest.mark.slow
 def test_a_study_on_a_local_cluster_matches_the_cells_run_by_hand(tmp_path):
     from dask.distributed import Client, LocalCluster
 

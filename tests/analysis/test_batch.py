@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import pytest
 from click.testing import CliRunner
 from test_datasets import write_stretch_run, write_trap_run
 
@@ -21,6 +22,7 @@ def _runs(tmp_path):
             write_stretch_run(tmp_path / "s2", [0.8], n_frames=40)]
 
 
+@pytest.mark.slow
 def test_batch_on_a_local_cluster_equals_the_serial_path_and_each_run_alone(tmp_path):
     from dask.distributed import LocalCluster
 

@@ -69,6 +69,7 @@ def test_calibration_run_is_a_dataset(calibrated):
     assert again.drift_um_per_s_per_V == pytest.approx(cal.drift_um_per_s_per_V, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_check_passes_unmoved_and_detects_a_moved_stagnation_point(tmp_path):
     ref = _truth(2).to_json(tmp_path / "ref.json")
     runner = CliRunner()

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ekstretch.dashboard.hub import LiveHub
 from ekstretch.dashboard.server import DashboardServer
@@ -19,6 +20,7 @@ from ekstretch.dashboard.server import DashboardServer
 FLOOD = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_dashboard_flood.py"
 
 
+@pytest.mark.slow
 def test_a_200_client_flood_drops_at_most_one_percent_of_the_frames(trap_rig):
     rig = trap_rig(hold_s=9.0, backend="micromanager")  # the flood: 5 s of the 9 s hold
     hub = LiveHub("flooded trap")

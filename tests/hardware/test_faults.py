@@ -18,6 +18,8 @@ import pytest
 
 pytest.importorskip("pymmcore_plus")
 
+pytestmark = pytest.mark.slow  # real-time runs in subprocesses (CI runs them after the suite)
+
 from ekstretch.data.reader import open_run  # noqa: E402
 from ekstretch.protocols.backend import OUTPUTS_LOG  # noqa: E402
 from ekstretch.protocols.calibrate import write_truth_calibration  # noqa: E402

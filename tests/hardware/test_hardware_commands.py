@@ -117,6 +117,7 @@ def test_micromanager_backend_needs_a_profile(tmp_path: Path) -> None:
     assert not (tmp_path / "r3").exists()  # failed before anything ran
 
 
+@pytest.mark.slow
 def test_sigkill_of_a_real_time_trap_keeps_records_up_to_a_second_before(tmp_path: Path):
     """A trap over the pymmcore-plus twin (wall clock) SIGKILLed mid-hold: the dataset reads
     back with frame records up to at least 1 s before the kill."""

@@ -107,6 +107,7 @@ def sort_run(tmp_path_factory):
     return res, out, cal
 
 
+@pytest.mark.slow
 def test_short_twin_sort_run_sends_each_molecule_where_its_extension_says(sort_run):
     res, out, _ = sort_run
     assert res.exit_code == 0, res.output
@@ -137,6 +138,7 @@ def test_short_twin_sort_run_sends_each_molecule_where_its_extension_says(sort_r
                for e in decided)
 
 
+@pytest.mark.slow
 def test_cli_resume_continues_a_sort_run(sort_run):
     res, out, _ = sort_run
     assert res.exit_code == 0

@@ -116,6 +116,7 @@ def _wait_for(pred, timeout_s: float) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_the_molecule_in_progress_and_resume_continues(tmp_path):
     cal = write_truth_calibration(tmp_path / "cal.json", "t4", seed=7)
     run_dir = tmp_path / "run"
