@@ -278,13 +278,14 @@ def _learned_conformations(ds: StretchDataset) -> str:
                 "(<code>ekstretch classify</code>; docs/analysis.md §5), at 50 % of the final "
                 "extension.</p>" + _row_table(rows))
     curves = []
-    for mid, row in conf.iterrows():
+    for mid, label in zip(conf.index.astype(int), conf["conformation"].astype(str),
+                          strict=True):
         try:
             tr = ds.molecule(int(mid)).trajectory
         except ValueError:
             continue
         t = tr["t_s"].to_numpy(float)
-        curves.append((str(row["conformation"]), t - t[0], tr["extension_um"].to_numpy(float)))
+        curves.append((label, t - t[0], tr["extension_um"].to_numpy(float)))
     if curves:
         html_out += _png_figure(figures.extension_by_class(curves), "Extension vs time since "
                                 "field-on, one panel per learned class (Fig. 5d).",
