@@ -66,6 +66,13 @@ def test_classify_cli_labels_the_run_and_scores_it(tiny_run):
     assert len(table) == len(folders) and table["conformation"].notna().all()
     human = CliRunner().invoke(classify, [str(tiny_run)])
     assert "against the twin's truth" in human.output
+    # the stretch report shows the learned classes
+    from ekstretch.analysis.datasets import load_dataset
+    from ekstretch.analysis.report import _learned_conformations
+
+    html = _learned_conformations(load_dataset(tiny_run))
+    assert 'id="fig-conformation-classes"' in html
+    assert all(str(c) in html for c in table["conformation"].unique())
 
 
 def test_classify_refuses_a_folder_that_is_not_a_run(tmp_path):
