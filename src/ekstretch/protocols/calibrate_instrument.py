@@ -46,7 +46,7 @@ from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Observation
 from ekstretch.engine.machine import Machine
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.follow import Follower, FollowingMachine
 from ekstretch.tracking.roi import TrackStatus
 
 __all__ = [
@@ -255,7 +255,7 @@ class Progress:
     estimates: dict[str, float | None] = field(default_factory=dict)
 
 
-class HeldCalibrationProtocol(Machine):
+class HeldCalibrationProtocol(FollowingMachine):
     """Hold one object, step it between ±X, and regress (see the module docstring).
 
     Args:
@@ -308,14 +308,6 @@ class HeldCalibrationProtocol(Machine):
             self.progress = resume.progress
             self.molecule_id = resume.molecule_id
         self.follower.to_search()
-
-    def warmup(self) -> None:
-        """Load the tracker's compiled kernels before the first frame."""
-        self.follower.warmup()
-
-    def initial_roi(self) -> tuple[int, int, int, int] | None:
-        """The search frame."""
-        return self.follower.take_roi()
 
     def on_enter(self, state: HeldState, t_s: float) -> None:
         """Counters reset; search forgets the object."""

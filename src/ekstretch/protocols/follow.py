@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 from ekstretch.engine.commands import Observation
+from ekstretch.engine.machine import Machine
 from ekstretch.hardware.base import Frame
 from ekstretch.tracking.roi import Roi, RoiPolicy, RoiTracker, TrackStatus
 from ekstretch.tracking.search import Candidate, find_candidates
@@ -117,3 +118,19 @@ class Follower:
         usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
         return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
                            status=res.status.value, measurement=res, flags=res.flags.names)
+
+
+class FollowingMachine(Machine):
+    """A protocol that finds and follows one object with a :class:`Follower` (``self.follower``):
+    the follower's kernels are warmed up before the first frame and the run starts on its
+    search frame."""
+
+    follower: Follower
+
+    def warmup(self) -> None:
+        """Load the tracker's compiled kernels before the first frame."""
+        self.follower.warmup()
+
+    def initial_roi(self) -> tuple[int, int, int, int] | None:
+        """The search frame."""
+        return self.follower.take_roi()

@@ -45,9 +45,9 @@ import numpy as np
 
 from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Feedback, Observation
-from ekstretch.engine.machine import ControlError, Machine
+from ekstretch.engine.machine import ControlError
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.follow import Follower, FollowingMachine
 from ekstretch.tracking.roi import TrackStatus
 from ekstretch.tracking.search import find_candidates
 
@@ -168,7 +168,7 @@ class MoleculeState:
     true_perturbed: bool = False
 
 
-class StretchProtocol(Machine):
+class StretchProtocol(FollowingMachine):
     """The automated stretching protocol (see the module docstring).
 
     Args:
@@ -227,14 +227,6 @@ class StretchProtocol(Machine):
         self._push_sign = 1.0
         self._forget_id = False
         self.follower.to_search()
-
-    def warmup(self) -> None:
-        """Load the tracker's compiled kernels before the first frame."""
-        self.follower.warmup()
-
-    def initial_roi(self) -> tuple[int, int, int, int] | None:
-        """The search frame."""
-        return self.follower.take_roi()
 
     # ------------------------------------------------------------------ transitions
     def on_enter(self, state: StretchState, t_s: float) -> None:

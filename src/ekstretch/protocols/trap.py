@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from ekstretch.engine.commands import Command, Feedback, Observation
-from ekstretch.engine.machine import ControlError, Machine
+from ekstretch.engine.machine import ControlError
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.follow import Follower, FollowingMachine
 from ekstretch.tracking.roi import TrackStatus
 
 MAX_GAIN_V_PER_UM = 100.0
@@ -83,7 +83,7 @@ class TrapParams:
     max_jump_um: float = 8.0
 
 
-class TrapProtocol(Machine):
+class TrapProtocol(FollowingMachine):
     """Search, capture and hold one object (a :class:`~ekstretch.engine.machine.Machine`).
 
     Args:
@@ -131,14 +131,6 @@ class TrapProtocol(Machine):
         self.lost = False
         self._misses = 0
         self.follower.to_search()
-
-    def warmup(self) -> None:
-        """Load the tracker's compiled kernels before the first frame."""
-        self.follower.warmup()
-
-    def initial_roi(self) -> tuple[int, int, int, int] | None:
-        """The search frame."""
-        return self.follower.take_roi()
 
     # ------------------------------------------------------------------ transitions
     def on_enter(self, state: TrapState, t_s: float) -> None:
