@@ -20,7 +20,12 @@ from typing import Any
 import click
 
 from ekstretch.commands.common import build_settings, settings_options
-from ekstretch.commands.experiment import DURATION, _load_hardware_profile, finish
+from ekstretch.commands.experiment import (
+    DURATION,
+    _load_hardware_profile,
+    finish,
+    new_run_folder,
+)
 
 
 @click.command()
@@ -101,9 +106,7 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
 
     from ekstretch.analysis.run_summary import summarize_run
     from ekstretch.calibration import CalibrationError, compare_calibrations
-    from ekstretch.commands.experiment import open_instrument
     from ekstretch.control.controllers import ProportionalController
-    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
     from ekstretch.engine.run import ExperimentRun
     from ekstretch.protocols.calibrate_instrument import (
         STREAK_FILE,
@@ -114,15 +117,7 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
     )
 
     plan = _plan(s, voltage, step_V, gain, streak_s, ref)
-    try:
-        out_dir = prepare_new(out, force)
-    except RunFolderError as exc:
-        raise click.UsageError(str(exc)) from None
-    try:
-        ins = open_instrument(s, backend, hardware)
-    except BaseException:
-        abandon_new(out_dir)
-        raise
+    out_dir, ins = new_run_folder(out, force, s, backend, hardware)
     truth = None
     if ins.microscope is not None:
         from ekstretch.protocols.calibrate import truth_calibration

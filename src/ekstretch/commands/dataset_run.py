@@ -11,7 +11,7 @@ from typing import Any
 import click
 from tqdm import tqdm
 
-from ekstretch.commands.experiment import obtain_calibration, open_instrument
+from ekstretch.commands.experiment import new_run_folder, obtain_calibration, open_instrument
 
 
 class StretchProgress:
@@ -125,17 +125,9 @@ def start_run(out: str, settings: Any, backend: str, hardware: Any, calibration_
               quiet: bool, force: bool, plan: dict[str, Any]) -> OpenRun:
     """Lock the new folder, open the instrument and calibrate (or load --calibration). The
     instrument is closed (outputs at 0 V) if anything here fails."""
-    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
+    from ekstretch.data.runfolder import abandon_new
 
-    try:
-        root = prepare_new(out, force)
-    except RunFolderError as exc:
-        raise click.UsageError(str(exc)) from None
-    try:
-        ins = open_instrument(settings, backend, hardware, run_dir=root)
-    except BaseException:
-        abandon_new(root)
-        raise
+    root, ins = new_run_folder(out, force, settings, backend, hardware)
     try:
         cal = obtain_calibration(ins, settings, calibration_path, quiet)
     except BaseException:

@@ -132,6 +132,24 @@ def open_instrument(settings: Settings, backend: str, hardware: Any,
         raise click.ClickException(f"cannot open hardware {hardware.name!r}: {exc}") from None
 
 
+def new_run_folder(out: str, force: bool, settings: Settings, backend: str,
+                   hardware: Any) -> tuple[Path, Any]:
+    """Lock a new run folder (refused if it holds anything, unless ``force``), then open the
+    instrument with its output logs in that folder; a failure to open leaves no folder behind.
+    Returns (folder, instrument)."""
+    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
+
+    try:
+        root = prepare_new(out, force)
+    except RunFolderError as exc:
+        raise click.UsageError(str(exc)) from None
+    try:
+        return root, open_instrument(settings, backend, hardware, run_dir=root)
+    except BaseException:
+        abandon_new(root)
+        raise
+
+
 def timing_overrides(frame_ms: float | None, exposure_ms: float | None) -> dict[str, Any]:
     """Settings overrides for --frame-ms/--exposure-ms (exposure follows the frame if unset)."""
     out: dict[str, Any] = {}

@@ -12,8 +12,8 @@ from ekstretch.commands.experiment import (
     experiment_options,
     finish,
     fit_time_step,
+    new_run_folder,
     obtain_calibration,
-    open_instrument,
     timing_overrides,
 )
 
@@ -64,18 +64,10 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
     from ekstretch.dashboard.session import dashboard_session
-    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
+    from ekstretch.data.runfolder import abandon_new
     from ekstretch.engine.run import ExperimentRun
 
-    try:
-        out_dir = prepare_new(out, force)
-    except RunFolderError as exc:
-        raise click.UsageError(str(exc)) from None
-    try:
-        ins = open_instrument(s, backend, hardware, run_dir=out_dir)
-    except BaseException:
-        abandon_new(out_dir)
-        raise
+    out_dir, ins = new_run_folder(out, force, s, backend, hardware)
     try:
         try:
             cal = obtain_calibration(ins, s, calibration_path, as_json)

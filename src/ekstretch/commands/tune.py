@@ -17,8 +17,8 @@ from ekstretch.commands.experiment import (
     _load_hardware_profile,
     finish,
     fit_time_step,
+    new_run_folder,
     obtain_calibration,
-    open_instrument,
     timing_overrides,
 )
 
@@ -66,7 +66,7 @@ def tune(preset, config_path, seed, voltage, controller, timing, duration, frame
         tune_proportional,
         with_tuning,
     )
-    from ekstretch.data.runfolder import RunFolderError, abandon_new, prepare_new
+    from ekstretch.data.runfolder import abandon_new
     from ekstretch.engine.run import ExperimentRun
 
     base = build_settings(preset, config_path, seed)
@@ -76,15 +76,7 @@ def tune(preset, config_path, seed, voltage, controller, timing, duration, frame
     ov.update({"control.stretch_voltage_V": voltage, "control.timing": timing,
                "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
-    try:
-        out_dir = prepare_new(out, force)
-    except RunFolderError as exc:
-        raise click.UsageError(str(exc)) from None
-    try:
-        ins = open_instrument(s, backend, hardware)
-    except BaseException:
-        abandon_new(out_dir)
-        raise
+    out_dir, ins = new_run_folder(out, force, s, backend, hardware)
 
     def say(msg: str) -> None:
         if not as_json:
