@@ -213,62 +213,69 @@ def _in_stretch(m: StretchProtocol) -> None:
     """Walk the declared path to STRETCH with a molecule (no frames needed)."""
     from ekstretch.protocols.stretch import MoleculeState
 
-    m.molecule = MoleculeState(1, 0.0)
+    m.ctx.molecule = MoleculeState(1, 0.0)
     for st in (SCREEN, CAPTURE, EQUILIBRATE, STRETCH):
         m.go(st, 0.0, "test")
-    m.molecule.t_stretch_s = 0.0
+    m.ctx.molecule.t_stretch_s = 0.0
     m.molecule_id = 1
+
+
+def _fully_stretched(m: StretchProtocol, frame):
+    """The stretch phase's decision for a molecule fully stretched in ``frame`` at t = 1 s."""
+    from ekstretch.engine.commands import Observation
+
+    return m.phases[STRETCH].done(frame, Observation(True, 0.0, 0.0, 50.0, 1e5), 1.0,
+                                  "stretched", "fully")
 
 
 def test_release_pushes_at_the_highest_safe_voltage():
     m = _protocol()
-    assert m.release_voltages() == (100.0, 100.0)  # one electrode at 0 V, the other at v_max
-    m._push_sign = 1.0
-    assert m._release_command().voltages == (0.0, 200.0)  # V2 > V1 pushes towards +x
-    m._push_sign = -1.0
-    assert m._release_command().voltages == (200.0, 0.0)
+    assert m.ctx.release_voltages() == (100.0, 100.0)  # one electrode at 0 V, the other at v_max
+    m.ctx.push_sign = 1.0
+    assert m.ctx.release_command().voltages == (0.0, 200.0)  # V2 > V1 pushes towards +x
+    m.ctx.push_sign = -1.0
+    assert m.ctx.release_command().voltages == (200.0, 0.0)
     # an explicit release Vs limits the push to what keeps both electrodes in [0, v_max]
     m = _protocol(release_V=150.0)
-    assert m.release_voltages() == (150.0, 50.0)
+    assert m.ctx.release_voltages() == (150.0, 50.0)
     m = _protocol(release_V=20.0, release_push_V=10.0)  # the paper's release
-    m._push_sign = 1.0
-    assert m._release_command().voltages == (10.0, 30.0)
+    m.ctx.push_sign = 1.0
+    assert m.ctx.release_command().voltages == (10.0, 30.0)
 
 
 def test_capture_uses_its_voltage_and_limits_the_push_for_far_candidates():
     from ekstretch.engine.commands import Observation
 
     m = _protocol(capture_V=120.0, capture_gain_V_per_um=4.4, capture_max_push_V=40.0)
-    near = m._capture_fb(Observation(True, 2.0, 30.0)).feedback
+    near = m.ctx.capture_fb(Observation(True, 2.0, 30.0)).feedback
     assert near.vs_V == 120.0 and near.gain_V_per_um == 4.4
-    far = m._capture_fb(Observation(True, -50.0, 30.0)).feedback
+    far = m.ctx.capture_fb(Observation(True, -50.0, 30.0)).feedback
     assert far.gain_V_per_um == pytest.approx(40.0 / 50.0)  # |ΔV|/2 = 0.8 × 50 = 40 V
     # the defaults of the paper's capture: search voltage and gain
     m = _protocol(capture_V=None, capture_gain_V_per_um=None, capture_max_push_V=None)
-    fb = m._capture_fb(Observation(True, -50.0, 30.0)).feedback
+    fb = m.ctx.capture_fb(Observation(True, -50.0, 30.0)).feedback
     assert (fb.vs_V, fb.gain_V_per_um) == (20.0, 2.2)
 
 
 def test_full_extension_window_spans_history_s():
     m = _protocol(history_s=1.0)
-    assert m._ext_hist.maxlen == 21  # 21 samples at 50 ms span 1.00 s
+    assert m.ctx.ext_hist.maxlen == 21  # 21 samples at 50 ms span 1.00 s
     m = _protocol(capture_history_s=0.5)
-    assert m._pos_hist.maxlen == 11
+    assert m.ctx.pos_hist.maxlen == 11
 
 
 def test_lookahead_screens_the_next_candidate_instead_of_releasing():
-    from ekstretch.engine.commands import Observation
 
     m = _protocol()
     _in_stretch(m)
-    m.recording = True
+    m.ctx.recording = True
     roi = (376, 376, 448, 448)
     # stretched molecule on the x axis (in the excluded band) and a candidate at (25, 20) µm
     frame = _frame(roi, [(0.0, 0.0, 25.0), (25.0, 20.0, 1.0)])
-    cmd = m._on_stretched(frame, Observation(True, 0.0, 0.0, 50.0, 1e5), 1.0, "fully", None)
+    cmd = _fully_stretched(m, frame)
     assert m.state == SCREEN
-    assert cmd.feedback is not None and cmd.feedback.vs_V == m.capture_V
-    assert m.rows[-1]["outcome"] == "stretched" and not m.recording
+    assert cmd.feedback is not None and cmd.feedback.vs_V == m.ctx.capture_V
+    assert m.ctx.rows[-1]["outcome"] == "stretched" and not m.ctx.recording
     # this frame still belongs to the finished molecule; the next one to no molecule
     assert m.molecule_id == 1
     x0, y0, w, h = cmd.roi  # the tracking ROI moves onto the candidate
@@ -284,24 +291,22 @@ def test_lookahead_screens_the_next_candidate_instead_of_releasing():
 @pytest.mark.parametrize("others", [[], [(5.0, 20.0, 1.0)], [(25.0, 3.0, 1.0)]],
                          ids=["none", "too close in x", "in the band"])
 def test_lookahead_without_a_usable_candidate_releases(others):
-    from ekstretch.engine.commands import Observation
 
     m = _protocol()
     _in_stretch(m)
-    m.recording = True
+    m.ctx.recording = True
     frame = _frame((376, 376, 448, 448), [(0.0, 0.0, 25.0), *others])
-    cmd = m._on_stretched(frame, Observation(True, 0.0, 0.0, 50.0, 1e5), 1.0, "fully", None)
+    cmd = _fully_stretched(m, frame)
     assert m.state == RELEASE and cmd.voltages is not None
 
 
 def test_no_lookahead_when_off():
-    from ekstretch.engine.commands import Observation
 
     m = _protocol(lookahead=False)
     _in_stretch(m)
-    m.recording = True
+    m.ctx.recording = True
     frame = _frame((376, 376, 448, 448), [(0.0, 0.0, 25.0), (25.0, 20.0, 1.0)])
-    m._on_stretched(frame, Observation(True, 0.0, 0.0, 50.0, 1e5), 1.0, "fully", None)
+    _fully_stretched(m, frame)
     assert m.state == RELEASE
 
 

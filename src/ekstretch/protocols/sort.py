@@ -1,9 +1,10 @@
 """Sorting molecules: capture → stretch → classify → relax → move to an outlet → release.
 
-The paper's sorting demonstration (Discussion, Fig. 6) as a state machine built on the stretch
-protocol (:class:`~ekstretch.protocols.stretch.StretchProtocol`): the same search, screen,
-capture, stretch and release, the same dataset, then a decision and a move. Every transition
-is logged with its reason; every state has a timeout::
+The paper's sorting demonstration (Discussion, Fig. 6) as a composition of the molecule phases
+of :mod:`ekstretch.protocols.phases` (the same search, screen, capture, equilibrate, stretch,
+relax and release as the stretch protocol, the same dataset) with its own screen test (the
+class intensity bands), its own decision after the stretch (classify) and its own phase
+(:class:`Move`). Every transition is logged with its reason; every state has a timeout::
 
       SEARCH ──candidate──► SCREEN ──intensity in no class band──► RELEASE (screened out)
         ▲                     │ intact (intensity in a class band)       │
@@ -57,21 +58,28 @@ from ekstretch.protocols.classify import (
     Classifier,
     Decision,
 )
-from ekstretch.protocols.stretch import (
-    CAPTURE,
-    EQUILIBRATE,
-    RELEASE,
-    SCREEN,
-    SEARCH,
-    STRETCH,
+from ekstretch.protocols.follow import Follower
+from ekstretch.protocols.phases import (
+    Capture,
+    Equilibrate,
+    MoleculeContext,
     MoleculeState,
+    Phase,
+    PhaseMachine,
+    Relax,
+    Release,
+    Screen,
+    ScreenTest,
+    Search,
+    Stretch,
     StretchParams,
-    StretchProtocol,
+    min_intensity_test,
+    stretch_row,
 )
 
 
 class SortState(enum.StrEnum):
-    """States of the sort protocol: the stretch protocol's, then relax and move."""
+    """States of the sort protocol: the stretch protocol's, with move before release."""
 
     SEARCH = "search"
     SCREEN = "screen"
@@ -83,9 +91,9 @@ class SortState(enum.StrEnum):
     RELEASE = "release"
 
 
-RELAX, MOVE = SortState.RELAX, SortState.MOVE
+SEARCH, SCREEN, CAPTURE, EQUILIBRATE, STRETCH, RELAX, MOVE, RELEASE = tuple(SortState)
 SORT_STATES = tuple(SortState)
-"""All states: the stretch protocol's (search … stretch), relax, move, then release."""
+"""All states: search … stretch, relax, move, then release."""
 SORTED, UNSORTED, MOVE_TIMEOUT, LOST = "sorted", "unsorted", "move_timeout", "lost"
 
 
@@ -99,7 +107,7 @@ class SortParams:
         move_speed_um_per_s: speed of the set-point ramp, µm/s (> 0).
         move_V: Vs during the move, V (low: the molecule stays nearly coiled).
         feedforward: add the calibrated feed-forward (ramp speed and the field's ε̇·x at the
-            set-point) to the proportional feedback during the move.
+            set-point) to the proportional feedback during the relaxation and the move.
         relax_s: field-off time after the decision, s.
         min_stretch_s: no decision before this much stretching, s.
         arrive_tol_um: arrived when the ramp is done and |x − target| is below this, µm.
@@ -135,7 +143,8 @@ def sort_stretch_params(**kw: Any) -> StretchParams:
 
     With no equilibration the molecule must arrive coiled, so the sort captures at the search
     voltage and gain over a 1-s window (not the stretch protocol's fast capture), releases at
-    the search voltage with a 10-V push from its outlet, and does no look-ahead."""
+    the search voltage with a 10-V push from its outlet, and does no look-ahead. (The sort's
+    relaxation is ``SortParams.relax_s``.)"""
     base = {"equilibrate_s": 0.0, "stretch_timeout_s": 8.0, "min_extension_um": 0.0,
             "release_um": 55.0, "capture_V": None, "capture_gain_V_per_um": None,
             "capture_max_push_V": None, "trapped_rms_y_um": 3.0,
@@ -144,6 +153,21 @@ def sort_stretch_params(**kw: Any) -> StretchParams:
             "release_lost_frames": 10, "lookahead": False}
     base.update(kw)
     return StretchParams(**base)
+
+
+def band_test(bands: tuple[tuple[float, float], ...], params: StretchParams) -> ScreenTest:
+    """Accept a mean screen intensity within one of the class ``bands`` (ADU; none:
+    ``params.min_intensity``)."""
+    if not bands:
+        return min_intensity_test(params)
+    shown = ", ".join(f"[{lo:.0f}, {hi:.0f}]" for lo, hi in bands)
+
+    def test(level: float) -> tuple[bool, str]:
+        for lo, hi in bands:
+            if lo <= level <= hi:
+                return True, f"intensity {level:.0f} in class band [{lo:.0f}, {hi:.0f}]"
+        return False, f"intensity {level:.0f} in no class band {shown} (broken or aggregate)"
+    return test
 
 
 @dataclass
@@ -175,12 +199,9 @@ class Ramp:
 
 @dataclass
 class SortRecord:
-    """The sort's book-keeping of one molecule (µm, s, ADU)."""
+    """The sort's book-keeping of one molecule's decision and move (µm, s)."""
 
     molecule_id: int
-    ext_y: list[float] = field(default_factory=list)
-    aspect: list[float] = field(default_factory=list)
-    n_stretch: int = 0
     features: dict[str, float] = field(default_factory=dict)
     decision: Decision | None = None
     error: str = ""
@@ -191,10 +212,61 @@ class SortRecord:
     t_move_end_s: float = math.nan
 
 
-class SortProtocol(StretchProtocol):
-    """The stretch protocol plus classify, relax, move (see the module docstring).
+class Move(Phase):
+    """The set-point ramps from 0 to the decided side's target at the move speed (Vs =
+    move_V, feedback + feed-forward); arrived (ramp done, |x − target| < arrive_tol) →
+    released towards that side as ``sorted``; ``move_settle_s`` after the ramp → released as
+    ``move_timeout``."""
 
-    Extra arguments (after those of :class:`StretchProtocol`):
+    name = MOVE
+
+    def __init__(self, c: MoleculeContext, proto: SortProtocol) -> None:
+        super().__init__(c)
+        self.proto = proto
+
+    def first(self, frame: Frame, obs: Observation, t_s: float) -> Command:
+        return self.decide(frame, obs, 0.0)
+
+    def hold(self, frame: Frame, obs: Observation) -> Command:
+        """Paused: hold the molecule at the move's current set-point."""
+        ramp = self.proto.decided().ramp
+        assert ramp is not None
+        sp = ramp.setpoint_um(frame.t_exposure_end_s - 0.5 * frame.exposure_s)
+        return self.proto.feedback(self.proto.sort.move_V, sp, 0.0)
+
+    def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
+        pr, c, t = self.proto, self.c, frame.t_exposure_end_s
+        s, rec = pr.sort, pr.decided()
+        ramp = rec.ramp
+        assert ramp is not None and rec.decision is not None
+        t_meas = t - 0.5 * frame.exposure_s  # the position is the exposure's average
+        sp = ramp.setpoint_um(t_meas)
+        c.record(frame, obs)
+        cmd = pr.feedback(s.move_V, sp, ramp.velocity_um_per_s(t_meas))
+        if obs.found and np.isfinite(obs.x_um):
+            rec.move_err.append(obs.x_um - sp)
+            rec.move_t.append(t)
+        done = t_meas >= ramp.t0_s + ramp.duration_s
+        side = rec.decision.side
+        if done and obs.found and abs(obs.x_um - ramp.target_um) < s.arrive_tol_um:
+            rec.t_move_end_s = t
+            c.end_recording(SORTED, t)
+            return pr.release.begin(frame, obs, t, f"arrived at x = {obs.x_um:+.1f} µm (move "
+                                    f"rms error {_rms(rec.move_err):.2f} µm); releasing {side}",
+                                    side=side)
+        if dt_state_s > ramp.duration_s + s.move_settle_s:
+            rec.t_move_end_s = t
+            c.end_recording(MOVE_TIMEOUT, t)
+            return pr.release.begin(frame, obs, t, f"move timeout at x = {obs.x_um:+.1f} µm "
+                                    f"(target {ramp.target_um:+.0f} µm); releasing {side}",
+                                    side=side)
+        return cmd
+
+
+class SortProtocol(PhaseMachine):
+    """The molecule phases plus classify and move (see the module docstring).
+
+    Arguments: those of :class:`~ekstretch.protocols.stretch.StretchProtocol`, then
         classifier: decides each molecule's side.
         sort: :class:`SortParams`.
         strain_rate_per_s_per_V, drift_um_per_s_per_V: calibration, for the feed-forward.
@@ -204,88 +276,74 @@ class SortProtocol(StretchProtocol):
     ``classify_error``) with the features.
     """
 
-    State = SortState  # type: ignore[assignment]
+    State = SortState
     TRANSITIONS = {
-        SortState(SEARCH): frozenset({SortState(SCREEN)}),
-        SortState(SCREEN): frozenset({SortState(CAPTURE), SortState(RELEASE),
-                                      SortState(SEARCH)}),
-        SortState(CAPTURE): frozenset({SortState(EQUILIBRATE), SortState(RELEASE),
-                                       SortState(SEARCH)}),
-        SortState(EQUILIBRATE): frozenset({SortState(STRETCH), SortState(SEARCH)}),
-        SortState(STRETCH): frozenset({RELAX, SortState(RELEASE), SortState(SEARCH)}),
-        RELAX: frozenset({MOVE, SortState(SEARCH)}),
-        MOVE: frozenset({SortState(RELEASE), SortState(SEARCH)}),
-        SortState(RELEASE): frozenset({SortState(SEARCH)}),
+        SEARCH: frozenset({SCREEN}),
+        SCREEN: frozenset({CAPTURE, RELEASE, SEARCH}),
+        CAPTURE: frozenset({EQUILIBRATE, RELEASE, SEARCH}),
+        EQUILIBRATE: frozenset({STRETCH, SEARCH}),
+        STRETCH: frozenset({RELAX, RELEASE, SEARCH}),
+        RELAX: frozenset({MOVE, SEARCH}),
+        MOVE: frozenset({RELEASE, SEARCH}),
+        RELEASE: frozenset({SEARCH}),
     }
-    initial = SortState(SEARCH)
-    IDLE_STATES = frozenset({SortState(SEARCH), SortState(RELEASE)})
+    initial = SEARCH
+    IDLE_STATES = frozenset({SEARCH, RELEASE})
 
-    def __init__(self, *args: Any, classifier: Classifier | None = None,
-                 sort: SortParams | None = None, strain_rate_per_s_per_V: float = math.nan,
+    def __init__(self, sensor_shape: tuple[int, int], stagnation_px: tuple[float, float],
+                 pixel_um: float, params: StretchParams, frame_s: float, v_max_V: float,
+                 threshold: float | None = None, neighborhood: int = 5, min_density: int = 6,
+                 first_molecule_id: int = 1, t_offset_s: float = 0.0, *,
+                 classifier: Classifier | None = None, sort: SortParams | None = None,
+                 strain_rate_per_s_per_V: float = math.nan,
                  drift_um_per_s_per_V: float = math.nan,
-                 side_of_class: Mapping[str, str] | None = None, **kwargs: Any) -> None:
+                 side_of_class: Mapping[str, str] | None = None) -> None:
         if classifier is None:
             raise ValueError("SortProtocol needs a classifier")
+        super().__init__()
         self.classifier = classifier
-        self.sort = sort or SortParams()
+        self.sort = s = sort or SortParams()
         self.strain_rate_per_s_per_V = strain_rate_per_s_per_V
         self.drift_um_per_s_per_V = drift_um_per_s_per_V
         self.side_of_class = dict(side_of_class or {})
-        if self.sort.feedforward and not (
+        if s.feedforward and not (
                 self.drift_um_per_s_per_V > 0 and math.isfinite(self.strain_rate_per_s_per_V)):
             raise ValueError("feed-forward needs the calibration's drift_um_per_s_per_V (> 0) "
                              "and strain_rate_per_s_per_V")
         self.rec: SortRecord | None = None
-        self._true_preset: dict[int, str] = {}
-        super().__init__(*args, **kwargs)
+        p = params
+        self.follower = Follower(
+            sensor_shape, stagnation_px, pixel_um, p.search_px, p.roi_px, threshold,
+            neighborhood, min_density, p.max_jump_um, p.exclude_band_um, 0.0,
+        )
+        self.ctx = c = MoleculeContext(self, self.follower, p, frame_s, v_max_V, threshold,
+                                       first_molecule_id, t_offset_s, self.molecule_row)
+        ff = ((strain_rate_per_s_per_V, drift_um_per_s_per_V) if s.feedforward else None)
+        self.release = Release(c)
+        self.phases = {ph.name: ph for ph in (
+            Search(c), Screen(c, band_test(s.intensity_bands, p)), Capture(c), Equilibrate(c),
+            Stretch(c, self._classify, min_stretch_s=s.min_stretch_s),
+            Relax(c, lambda: self.sort.relax_s, self._relaxed, feedforward=ff),
+            Move(c, self), self.release)}
+        self.follower.to_search()
 
     def flag_rows(self, rows: list[dict[str, Any]]) -> dict[int, str]:
         """Quality flags (see :func:`sort_flags`)."""
-        return sort_flags(rows, min_sightings=self.params.perturb_min_sightings)
+        return sort_flags(rows, min_sightings=self.ctx.params.perturb_min_sightings)
 
-    def hold(self, frame: Frame, obs: Observation) -> Command:
-        """Paused: hold the molecule where it is (the move's current set-point)."""
-        if self.state == MOVE and self.rec is not None and self.rec.ramp is not None:
-            self._recorded_now = False
-            sp = self.rec.ramp.setpoint_um(frame.t_exposure_end_s - 0.5 * frame.exposure_s)
-            return self._feedback(self.sort.move_V, sp, 0.0)
-        if self.state == RELAX:
-            self._recorded_now = False
-            return self._feedback(0.0, 0.0, 0.0)
-        return super().hold(frame, obs)
+    def decided(self) -> SortRecord:
+        """The decision record of the molecule in progress."""
+        rec = self.rec
+        if rec is None or rec.decision is None:
+            raise RuntimeError(f"{self.state}: no decision for the molecule in progress")
+        return rec
 
-    # ------------------------------------------------------------------ screen
-    def _screen(self, level: float) -> tuple[bool, str]:
-        """Within one of the class intensity bands (or ≥ min_intensity without bands)."""
-        bands = self.sort.intensity_bands
-        if not bands:
-            return super()._screen(level)
-        for lo, hi in bands:
-            if lo <= level <= hi:
-                return True, f"intensity {level:.0f} in class band [{lo:.0f}, {hi:.0f}]"
-        shown = ", ".join(f"[{lo:.0f}, {hi:.0f}]" for lo, hi in bands)
-        return False, f"intensity {level:.0f} in no class band {shown} (broken or aggregate)"
-
-    # ------------------------------------------------------------------ recording
-    def _record(self, frame: Frame, obs: Observation) -> None:
-        m = self.molecule
-        if self.rec is None or self.rec.molecule_id != m.molecule_id:
-            self.rec = SortRecord(m.molecule_id)
-            self._true_preset.clear()
-        if self.state == STRETCH:
-            meas = getattr(obs.measurement, "measurement", None)
-            ok = obs.found and meas is not None
-            self.rec.ext_y.append(meas.extension_y_um if ok else math.nan)
-            self.rec.aspect.append(meas.length_major_um / meas.length_minor_um
-                                   if ok and meas.length_minor_um > 0 else math.nan)
-        super()._record(frame, obs)
-
-    def _truth(self, frame: Frame, obs: Observation, m: MoleculeState) -> None:
-        super()._truth(frame, obs, m)
-        tr = frame.truth
-        if len(tr.object_id) and obs.found and getattr(tr, "preset", None) is not None:
-            k = int(np.argmin((tr.x_um - obs.x_um) ** 2 + (tr.y_um - obs.y_um) ** 2))
-            self._true_preset[int(tr.object_id[k])] = str(tr.preset[k])
+    def feedback(self, vs: float, setpoint_um: float, velocity_um_per_s: float) -> Command:
+        """Feedback about ``setpoint_um`` at Vs = ``vs`` (V), plus (with ``feedforward``) the
+        open-loop drive that moves the set-point at ``velocity_um_per_s`` against ε̇·x."""
+        ff = ((self.strain_rate_per_s_per_V * vs, self.drift_um_per_s_per_V)
+              if self.sort.feedforward else None)
+        return self.ctx.fb(vs, setpoint_um, velocity_um_per_s, ff)
 
     # ------------------------------------------------------------------ classify
     def features(self, m: MoleculeState, n: int) -> dict[str, float]:
@@ -293,8 +351,7 @@ class SortProtocol(StretchProtocol):
         :data:`~ekstretch.protocols.classify.FEATURES`)."""
         ext = np.asarray(m.extension[:n], dtype=float)
         inten = np.asarray(m.intensity[:n], dtype=float)
-        rec = self.rec
-        k = max(1, round(self.params.history_s / self.frame_s))
+        k = max(1, round(self.ctx.params.history_s / self.ctx.frame_s))
 
         def med(a: Any) -> float:
             a = np.asarray(a, dtype=float)
@@ -306,8 +363,8 @@ class SortProtocol(StretchProtocol):
             "max_extension_um": float(ok.max()) if ok.size else math.nan,
             "final_extension_um": med(ext[-k:]),
             "mean_extension_um": float(ok.mean()) if ok.size else math.nan,
-            "extension_y_um": med(rec.ext_y[-k:]),
-            "aspect_ratio": med(rec.aspect[-k:]),
+            "extension_y_um": med(m.ext_y[-k:]),
+            "aspect_ratio": med(m.aspect[-k:]),
             "intensity_adu": float(np.mean(m.screen_intensity)) if m.screen_intensity
             else math.nan,
             "stretched_intensity": med(inten),
@@ -315,21 +372,15 @@ class SortProtocol(StretchProtocol):
             "n_frames": float(np.isfinite(ext).sum()),
         }
 
-    def _on_stretched(self, frame: Frame, obs: Observation, t: float, reason: str,
-                      cmd: Command) -> Command:
-        if t - self.molecule.t_stretch_s < self.sort.min_stretch_s:
-            return cmd  # keep stretching: too early to decide
-        return self._classify(frame, obs, t, reason)
-
-    def _on_stretch_timeout(self, frame: Frame, obs: Observation, t: float,
-                            cmd: Command) -> Command:
-        return self._classify(frame, obs, t, f"stretch time limit "
-                              f"{self.params.stretch_timeout_s:g} s")
-
-    def _classify(self, frame: Frame, obs: Observation, t: float, why: str) -> Command:
-        m, rec = self.molecule, self.rec
-        rec.n_stretch = len(m.t)
-        rec.features = self.features(m, rec.n_stretch)
+    def _classify(self, frame: Frame, obs: Observation, t: float, outcome: str,
+                  reason: str) -> Command:
+        """Fully stretched or stretch timeout: classify → relax, or release unsorted."""
+        c = self.ctx
+        m = c.current()
+        why = reason if outcome == "stretched" else \
+            f"stretch time limit {c.params.stretch_timeout_s:g} s"
+        self.rec = rec = SortRecord(m.molecule_id)
+        rec.features = self.features(m, m.n_stretch)
         rec.t_decided_s = t
         try:
             rec.decision = self.classifier.classify(rec.features)
@@ -337,103 +388,50 @@ class SortProtocol(StretchProtocol):
             rec.error = str(exc)
         except Exception as exc:  # noqa: BLE001 - a classifier bug must not stop the run
             rec.error = f"classifier {self.classifier.name} raised {type(exc).__name__}: {exc}"
-        c = self.classifier
+        cl = self.classifier
         if rec.decision is None:
-            self.emit(documents.make("event", t + self.t_offset_s, name="classify_error",
-                                     data={"molecule_id": m.molecule_id, "classifier": c.name,
+            self.emit(documents.make("event", t + c.t_offset_s, name="classify_error",
+                                     data={"molecule_id": m.molecule_id, "classifier": cl.name,
                                            "error": rec.error, "features": rec.features}))
-            self._end_recording(UNSORTED, t)
-            self._start_release(obs, t, f"{why}; unsorted: {rec.error}")
-            return self._release_command()
+            c.end_recording(UNSORTED, t)
+            return self.release.begin(frame, obs, t, f"{why}; unsorted: {rec.error}")
         d = rec.decision
-        self.emit(documents.make("event", t + self.t_offset_s, name="classified",
-                                 data={"molecule_id": m.molecule_id, "classifier": c.name,
+        self.emit(documents.make("event", t + c.t_offset_s, name="classified",
+                                 data={"molecule_id": m.molecule_id, "classifier": cl.name,
                                        "label": d.label, "side": d.side, "reason": d.reason,
-                                       "features_used": list(c.uses),
+                                       "features_used": list(cl.uses),
                                        "features": rec.features}))
-        self.go(RELAX, t, f"{why}; classified {d.label} → {d.side} ({d.reason}); "
-                f"field off to relax {self.sort.relax_s:g} s")
-        return self._feedback(0.0, 0.0, 0.0)
+        return c.begin(RELAX, frame, obs, t, f"{why}; classified {d.label} → {d.side} "
+                       f"({d.reason}); field off to relax {self.sort.relax_s:g} s")
 
-    # ------------------------------------------------------------------ relax and move
-    def _feedback(self, vs: float, setpoint_um: float, velocity_um_per_s: float) -> Command:
-        """Feedback about ``setpoint_um`` at Vs = ``vs`` (V), plus (with ``feedforward``) the
-        open-loop drive that moves the set-point at ``velocity_um_per_s`` against ε̇·x."""
-        ff = ((self.strain_rate_per_s_per_V * vs, self.drift_um_per_s_per_V)
-              if self.sort.feedforward else None)
-        return self._fb(vs, setpoint_um, velocity_um_per_s, ff)
-
-    def _policy_other(self, frame: Frame, obs: Observation, dt_state: float) -> Command | None:
-        if self.state not in (RELAX, MOVE):
-            return None
-        t = frame.t_exposure_end_s
-        s, rec = self.sort, self.rec
+    def _relaxed(self, frame: Frame, obs: Observation, t: float) -> Command:
+        """Relaxed: the set-point ramps towards the decided side."""
+        s, rec = self.sort, self.decided()
+        assert rec.decision is not None
         side = rec.decision.side
-        if self.state == RELAX:
-            if dt_state >= s.relax_s:
-                target = s.left_um if side == "left" else s.right_um
-                rec.ramp = Ramp(0.0, target, s.move_speed_um_per_s, t)
-                self.go(MOVE, t, f"relaxed {s.relax_s:g} s; moving {side} to x = "
-                            f"{target:+.0f} µm at {s.move_speed_um_per_s:g} µm/s "
-                            f"(Vs {s.move_V:g} V)")
-                return self._move(frame, obs, t, 0.0)
-            self._record(frame, obs)
-            return self._feedback(0.0, 0.0, 0.0)
-        return self._move(frame, obs, t, dt_state)
-
-    def _move(self, frame: Frame, obs: Observation, t: float, dt_state: float) -> Command:
-        s, rec = self.sort, self.rec
-        ramp = rec.ramp
-        t_meas = t - 0.5 * frame.exposure_s  # the position is the exposure's average
-        sp = ramp.setpoint_um(t_meas)
-        self._record(frame, obs)
-        cmd = self._feedback(s.move_V, sp, ramp.velocity_um_per_s(t_meas))
-        if obs.found and np.isfinite(obs.x_um):
-            rec.move_err.append(obs.x_um - sp)
-            rec.move_t.append(t)
-        done = t_meas >= ramp.t0_s + ramp.duration_s
-        side = rec.decision.side
-        if done and obs.found and abs(obs.x_um - ramp.target_um) < s.arrive_tol_um:
-            rec.t_move_end_s = t
-            self._end_recording(SORTED, t)
-            self._release_to(obs, t, side, f"arrived at x = {obs.x_um:+.1f} µm "
-                             f"(move rms error {_rms(rec.move_err):.2f} µm); releasing {side}")
-            return self._release_command()
-        if dt_state > ramp.duration_s + s.move_settle_s:
-            rec.t_move_end_s = t
-            self._end_recording(MOVE_TIMEOUT, t)
-            self._release_to(obs, t, side, f"move timeout at x = {obs.x_um:+.1f} µm "
-                             f"(target {ramp.target_um:+.0f} µm); releasing {side}")
-            return self._release_command()
-        return cmd
-
-    def _release_to(self, obs: Observation, t: float, side: str, reason: str) -> None:
-        self._start_release(obs, t, reason)
-        self._push_sign = 1.0 if side == "right" else -1.0
+        target = s.left_um if side == "left" else s.right_um
+        rec.ramp = Ramp(0.0, target, s.move_speed_um_per_s, t)
+        return self.ctx.begin(MOVE, frame, obs, t, f"relaxed {s.relax_s:g} s; moving {side} "
+                              f"to x = {target:+.0f} µm at {s.move_speed_um_per_s:g} µm/s "
+                              f"(Vs {s.move_V:g} V)")
 
     # ------------------------------------------------------------------ dataset row
-    def extra_row(self, m: MoleculeState) -> dict[str, Any]:
-        """Decision, features (``feat_*``), move error and ground truth columns."""
-        from ekstretch.analysis.stretching import extension_time_s
-
+    def molecule_row(self, m: MoleculeState, outcome: str, t_end_s: float) -> dict[str, Any]:
+        """The stretch columns, then decision, features (``feat_*``), move error and ground
+        truth."""
         rec = self.rec if self.rec is not None and self.rec.molecule_id == m.molecule_id \
             else SortRecord(m.molecule_id)
-        n = rec.n_stretch or len(m.t)
-        feats = rec.features or self.features(m, n)
+        feats = rec.features or self.features(m, m.n_stretch)
         d = rec.decision
-        t = np.asarray(m.t[:n]) - m.t_stretch_s
-        ext = np.asarray(m.extension[:n], dtype=float)
-        ok = np.isfinite(ext)
-        row: dict[str, Any] = {
-            "max_extension_um": feats["max_extension_um"],
-            "extension_time_s": extension_time_s(t[ok], ext[ok]) if ok.sum() > 3 else math.nan,
+        row = stretch_row(self.ctx, m, outcome, t_end_s)
+        row.update({
             "classifier": self.classifier.name,
             "features_used": ",".join(self.classifier.uses),
             "class": d.label if d else "",
             "side": d.side if d else "",
             "decision_reason": d.reason if d else "",
             "classifier_error": rec.error,
-            "t_decided_s": rec.t_decided_s + self.t_offset_s,
+            "t_decided_s": rec.t_decided_s + self.ctx.t_offset_s,
             "move_target_um": rec.ramp.target_um if rec.ramp else math.nan,
             "move_speed_um_per_s": self.sort.move_speed_um_per_s if rec.ramp else math.nan,
             "move_rms_error_um": _rms(rec.move_err),
@@ -441,13 +439,14 @@ class SortProtocol(StretchProtocol):
             "move_max_error_um": float(np.max(np.abs(rec.move_err))) if rec.move_err
             else math.nan,
             "move_s": (rec.t_move_end_s - rec.ramp.t0_s) if rec.ramp else math.nan,
-        }
+        })
         row.update({f"feat_{k}": float(v) for k, v in feats.items()})
         if m.true_ids:
             ids, counts = np.unique(m.true_ids, return_counts=True)
-            preset = self._true_preset.get(int(ids[np.argmax(counts)]), "")
+            preset = m.true_presets.get(int(ids[np.argmax(counts)]), "")
             row["true_preset"] = preset
             row["true_side"] = self.side_of_class.get(preset, "")
+        row["flags"] = self.flag_rows(self.ctx.rows + [row])[m.molecule_id]
         return row
 
 
