@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import click
 import numpy as np
 import pandas as pd
 import pytest
@@ -22,6 +23,7 @@ from ekstretch.protocols.calibrate import write_truth_calibration
 from ekstretch.protocols.stretch import (
     CAPTURE,
     EQUILIBRATE,
+    RELAX,
     RELEASE,
     SCREEN,
     SEARCH,
@@ -91,6 +93,56 @@ def test_state_machine_records_stretched_molecules(twin, tmp_path, run_machine):
                                                ("1h30m", 5400), ("12.5", 12.5)])
 def test_parse_duration(text, seconds):
     assert parse_duration(text) == seconds
+
+
+def test_a_phase_duration_may_be_zero_but_the_run_not():
+    assert parse_duration("0", allow_zero=True) == 0.0
+    assert parse_duration("3s", allow_zero=True) == 3.0
+    with pytest.raises(click.BadParameter, match="> 0"):
+        parse_duration("0")
+    with pytest.raises(click.BadParameter, match="≥ 0"):
+        parse_duration("-1", allow_zero=True)
+    r = CliRunner().invoke(stretch, ["--relax", "soon", "--out", "x"])
+    assert r.exit_code != 0 and "--relax" in r.output
+
+
+def test_relax_records_the_relaxation_with_the_field_off(twin, tmp_path, run_machine):
+    """One T4 molecule: stretched, then recorded for relax_s with Vs = 0 and the feedback
+    holding x at 0; it recoils (the field no longer holds it out), then is released."""
+    s, ins, cal = twin("t4", seed=11, sample={"concentration_pM": 0.0})
+    ins.microscope.add_object(5.0, 12.0)
+    p = StretchParams(min_intensity=0.5 * expected_intensity_adu(s), equilibrate_s=2.0,
+                      min_extension_um=0.4 * s.object.contour_length_um, relax_s=3.0)
+    m = StretchProtocol(ins.camera.sensor_shape, tuple(cal.stagnation_px), ins.camera.pixel_um,
+                        p, s.timing.frame_s, 200.0)
+    try:
+        res, data = run_machine(tmp_path / "run", "stretch", s, ins, cal,
+                                ProportionalController(2.2, 20.0, 200.0), m, until_s=40.0,
+                                plan={"duration_s": 40.0})
+    finally:
+        ins.close()
+    assert res.error is None
+    row = pd.read_parquet(tmp_path / "run" / "molecules.parquet").iloc[0]
+    assert row["outcome"] == "stretched"
+    traj = pd.read_parquet(tmp_path / "run" / "molecules" / "mol_00001" / "trajectory.parquet")
+    relax = traj[traj["state"] == RELAX]
+    stretched = traj[traj["state"] == STRETCH]
+    # the relaxation is recorded for relax_s (to the frame) at Vs = 0: the feedback's push
+    # G·x on one electrode, the other at 0 V; the molecule held near x = 0
+    dt = s.timing.frame_s
+    assert row["relax_s"] == pytest.approx(3.0, abs=1.01 * dt)
+    assert len(relax) == pytest.approx(3.0 / dt, abs=1.5)
+    assert np.all((relax["V1_V"] == 0) | (relax["V2_V"] == 0))
+    assert np.abs(relax["x_um"]).max() < 3.0
+    # the chain recoils: a T4 (τ ≈ 6 s) relaxes well below its stretched extension in 3 s
+    ext_end = stretched["extension_um"].iloc[-5:].median()
+    assert relax["extension_um"].iloc[-5:].median() < 0.8 * ext_end
+    # the stretch numbers come from the stretch frames only; the video holds every frame
+    assert row["max_extension_um"] == pytest.approx(stretched["extension_um"].max())
+    assert row["n_frames"] == len(traj)
+    states = [e["to_state"] for e in data.of_kind("transition")]
+    i = states.index(RELAX)
+    assert states[i - 1:i + 2] == [STRETCH, RELAX, RELEASE]
 
 
 def test_bad_duration_and_missing_out():

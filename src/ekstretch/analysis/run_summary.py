@@ -232,6 +232,7 @@ def stretch_summary_fields(run: RunData, elapsed_s: float | None = None) -> dict
                               if str(d.get("reason", "")).startswith("screened out")])),
         search_voltage_V=_f(plan.get("search_V")), stretch_voltage_V=_f(plan.get("stretch_V")),
         gain_V_per_um=_f(plan.get("gain_V_per_um")), equilibrate_s=_f(plan.get("equilibrate_s")),
+        relax_s=_f(plan.get("relax_s", (plan.get("sort") or {}).get("relax_s"))),
         duration_s=_f(plan.get("duration_s")),
     )
     out.update(time_in_state(run, n))

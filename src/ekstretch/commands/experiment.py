@@ -294,8 +294,9 @@ _DURATION_UNITS = {"h": 3600.0, "hr": 3600.0, "m": 60.0, "min": 60.0, "s": 1.0, 
 _DURATION_RE = r"(\d+(?:\.\d+)?)\s*(h|hr|min|m|sec|s)"
 
 
-def parse_duration(text: str) -> float:
-    """'4h', '30min', '90s', '1h30m' or a bare number of seconds → seconds (> 0, finite)."""
+def parse_duration(text: str, allow_zero: bool = False) -> float:
+    """'4h', '30min', '90s', '1h30m' or a bare number of seconds → seconds (> 0, finite; ≥ 0
+    with ``allow_zero``)."""
     import re
 
     t = str(text).strip().lower()
@@ -307,23 +308,30 @@ def parse_duration(text: str) -> float:
             raise click.BadParameter(
                 f"{text!r}: use e.g. 30s, 5min, 4h, 1h30m, or a number of seconds") from None
         total = sum(float(v) * _DURATION_UNITS[u] for v, u in parts)
-    if not math.isfinite(total) or total <= 0:
-        raise click.BadParameter(f"{text!r}: the duration must be a finite time > 0")
+    if not math.isfinite(total) or total < 0 or (total == 0 and not allow_zero):
+        raise click.BadParameter(f"{text!r}: the duration must be a finite time "
+                                 f"{'≥' if allow_zero else '>'} 0")
     if total > 7 * 24 * 3600:
         raise click.BadParameter(f"{text!r}: longer than a week; split the run")
     return total
 
 
 class DurationType(click.ParamType):
-    """``--duration``: 30s, 5min, 4h, 1h30m, or a bare number (seconds)."""
+    """``--duration``: 30s, 5min, 4h, 1h30m, or a bare number (seconds); > 0, or ≥ 0 with
+    ``allow_zero`` (a phase that 0 turns off)."""
 
     name = "DURATION"
+
+    def __init__(self, allow_zero: bool = False) -> None:
+        self.allow_zero = allow_zero
 
     def convert(self, value: Any, param: Any, ctx: Any) -> float:
         """Seconds."""
         if isinstance(value, (int, float)):
             value = str(value)
-        return parse_duration(value)
+        return parse_duration(value, self.allow_zero)
 
 
 DURATION = DurationType()
+DURATION_OR_ZERO = DurationType(allow_zero=True)
+"""A duration that may be 0 (off): ``--relax 0``, ``--relax 3s``."""

@@ -7,6 +7,7 @@ import click
 from ekstretch.commands.common import build_settings, settings_options
 from ekstretch.commands.experiment import (
     DURATION,
+    DURATION_OR_ZERO,
     dashboard_options,
     experiment_options,
     finish,
@@ -29,6 +30,10 @@ from ekstretch.commands.experiment import (
               help="Proportional gain, V/µm (default: preset).")
 @click.option("--equilibrate", "equilibrate_s", type=click.FloatRange(min=0), default=10.0,
               show_default=True, help="Field-off equilibration before stretching, s.")
+@click.option("--relax", "relax_s", type=DURATION_OR_ZERO, default="0", show_default=True,
+              help="After the full stretch, field off (feedback holding x at 0) and keep "
+                   "recording the relaxation this long before the release: 3s, 10s, … (a bare "
+                   "number is seconds; 0: off). Each second costs ≈ 5 % of the throughput.")
 @click.option("--min-intensity", type=click.FloatRange(min=0), default=None,
               help="Screen: minimum total intensity, ADU (default: half the expected "
                    "intensity of an intact molecule).")
@@ -41,12 +46,12 @@ from ekstretch.commands.experiment import (
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (a new run).")
 def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage, gain,
-            equilibrate_s, min_intensity, min_extension, resume_dir, as_json, force, hardware,
-            backend, calibration_path, controller, exposure_ms, frame_ms, timing, out,
+            equilibrate_s, relax_s, min_intensity, min_extension, resume_dir, as_json, force,
+            hardware, backend, calibration_path, controller, exposure_ms, frame_ms, timing, out,
             dashboard) -> None:
-    """Trap, equilibrate, stretch, record and release molecule after molecule; writes a
-    dataset (run.json, events.jsonl, frames/, molecules.parquet, one video + trajectory per
-    molecule) and summary.json."""
+    """Trap, equilibrate, stretch, record (with --relax: the relaxation too) and release
+    molecule after molecule; writes a dataset (run.json, events.jsonl, frames/,
+    molecules.parquet, one video + trajectory per molecule) and summary.json."""
     from ekstretch.commands.dataset_run import resume_run, run_session, start_run
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.protocols.stretch import StretchParams, StretchProtocol, expected_intensity_adu
@@ -74,13 +79,15 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             min_intensity=(0.5 * expected_intensity_adu(s) if min_intensity is None
                            else min_intensity),
             min_extension_um=0.4 * contour if min_extension is None else min_extension,
-            equilibrate_s=equilibrate_s, exclude_band_um=s.tracking.exclude_band_um or None,
+            equilibrate_s=equilibrate_s, relax_s=relax_s,
+            exclude_band_um=s.tracking.exclude_band_um or None,
             search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
             max_jump_um=s.tracking.jump_um,
         )
         plan = {"params": p.__dict__, "duration_s": duration or 600.0,
                 "search_V": p.search_V, "stretch_V": p.stretch_V,
-                "gain_V_per_um": p.gain_V_per_um, "equilibrate_s": p.equilibrate_s}
+                "gain_V_per_um": p.gain_V_per_um, "equilibrate_s": p.equilibrate_s,
+                "relax_s": p.relax_s}
         run = start_run(out, s, backend, hardware, calibration_path, as_json, force, plan)
     s, cal = run.settings, run.calibration
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,

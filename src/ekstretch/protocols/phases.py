@@ -149,7 +149,8 @@ class MoleculeState:
     ``t``, ``extension``, ``intensity``: every recorded frame (stretch, then relax and move
     where the protocol has them); the first ``n_stretch`` of them are the stretch.
     ``ext_y``, ``aspect``: the stretch frames' cluster shape (extension along y, major/minor
-    axis ratio). ``t_relax_s``: when the field went off after the stretch (NaN: no relax).
+    axis ratio). ``t_relax_s``, ``t_relaxed_s``: when the field went off after the stretch and
+    when the relaxation ended (NaN: no relaxation, or not ended).
     ``true_*``: the twin's ground truth of the recorded frames.
     """
 
@@ -158,6 +159,7 @@ class MoleculeState:
     screen_intensity: list[float] = field(default_factory=list)
     t_stretch_s: float = math.nan
     t_relax_s: float = math.nan
+    t_relaxed_s: float = math.nan
     extension: list[float] = field(default_factory=list)
     t: list[float] = field(default_factory=list)
     intensity: list[float] = field(default_factory=list)
@@ -420,13 +422,18 @@ class MoleculeContext:
 def stretch_row(c: MoleculeContext, m: MoleculeState, outcome: str,
                 t_end_s: float) -> dict[str, Any]:
     """The columns every molecule protocol writes for a finished molecule (the stretch
-    numbers from its first ``n_stretch`` frames; ``flags`` empty, the protocol fills them)."""
+    numbers from its first ``n_stretch`` frames; ``relax_s``: the field-off relaxation
+    recorded after the stretch, 0 without one; ``flags`` empty, the protocol fills them)."""
     from ekstretch.analysis.stretching import extension_time_s
 
     n = m.n_stretch
     t = np.asarray(m.t[:n]) - m.t_stretch_s
     ext = np.asarray(m.extension[:n], dtype=float)
     ok = np.isfinite(ext)
+    relax_s = 0.0
+    if math.isfinite(m.t_relax_s):  # ended, or cut short by the end of the recording
+        end = m.t_relaxed_s if math.isfinite(m.t_relaxed_s) else t_end_s - c.t_offset_s
+        relax_s = end - m.t_relax_s
     row: dict[str, Any] = {
         "molecule_id": m.molecule_id,
         "t_start_s": m.t_stretch_s + c.t_offset_s,
@@ -439,6 +446,7 @@ def stretch_row(c: MoleculeContext, m: MoleculeState, outcome: str,
         "outcome": outcome,
         "flags": "",
         "n_frames": len(m.t),
+        "relax_s": relax_s,
         "others_seen": m.others_seen,
     }
     if m.true_ids:
@@ -701,6 +709,7 @@ class Relax(Phase):
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
         if dt_state_s >= self.relax_s():
+            self.c.current().t_relaxed_s = frame.t_exposure_end_s
             return self.done(frame, obs, frame.t_exposure_end_s)
         self.c.record(frame, obs)
         return self._fb()
