@@ -34,12 +34,15 @@ def test_ramp_setpoint_and_velocity():
 
 
 def _one_molecule_sort(twin, run_machine, tmp_path, preset, classifier, sort_params,
-                       duration_s=30.0):
+                       duration_s=30.0, controller="proportional", data_out=None):
     """One molecule placed off the central band in an empty twin, sorted for duration_s."""
+    from ekstretch.control.controllers import controller_params
+
     s, ins, cal = twin("t4", seed=11, sample={"concentration_pM": 0.0, "mixture": MIX})
     ins.microscope.add_object(5.0, 12.0, preset=preset)
     p = sort_stretch_params(gain_V_per_um=2.2, roi_px=s.tracking.roi_px)
-    ctrl = make_controller("proportional", 2.2, p.search_V, s.device.electronics.v_max_V)
+    ctrl = make_controller(controller, 2.2, p.search_V, s.device.electronics.v_max_V,
+                           **controller_params(controller, s, cal))
     m = SortProtocol(ins.camera.sensor_shape, tuple(cal.stagnation_px), ins.camera.pixel_um, p,
                      s.timing.frame_s, s.device.electronics.v_max_V, classifier=classifier,
                      sort=sort_params, strain_rate_per_s_per_V=cal.strain_rate_per_s_per_V,
@@ -51,6 +54,8 @@ def _one_molecule_sort(twin, run_machine, tmp_path, preset, classifier, sort_par
     finally:
         ins.close()
     assert res.error is None
+    if data_out is not None:
+        data_out.append(data)
     return pd.read_parquet(tmp_path / "run" / "molecules.parquet"), data.events
 
 
@@ -78,6 +83,34 @@ def test_moving_setpoint_follower_in_the_twin(twin, run_machine, tmp_path, feedf
     states = [e for e in events if e["doc"] == "transition"]
     assert all(e["reason"] for e in states)
     assert [e["to_state"] for e in states][-3:] == ["move", "release", "search"]
+
+
+@pytest.mark.parametrize("controller", ["proportional", "predictive"])
+def test_the_frame_that_classifies_already_has_the_field_off(twin, run_machine, tmp_path,
+                                                             controller):
+    """Issue 13: at CLASSIFY → RELAX the controller must not return the stretch voltages for
+    the frame that decides: the voltages written for it are the relaxation's (Vs = 0, feedback
+    holding x at 0: one electrode at 0 V, the other at most the P push), the frame before it
+    still the stretch's (common mode 50 V)."""
+    clf = make_classifier("extension", threshold=21.0)
+    got: list = []
+    _one_molecule_sort(twin, run_machine, tmp_path, "t4", clf, SortParams(relax_s=1.0), 20.0,
+                       controller=controller, data_out=got)
+    data = got[0]
+    fr = data.frames.reset_index(drop=True)
+    to_relax = [e for e in data.of_kind("transition") if e["to_state"] == RELAX]
+    assert len(to_relax) == 1
+    i = int(np.flatnonzero(fr["t_s"].to_numpy() == to_relax[0]["t_s"])[0])
+    decide, before, after = fr.iloc[i], fr.iloc[i - 1], fr.iloc[i + 1]
+    assert decide["state"] == "stretch" and after["state"] == RELAX  # taken in stretch
+    assert (before["V1_V"] + before["V2_V"]) / 2 == pytest.approx(50.0, abs=1e-6)
+    for r in (decide, after):
+        v1, v2 = r["V1_V"], r["V2_V"]
+        assert min(v1, v2) == 0.0, (v1, v2)
+        if controller == "proportional":  # |V1 − V2| = G·|x| about x = 0 at Vs = 0
+            assert max(v1, v2) == pytest.approx(2.2 * abs(r["x_um"]), rel=1e-9)
+        else:
+            assert max(v1, v2) < 20.0
 
 
 def test_broken_user_classifier_releases_unsorted_and_logs(twin, run_machine, tmp_path):

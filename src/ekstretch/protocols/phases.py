@@ -759,6 +759,11 @@ class PhaseMachine(FollowingMachine):
     phases: dict[str, Phase]
     ctx: MoleculeContext
 
+    @property
+    def recording(self) -> bool:
+        """Whether the molecule in progress is being recorded (the engine marks its frames)."""
+        return self.ctx.recording
+
     def enter(self, state: str, t_s: float, reason: str) -> None:
         """Go to the state named ``state`` (see :meth:`Machine.go`)."""
         self.go(self.State(state), t_s, reason)
