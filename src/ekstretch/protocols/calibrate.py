@@ -300,9 +300,9 @@ def analyse_calibration(
         tracks = link_tracks(det, search_px, min_length=plan.min_track_frames)
         if tracks.empty:
             continue
-        vs = velocity_samples(tracks, frame_times_s[g], group=g, track_offset=offset)
+        vel = velocity_samples(tracks, frame_times_s[g], group=g, track_offset=offset)
         offset += int(tracks["particle"].max()) + 1
-        parts.append(vs)
+        parts.append(vel)
     samples = VelocitySamples.concatenate(parts)
     centre = (streak_fit.x_px, streak_fit.y_px) if streak_fit is not None else None
     flow: FlowFit = fit_flow(samples, center_px=centre,
@@ -348,7 +348,7 @@ def analyse_calibration(
         drift_sigma_um_per_s_per_V=drift_se,
         step_V=plan.step_V,
         n_vectors=flow.n_vectors,
-        roi=tuple(int(v) for v in roi),
+        roi=(int(roi[0]), int(roi[1]), int(roi[2]), int(roi[3])),
         frame_s=frame_s,
         exposure_s=exposure_s,
         streak_px=None if streak_fit is None else (streak_fit.x_px + ox, streak_fit.y_px + oy),

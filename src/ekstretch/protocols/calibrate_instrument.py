@@ -288,7 +288,8 @@ class HeldCalibrationProtocol(FollowingMachine):
         self.plan = p = plan
         self.frame_s = float(frame_s)
         self.v_max_V = float(v_max_V)
-        self.follower = Follower(sensor_shape, tuple(provisional_px), pixel_um, p.search_px,
+        prov = (float(provisional_px[0]), float(provisional_px[1]))
+        self.follower = Follower(sensor_shape, prov, pixel_um, p.search_px,
                                  p.roi_px, threshold, neighborhood, min_density, p.max_jump_um,
                                  None, p.min_intensity)
         self._history: deque[tuple[float, float]] = deque(
@@ -540,7 +541,7 @@ def analyse_instrument(frames: Any, streak_image: np.ndarray | None,
     x, y = held_px
     sx, sy = held_sig
     method = "held"
-    if streak_px is not None:
+    if streak_px is not None and streak_sig is not None:
         method = "streak+held"
         notes["streak_pull_xy"] = [
             (streak_px[i] - held_px[i]) / math.hypot(streak_sig[i], held_sig[i])
@@ -572,7 +573,8 @@ def analyse_instrument(frames: Any, streak_image: np.ndarray | None,
         software_version=software_version or __version__,
         strain_rate_sigma_per_s_per_V=s_eps / vs, drift_sigma_um_per_s_per_V=float(s_c),
         step_V=float(plan.step_V), n_vectors=int(fit.x.n_pairs),
-        roi=tuple(int(v) for v in streak_roi), frame_s=float(dt), exposure_s=float(exposure_s),
+        roi=(int(streak_roi[0]), int(streak_roi[1]), int(streak_roi[2]), int(streak_roi[3])),
+        frame_s=float(dt), exposure_s=float(exposure_s),
         streak_px=streak_px, streak_sigma_px=streak_sig,
         extra={
             "held_px": list(held_px), "held_sigma_px": list(held_sig),
@@ -645,19 +647,19 @@ def run_instrument_calibration(run: Any, instrument: Any, settings: Any, plan: I
         run.event("segment_start", segment=0, phase="streak", voltage_V=plan.voltage_V,
                   streak_s=plan.streak_s, roi=list(roi))
         cam.set_exposure(ts.frame_s, ts.frame_s)  # continuous exposure for the streaks
-        machine = StreakProtocol(roi, plan.voltage_V, min(plan.streak_s, max_duration_s))
+        streak = StreakProtocol(roi, plan.voltage_V, min(plan.streak_s, max_duration_s))
         try:
-            res = run.run(machine, until_s=t_end, segment=0)
+            res = run.run(streak, until_s=t_end, segment=0)
         finally:
             cam.set_exposure(ts.exposure_s, ts.frame_s)
         results.append(res)
         run.event("segment_end", segment=0, stop_reason=res.stop_reason, error=res.error,
-                  streak_frames=machine.frames)
+                  streak_frames=streak.frames)
         if (res.failed and res.stop_reason != "camera_timeout") or res.stop_reason in (
                 "interrupted", "terminated", "stopped by user"):
             return InstrumentRunResult(None, roi, prov, source, results)
         # a camera timeout only shortens the long exposure: fit what was summed
-        image = machine.image if machine.frames else None
+        image = streak.image if streak.frames else None
         if on_streak is not None and image is not None:
             on_streak(image, roi)
         if image is not None:
@@ -843,7 +845,7 @@ class CalibrationProgressBar:
             if self._state == "streak":
                 self._info = "long exposure (stagnation point from the streaks)"
             self.bar.set_postfix_str(f"{self._state}; {self._info}")
-        n = min(t - self._t0, float(self.bar.total))
+        n = min(t - self._t0, float(self.bar.total or 0.0))
         if n - self._n >= 0.5:
             self.bar.update(n - self._n)
             self._n = n
