@@ -31,11 +31,12 @@ from ekstretch.control.controllers import controller_params, make_controller
 from ekstretch.control.tuning import (
     asap_delay_s,
     proportional_optimum_theory,
+    run_trap,
     tune_proportional,
 )
 from ekstretch.physics.brownian import hindered_diffusion
 from ekstretch.protocols.backend import make_instrument
-from ekstretch.protocols.trap import TrapParams, run_trap
+from ekstretch.protocols.trap import TrapParams
 
 
 def truth_calibration(ins: Any, s: Settings) -> SimpleNamespace:

@@ -44,7 +44,7 @@ def field_on_extension_um(root: Path, ids: list[int]) -> list[float]:
 
 def run_numbers(root: Path) -> dict:
     """The summary numbers of one run folder."""
-    from ekstretch.analysis.run_summary import summarize_run
+    from ekstretch.analysis.summary import summarize_run
 
     sm = summarize_run(root)
     return {"run": str(root), "seed": sm.get("seed"), "molecules": sm["molecules"],

@@ -386,17 +386,18 @@ def run_study(cells: list[Cell], study_dir: str | Path, *, workers: int | None =
 # ------------------------------------------------------------------------------ sweeps
 def trap_cell_sweep_row(cell_dir: str | Path, segment: int) -> dict[str, Any]:
     """A sweep.parquet row of one trap cell (the columns of
-    :func:`ekstretch.analysis.run_summary.sweep_rows`: the trap summary keys, ringing_hz,
+    :func:`ekstretch.analysis.summary.sweep.sweep_rows`: the trap summary keys, ringing_hz,
     segment, stop_reason, error)."""
     import numpy as np
 
-    from ekstretch.analysis.run_summary import _f, _trap_like
     from ekstretch.analysis.spectra import ringing_frequency_hz
+    from ekstretch.analysis.summary.common import json_float as _f
+    from ekstretch.analysis.summary.trap import hold_fields
     from ekstretch.data.reader import open_run
 
     run = open_run(cell_dir)
     fr = run.frames
-    r = _trap_like(run, fr, run.meta.get("plan") or {})
+    r = hold_fields(run, fr, run.meta.get("plan") or {})
     hold = fr[fr["state"] == "hold"] if len(fr) else fr
     x = hold["x_um"].to_numpy(float) if len(hold) else np.zeros(0)
     x = x[np.isfinite(x)]

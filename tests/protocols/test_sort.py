@@ -210,7 +210,7 @@ def test_sort_config_table_in_the_settings_toml(tmp_path):
 
 
 def test_summary_counts_purity_and_recovery_per_side():
-    from ekstretch.protocols.sort import summarize_sort
+    from ekstretch.analysis.summary.sort import summarize_sort
 
     rows = pd.DataFrame({
         "molecule_id": [1, 2, 3, 4, 5],

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from ekstretch.analysis.run_summary import summarize_run
+from ekstretch.analysis.summary import summarize_run
 from ekstretch.commands.experiment import parse_duration
 from ekstretch.commands.stretch import stretch
 from ekstretch.control.controllers import ProportionalController

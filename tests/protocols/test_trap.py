@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ekstretch.control.controllers import ProportionalController
-from ekstretch.protocols.trap import TrapParams, run_trap
+from ekstretch.control.tuning import run_trap
+from ekstretch.protocols.trap import TrapParams
 
 
 def _run(twin, preset, vs, gain, hold_s, loop_timing="asap", seed=1, **ov):

@@ -487,7 +487,7 @@ def _load_trap(p: Path, exposure_s: float | None, frame_s: float | None) -> Trap
 
 def _load_sweep(p: Path, exposure_s: float | None, frame_s: float | None,
                 timing: str | None = None) -> SweepDataset:
-    from ekstretch.analysis.run_summary import sweep_rows
+    from ekstretch.analysis.summary.sweep import sweep_rows
 
     run = _run(p)
     settings = run.settings

@@ -104,7 +104,7 @@ def _instrument(s, backend, hardware, voltage, step_V, gain, max_duration, strea
                 check_path, out, force, as_json) -> None:
     import numpy as np
 
-    from ekstretch.analysis.run_summary import summarize_run
+    from ekstretch.analysis.summary import summarize_run
     from ekstretch.calibration import CalibrationError, compare_calibrations
     from ekstretch.control.controllers import ProportionalController
     from ekstretch.engine.run import ExperimentRun

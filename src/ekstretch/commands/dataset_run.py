@@ -82,7 +82,7 @@ def resume_run(resume_dir: str, hardware: Any, protocol: str,
 
 def _resume(resume_dir: str, hardware: Any, protocol: str, duration_s: float | None
             ) -> OpenRun:
-    from ekstretch.analysis.run_summary import experiment_time_s
+    from ekstretch.analysis.summary.common import experiment_time_s
     from ekstretch.config import Settings
     from ekstretch.data.reader import open_run, table_records
     from ekstretch.data.runfolder import RunFolderError, acquire_lock
@@ -142,7 +142,7 @@ def run_session(run: OpenRun, kind: str, dashboard: Any, as_json: bool, controll
     """Run the rest of the planned time on the engine; returns the summary (also written).
 
     ``machine(run)`` builds the protocol for this session."""
-    from ekstretch.analysis.run_summary import summarize_run
+    from ekstretch.analysis.summary import summarize_run
     from ekstretch.dashboard.session import dashboard_session
     from ekstretch.data.writer import molecule_table, write_parquet_atomic
     from ekstretch.engine import documents

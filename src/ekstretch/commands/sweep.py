@@ -64,7 +64,7 @@ def sweep(preset, config_path, seed, voltage, gains, duration, resume_dir, as_js
     gain_V_per_um and ringing_hz).
 
     Without --timing the sweep runs the paper's `frame` timing and then `asap` beside it."""
-    from ekstretch.analysis.run_summary import summarize_run, sweep_rows
+    from ekstretch.analysis.summary import summarize_run, sweep_rows
     from ekstretch.commands.trap import trap_machine, trap_params
     from ekstretch.config import Settings
     from ekstretch.control.controllers import controller_params, make_controller

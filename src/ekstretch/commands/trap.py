@@ -60,7 +60,7 @@ def trap(preset, config_path, seed, voltage, gain, duration, as_json, force, har
                "control.timing": timing, "control.controller": controller})
     s = build_settings(preset, config_path, seed, **ov)
     # the heavy modules only once the settings passed
-    from ekstretch.analysis.run_summary import summarize_run
+    from ekstretch.analysis.summary import summarize_run
     from ekstretch.control.controllers import controller_params, make_controller
     from ekstretch.control.tuning import tuned_gain_V_per_um
     from ekstretch.dashboard.session import dashboard_session

@@ -57,7 +57,7 @@ def tune(preset, config_path, seed, voltage, controller, timing, duration, frame
     hold: run.json, events.jsonl, frames/), DIR/tuning.json, DIR/calibration.json (the
     calibration with the result in extra["tuning"]; pass it to `trap --calibration` and the
     tuned gain or model is used) and DIR/summary.json."""
-    from ekstretch.analysis.run_summary import summarize_run
+    from ekstretch.analysis.summary import summarize_run
     from ekstretch.control.controllers import ProportionalController
     from ekstretch.control.tuning import (
         SegmentCollector,

@@ -17,7 +17,8 @@ Units: µm, s, V. Two pieces:
 
 Each hold is a trap protocol run on the run engine through a *hold function*
 ``hold(params, controller, timing, info) → summary``: :func:`memory_hold` keeps the records in
-memory (tests, notebooks); :class:`SegmentedHolds` runs each hold as one segment of an
+memory (:func:`run_trap`: tests, notebooks, benchmarks); :class:`SegmentedHolds` runs each
+hold as one segment of an
 :class:`~ekstretch.engine.run.ExperimentRun` (``ekstretch tune`` writes a run folder with one
 segment per tuning hold, like ``ekstretch sweep``), and computes its summary from the
 segment's frame records.
@@ -31,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
@@ -39,18 +40,23 @@ from scipy.optimize import minimize_scalar
 
 from ekstretch.control.predictive import segment_transition
 
+if TYPE_CHECKING:
+    from ekstretch.protocols.trap import TrapParams
+
 HoldFunction = Callable[[Any, Any, str, dict[str, Any]], dict[str, Any]]
 """``hold(trap_params, controller, timing, info) → summary`` of one tuning hold: the hold
-statistics of :func:`ekstretch.analysis.run_summary.hold_statistics` plus ``stop_reason``,
+statistics of :func:`ekstretch.analysis.summary.trap.hold_statistics` plus ``stop_reason``,
 ``error``, ``frames``; ``info`` names the hold (``label``, ``gain_V_per_um``)."""
 
 __all__ = [
     "HoldFunction",
     "SegmentedHolds",
+    "TrapRun",
     "asap_delay_s",
     "memory_hold",
     "proportional_optimum_theory",
     "proportional_sigma_theory",
+    "run_trap",
     "tune_predictive",
     "tune_proportional",
     "tuned_gain_V_per_um",
@@ -392,10 +398,63 @@ def _float(v: Any) -> float:
     return math.nan if v is None else float(v)
 
 
-def memory_hold(instrument: Any, settings: Any, calibration: Any) -> HoldFunction:
-    """Holds run in memory (:func:`ekstretch.protocols.trap.run_trap`, no run folder)."""
-    from ekstretch.protocols.trap import run_trap
+@dataclasses.dataclass
+class TrapRun:
+    """An in-memory trap run (tuning holds, benchmarks): per-frame records by column, the
+    hold statistics and the stop."""
 
+    records: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    docs: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+
+def run_trap(instrument: Any, settings: Any, calibration: Any, params: TrapParams,
+             controller: Any, timing: str = "asap") -> TrapRun:
+    """Search → capture → hold on the run engine with the records kept in memory (no run
+    folder); outputs at 0 V on every exit. ``summary`` has the hold statistics of
+    :func:`ekstretch.analysis.summary.trap.hold_statistics` plus ``stop_reason``, ``error``,
+    ``frames``, ``dropped_frames``."""
+    import pandas as pd
+
+    from ekstretch.analysis.summary.trap import hold_statistics
+    from ekstretch.engine.engine import RunEngine
+    from ekstretch.engine.run import engine_settings
+    from ekstretch.engine.sinks import MemorySink, SinkRunner
+    from ekstretch.protocols.trap import TrapProtocol
+
+    sink = MemorySink()
+    runner = SinkRunner([sink])
+    eng = RunEngine(instrument.camera, instrument.output, instrument.clock,
+                    engine_settings(settings, timing), controller, runner)
+    t = settings.tracking
+    gain = getattr(controller, "gain_V_per_um", None)
+    machine = TrapProtocol(instrument.camera.sensor_shape, tuple(calibration.stagnation_px),
+                           instrument.camera.pixel_um, params, settings.timing.frame_s, gain,
+                           settings.device.electronics.v_max_V, t.threshold_adu,
+                           t.neighborhood, t.min_density)
+    instrument.camera.set_exposure(settings.timing.exposure_s, settings.timing.frame_s)
+    try:
+        res = eng.run(machine)
+    finally:
+        runner.close()
+    rec = sink.columns()
+    frames = pd.DataFrame(rec) if rec else pd.DataFrame(columns=["state"])
+    ts = settings.timing
+    strain = calibration.strain_rate_per_s_per_V * params.vs_V
+    sm = hold_statistics(frames, ts.frame_s, ts.exposure_s, strain,
+                         calibration.drift_um_per_s_per_V, settings.device.temperature_K,
+                         1 if timing == "frame" else 0)
+    sm.update(strain_rate_per_s=strain, drift_um_per_s_per_V=calibration.drift_um_per_s_per_V,
+              timing=timing, voltage_V=params.vs_V)
+    sm = {k: (math.nan if v is None else v) for k, v in sm.items()}
+    sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
+              dropped_frames=res.dropped_frames, lost=machine.lost,
+              escape_s=machine.escape_s, **res.timing_stats())
+    return TrapRun(rec, sm, sink.docs)
+
+
+def memory_hold(instrument: Any, settings: Any, calibration: Any) -> HoldFunction:
+    """Holds run in memory (:func:`run_trap`, no run folder)."""
     def hold(params: Any, controller: Any, timing: str, info: dict[str, Any]) -> dict[str, Any]:
         return run_trap(instrument, settings, calibration, params, controller, timing).summary
 
@@ -460,7 +519,7 @@ class SegmentedHolds:
         """Run one hold as the next segment; its summary from its records."""
         import pandas as pd
 
-        from ekstretch.analysis.run_summary import hold_statistics
+        from ekstretch.analysis.summary.trap import hold_statistics
         from ekstretch.protocols.trap import TrapProtocol
 
         seg, run, s, cal = self.segment, self.run, self.settings, self.calibration

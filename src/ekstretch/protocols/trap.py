@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -237,57 +237,3 @@ def _finite(value: Any, name: str) -> float:
     if not math.isfinite(v):
         raise ControlError(f"{name} must be finite, got {value!r}")
     return v
-
-
-@dataclass
-class TrapRun:
-    """An in-memory trap run (tuning holds, benchmarks): per-frame records by column, the
-    hold statistics and the stop."""
-
-    records: dict[str, np.ndarray]
-    summary: dict[str, Any]
-    docs: list[dict[str, Any]] = field(default_factory=list)
-
-
-def run_trap(instrument: Any, settings: Any, calibration: Any, params: TrapParams,
-             controller: Any, timing: str = "asap") -> TrapRun:
-    """Search → capture → hold on the run engine with the records kept in memory (no run
-    folder); outputs at 0 V on every exit. ``summary`` has the hold statistics of
-    :func:`ekstretch.analysis.run_summary.hold_statistics` plus ``stop_reason``, ``error``,
-    ``frames``, ``dropped_frames``."""
-    import pandas as pd
-
-    from ekstretch.analysis.run_summary import hold_statistics
-    from ekstretch.engine.engine import RunEngine
-    from ekstretch.engine.run import engine_settings
-    from ekstretch.engine.sinks import MemorySink, SinkRunner
-
-    sink = MemorySink()
-    runner = SinkRunner([sink])
-    eng = RunEngine(instrument.camera, instrument.output, instrument.clock,
-                    engine_settings(settings, timing), controller, runner)
-    t = settings.tracking
-    gain = getattr(controller, "gain_V_per_um", None)
-    machine = TrapProtocol(instrument.camera.sensor_shape, tuple(calibration.stagnation_px),
-                           instrument.camera.pixel_um, params, settings.timing.frame_s, gain,
-                           settings.device.electronics.v_max_V, t.threshold_adu,
-                           t.neighborhood, t.min_density)
-    instrument.camera.set_exposure(settings.timing.exposure_s, settings.timing.frame_s)
-    try:
-        res = eng.run(machine)
-    finally:
-        runner.close()
-    rec = sink.columns()
-    frames = pd.DataFrame(rec) if rec else pd.DataFrame(columns=["state"])
-    ts = settings.timing
-    strain = calibration.strain_rate_per_s_per_V * params.vs_V
-    sm = hold_statistics(frames, ts.frame_s, ts.exposure_s, strain,
-                         calibration.drift_um_per_s_per_V, settings.device.temperature_K,
-                         1 if timing == "frame" else 0)
-    sm.update(strain_rate_per_s=strain, drift_um_per_s_per_V=calibration.drift_um_per_s_per_V,
-              timing=timing, voltage_V=params.vs_V)
-    sm = {k: (math.nan if v is None else v) for k, v in sm.items()}
-    sm.update(stop_reason=res.stop_reason, error=res.error, frames=res.frames,
-              dropped_frames=res.dropped_frames, lost=machine.lost,
-              escape_s=machine.escape_s, **res.timing_stats())
-    return TrapRun(rec, sm, sink.docs)

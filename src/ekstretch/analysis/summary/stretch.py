@@ -1,23 +1,12 @@
-"""The numbers of a run: trap statistics, gain-sweep frequency response, stretching statistics.
+"""The stretch run (Fig. 5): its summary.json fields and the full per-molecule analysis.
 
-Pure cores (arrays in, frozen dataclasses out) built on :mod:`ekstretch.analysis.theory`,
-:mod:`~ekstretch.analysis.trap_stats`, :mod:`~ekstretch.analysis.spectra` and
-:mod:`~ekstretch.analysis.stretching`; each result has ``to_dict()`` giving flat JSON-ready
-numbers with units in the keys. :func:`analyze` dispatches a loaded dataset
-(:mod:`ekstretch.analysis.datasets`); for stretch runs it reads one video frame per molecule
-through the dataset (the only I/O here).
-
-Trap (Fig. 3): positional RMS, Gaussian fits of the displacement histograms, stiffness
-``k = k_B T/σ²`` from the RMS (and from the Gaussian width, the paper's wording), the motion-
-blur correction for the camera exposure, and the paper's confinement estimate
-``√(2Dτ) = R`` → ``D_max``, ``r_min`` at the run's latency (one frame) or a given one.
-
-Sweep (Fig. 4): σ_x, σ_y per gain; Welch PSD of x per gain; the paper's fit
-(:func:`ekstretch.analysis.spectra.fit_gain_sweep`) → ``γ_eff(g)``, its line and x-intercept.
-
-Stretch (Fig. 5): per molecule the trajectory aligned at field-on, final extension, extension
-time (90 % of final), and the conformation classified from the intensity profile along x at
-the moment the extension first reaches ``conformation_fraction`` (50 %) of its final value.
+:func:`stretch_summary_fields` (summary.json; also the base of a sort run's): molecules,
+throughput, clean fraction, median extension time and maximum extension, the time budget per
+state (:func:`time_in_state`), the flags against the twin's truth. :func:`analyze_stretch`
+(``ekstretch analyze``, the report): per molecule the trajectory aligned at field-on, final
+extension, extension time (90 % of final), and the conformation classified from the intensity
+profile along x at the moment the extension first reaches ``conformation_fraction`` (50 %) of
+its final value (one video frame read per molecule through the dataset: the only I/O here).
 """
 
 from __future__ import annotations
@@ -29,379 +18,18 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import pandas as pd
 
-from ekstretch.analysis import spectra, stretching, theory, trap_stats
-from ekstretch.analysis.datasets import (
-    Dataset,
-    MoleculeData,
-    StretchDataset,
-    SweepDataset,
-    TableDataset,
-    Trajectory,
-    TrapDataset,
-)
+from ekstretch.analysis import stretching
+from ekstretch.analysis.datasets import MoleculeData, StretchDataset
+from ekstretch.analysis.summary.common import FloatArray, common_fields, experiment_time_s
+from ekstretch.analysis.summary.common import json_float as _f
+from ekstretch.data.reader import RunData
 
-__all__ = [
-    "ConfinementEstimate",
-    "GainPoint",
-    "MoleculeAnalysis",
-    "StretchSummary",
-    "SweepSummary",
-    "TrapSummary",
-    "analyze",
-    "analyze_molecule",
-    "analyze_stretch",
-    "chain_conformation",
-    "confinement_estimate",
-    "longest_finite_run",
-    "molecule_profile",
-    "stretch_summary",
-    "sweep_summary",
-    "trap_summary",
-]
+__all__ = ["MoleculeAnalysis", "StretchSummary", "analyze_molecule", "analyze_stretch",
+           "chain_conformation", "molecule_profile", "stretch_summary", "stretch_summary_fields",
+           "time_in_state"]
 
-FloatArray = npt.NDArray[np.float64]
-
-
-def _f(v: Any) -> float | None:
-    """JSON-friendly float: None for NaN/inf."""
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
-# ---------------------------------------------------------------------------------------------
-# Trap
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ConfinementEstimate:
-    """The paper's estimate: an object is held within ``radius_um`` at ``latency_s`` while its
-    RMS step per feedback cycle ``√(2Dτ)`` is at most the radius.
-
-    Attributes:
-        radius_um, latency_s: the criterion's inputs.
-        max_diffusion_um2_per_s: ``D_max = R²/(2τ)``.
-        min_radius_nm: smallest Stokes–Einstein radius ``k_B T/(6π η D_max)``.
-    """
-
-    radius_um: float
-    latency_s: float
-    max_diffusion_um2_per_s: float
-    min_radius_nm: float
-
-
-def confinement_estimate(
-    radius_um: float,
-    latency_s: float,
-    temperature_K: float = theory.DEFAULT_TEMPERATURE_K,
-    viscosity_Pa_s: float = theory.DEFAULT_VISCOSITY_PA_S,
-) -> ConfinementEstimate:
-    """:class:`ConfinementEstimate` for a radius (µm) and latency (s); τ = 10 ms, R = 0.5 µm
-    give 12.5 µm²/s and 17.2 nm (the paper's "r ≈ 20 nm")."""
-    if not (radius_um > 0 and latency_s > 0):
-        raise ValueError("radius_um and latency_s must be > 0")
-    return ConfinementEstimate(
-        radius_um=float(radius_um),
-        latency_s=float(latency_s),
-        max_diffusion_um2_per_s=float(theory.max_confinable_diffusion_um2_per_s(radius_um,
-                                                                               latency_s)),
-        min_radius_nm=float(theory.smallest_confinable_radius_nm(
-            radius_um, latency_s, temperature_K, viscosity_Pa_s)),
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class TrapSummary:
-    """Statistics of the trapped part of a trajectory (Fig. 3).
-
-    Attributes:
-        stats: :class:`~ekstretch.analysis.trap_stats.TrapStatistics` (RMS about the mean,
-            stiffness, blur correction).
-        fit_x, fit_y: Gaussian fits of the displacement histograms (None if not fittable).
-        confinement: the paper's confinement estimate at ``latency_s``.
-        duration_s, n_lost: span of the trapped part (s) and frames missing in it.
-        blur_corrected: whether an exposure was known (else the "corrected" values equal the
-            measured ones).
-    """
-
-    stats: trap_stats.TrapStatistics
-    fit_x: trap_stats.GaussianFit | None
-    fit_y: trap_stats.GaussianFit | None
-    confinement: ConfinementEstimate
-    duration_s: float
-    n_lost: int
-    blur_corrected: bool
-
-    def to_dict(self) -> dict[str, Any]:
-        """Flat numbers (units in the keys; None for unavailable)."""
-        s = self.stats
-        out: dict[str, Any] = {
-            "kind": "trap",
-            "n_samples": s.n_samples,
-            "n_lost_frames": self.n_lost,
-            "duration_s": _f(self.duration_s),
-            "frame_s": _f(s.frame_s),
-            "exposure_s": _f(s.exposure_s),
-            "temperature_K": _f(s.temperature_K),
-            "mean_x_um": _f(s.mean_x_um),
-            "mean_y_um": _f(s.mean_y_um),
-            "sigma_x_um": _f(s.sigma_x_um),
-            "sigma_y_um": _f(s.sigma_y_um),
-            "stiffness_x_nN_per_m": _f(s.stiffness_x_nN_per_m),
-            "stiffness_y_nN_per_m": _f(s.stiffness_y_nN_per_m),
-            "blur_corrected": self.blur_corrected,
-            "relaxation_time_x_s": _f(s.relaxation_time_x_s),
-            "relaxation_time_y_s": _f(s.relaxation_time_y_s),
-            "blur_factor_x": _f(s.blur_factor_x),
-            "blur_factor_y": _f(s.blur_factor_y),
-            "sigma_x_blur_corrected_um": _f(s.sigma_x_blur_corrected_um),
-            "sigma_y_blur_corrected_um": _f(s.sigma_y_blur_corrected_um),
-            "stiffness_x_blur_corrected_nN_per_m": _f(s.stiffness_x_blur_corrected_nN_per_m),
-            "stiffness_y_blur_corrected_nN_per_m": _f(s.stiffness_y_blur_corrected_nN_per_m),
-        }
-        for axis, fit in (("x", self.fit_x), ("y", self.fit_y)):
-            out[f"gaussian_sigma_{axis}_um"] = None if fit is None else _f(fit.sigma_um)
-            out[f"gaussian_sigma_{axis}_err_um"] = None if fit is None else _f(fit.sigma_err_um)
-            out[f"gaussian_centre_{axis}_um"] = None if fit is None else _f(fit.centre_um)
-            out[f"stiffness_{axis}_gaussian_nN_per_m"] = (
-                None if fit is None else _f(trap_stats.stiffness_nN_per_m(fit.sigma_um,
-                                                                            s.temperature_K)))
-        c = self.confinement
-        out.update(
-            confinement_radius_um=_f(c.radius_um),
-            confinement_latency_s=_f(c.latency_s),
-            confinement_max_diffusion_um2_per_s=_f(c.max_diffusion_um2_per_s),
-            confinement_min_radius_nm=_f(c.min_radius_nm),
-        )
-        return out
-
-
-def _gaussian_fit(x: FloatArray) -> trap_stats.GaussianFit | None:
-    x = x[np.isfinite(x)]
-    if x.size < 20 or not np.ptp(x) > 0:
-        return None
-    try:
-        return trap_stats.fit_displacement_histogram(x, bins="auto")
-    except (RuntimeError, ValueError):
-        return None
-
-
-def trap_summary(
-    trajectory: Trajectory,
-    exposure_s: float | None,
-    temperature_K: float = theory.DEFAULT_TEMPERATURE_K,
-    viscosity_Pa_s: float = theory.DEFAULT_VISCOSITY_PA_S,
-    confinement_radius_um: float = 0.5,
-    latency_s: float | None = None,
-) -> TrapSummary:
-    """Trap statistics of a trapped trajectory.
-
-    Args:
-        trajectory: positions on a regular grid (µm; y may be all-NaN for 1-D data).
-        exposure_s: camera exposure (s) for the blur correction; None or 0 disables it.
-        temperature_K, viscosity_Pa_s: for ``k_B T`` and the Stokes–Einstein radius.
-        confinement_radius_um: radius of the confinement estimate (µm, paper: 0.5).
-        latency_s: feedback latency of the estimate (s); default one frame (the loop's
-            latency is exactly one frame).
-    """
-    x, y = trajectory.x_um, trajectory.y_um
-    if not np.isfinite(x).sum() >= 3:
-        raise ValueError("need at least 3 finite x samples")
-    frame_s = trajectory.frame_s
-    exp = 0.0 if exposure_s is None else float(exposure_s)
-    if exp > frame_s * (1 + 1e-9):
-        raise ValueError(f"exposure {exp:g} s is longer than the frame time {frame_s:g} s")
-    exp = min(exp, frame_s)
-    y_eff = y if trajectory.has_y else np.zeros_like(x)
-    stats = trap_stats.trap_statistics(x, np.where(np.isfinite(x), y_eff, np.nan), frame_s,
-                                       exposure_s=exp, temperature_K=temperature_K)
-    if not trajectory.has_y:  # a 1-D table: no y statistics
-        nan = math.nan
-        stats = trap_stats.TrapStatistics(**{
-            **stats.__dict__, "mean_y_um": nan, "sigma_y_um": nan, "stiffness_y_nN_per_m": nan,
-            "relaxation_time_y_s": nan, "blur_factor_y": nan, "sigma_y_blur_corrected_um": nan,
-            "stiffness_y_blur_corrected_nN_per_m": nan})
-    return TrapSummary(
-        stats=stats,
-        fit_x=_gaussian_fit(x),
-        fit_y=_gaussian_fit(y) if trajectory.has_y else None,
-        confinement=confinement_estimate(confinement_radius_um, latency_s or frame_s,
-                                         temperature_K, viscosity_Pa_s),
-        duration_s=trajectory.duration_s,
-        n_lost=trajectory.n_lost,
-        blur_corrected=exp > 0,
-    )
-
-
-# ---------------------------------------------------------------------------------------------
-# Gain sweep
-# ---------------------------------------------------------------------------------------------
-
-
-def longest_finite_run(x: npt.ArrayLike) -> tuple[int, int]:
-    """``(start, stop)`` of the longest run of consecutive finite samples (stop exclusive)."""
-    ok = np.concatenate([[False], np.isfinite(np.asarray(x, dtype=float)), [False]])
-    d = np.diff(ok.astype(np.int8))
-    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    if starts.size == 0:
-        return 0, 0
-    k = int(np.argmax(stops - starts))
-    return int(starts[k]), int(stops[k])
-
-
-@dataclass(frozen=True, eq=False)
-class GainPoint:
-    """One gain of a sweep.
-
-    Attributes:
-        gain_V_per_um: proportional gain.
-        sigma_x_um, sigma_y_um: positional RMS about the mean (µm).
-        stiffness_x_nN_per_m: ``k_B T/σ_x²``.
-        n_samples: finite x samples held.
-        ringing_hz: PSD peak frequency (NaN without ringing; see
-            :func:`~ekstretch.analysis.spectra.ringing_frequency_hz`).
-        spectrum: Welch PSD of x over the longest gap-free stretch (None if < 8 samples).
-    """
-
-    gain_V_per_um: float
-    sigma_x_um: float
-    sigma_y_um: float
-    stiffness_x_nN_per_m: float
-    n_samples: int
-    ringing_hz: float
-    spectrum: spectra.PowerSpectrum | None
-
-
-@dataclass(frozen=True, eq=False)
-class SweepSummary:
-    """A gain sweep (Fig. 4).
-
-    Attributes:
-        points: per gain, ascending.
-        fit: the paper's gain-sweep fit over the gains with a spectrum (None if < 2).
-        fit_error: why there is no fit.
-        voltage_V: stretching voltage of the sweep (NaN if unknown).
-        nperseg: Welch segment length (samples).
-    """
-
-    points: tuple[GainPoint, ...]
-    fit: spectra.GainSweepFit | None
-    fit_error: str | None
-    voltage_V: float
-    nperseg: int
-
-    @property
-    def fitted_points(self) -> tuple[GainPoint, ...]:
-        """The points that entered the fit (those with a spectrum), in fit order."""
-        return tuple(p for p in self.points if p.spectrum is not None)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Per-gain table plus the fit (units in the keys)."""
-        rows = []
-        fitted = {p.gain_V_per_um: i for i, p in enumerate(self.fitted_points)}
-        for p in self.points:
-            row: dict[str, Any] = {
-                "gain_V_per_um": _f(p.gain_V_per_um),
-                "sigma_x_um": _f(p.sigma_x_um),
-                "sigma_y_um": _f(p.sigma_y_um),
-                "stiffness_x_nN_per_m": _f(p.stiffness_x_nN_per_m),
-                "n_samples": p.n_samples,
-                "ringing_hz": _f(p.ringing_hz),
-                "gamma_eff_per_s": None,
-                "gamma_eff_err_per_s": None,
-                "omega0_rad_per_s": None,
-            }
-            if self.fit is not None and p.gain_V_per_um in fitted:
-                i = fitted[p.gain_V_per_um]
-                row.update(gamma_eff_per_s=_f(self.fit.gamma_eff_per_s[i]),
-                           gamma_eff_err_per_s=_f(self.fit.gamma_eff_err_per_s[i]),
-                           omega0_rad_per_s=_f(self.fit.omega0_rad_per_s[i]))
-            rows.append(row)
-        good = [p for p in self.points if math.isfinite(p.sigma_x_um)]
-        best = min(good, key=lambda p: p.sigma_x_um) if good else None
-        out: dict[str, Any] = {
-            "kind": "sweep",
-            "voltage_V": _f(self.voltage_V),
-            "n_gains": len(self.points),
-            "best_gain_V_per_um": None if best is None else _f(best.gain_V_per_um),
-            "best_sigma_x_um": None if best is None else _f(best.sigma_x_um),
-            "gains": rows,
-            "fit_error": self.fit_error,
-        }
-        f = self.fit
-        out.update(
-            instability_gain_V_per_um=None if f is None else _f(f.instability_gain_V_per_um),
-            instability_gain_err_V_per_um=None if f is None
-            else _f(f.instability_gain_err_V_per_um),
-            gamma_eff_slope_per_s_per_V_per_um=None if f is None
-            else _f(f.slope_per_s_per_V_per_um),
-            gamma_eff_intercept_per_s=None if f is None else _f(f.intercept_per_s),
-            reference_gain_V_per_um=None if f is None
-            else _f(f.gains_V_per_um[f.reference_index]),
-            reference_amplitude=None if f is None else _f(f.reference.amplitude),
-            reference_natural_frequency_hz=None if f is None
-            else _f(f.reference.natural_frequency_hz),
-        )
-        return out
-
-
-def sweep_summary(
-    held: Mapping[float, Trajectory],
-    nperseg: int = 256,
-    f_min_hz: float | None = None,
-    f_max_hz: float | None = None,
-    voltage_V: float = math.nan,
-    temperature_K: float = theory.DEFAULT_TEMPERATURE_K,
-) -> SweepSummary:
-    """Per-gain statistics and the paper's fit of the x spectra.
-
-    Args:
-        held: gain (V/µm) → trapped trajectory.
-        nperseg: Welch segment length (capped at each gap-free stretch's length).
-        f_min_hz, f_max_hz: frequency band of the oscillator fits (default all bins > 0).
-        voltage_V: recorded with the result.
-        temperature_K: for the stiffness.
-    """
-    points = []
-    for g in sorted(held):
-        tr = held[g]
-        x = tr.x_um
-        n = int(np.isfinite(x).sum())
-        a, b = longest_finite_run(x)
-        seg = x[a:b]
-        spec = spectra.psd_welch(seg, tr.frame_s, nperseg) if seg.size >= 8 else None
-        sx = trap_stats.positional_rms_um(x)
-        try:
-            ring = spectra.ringing_frequency_hz(seg, tr.frame_s, min(nperseg, seg.size)) \
-                if seg.size >= 64 else math.nan
-        except ValueError:
-            ring = math.nan
-        points.append(GainPoint(
-            gain_V_per_um=float(g), sigma_x_um=sx,
-            sigma_y_um=trap_stats.positional_rms_um(tr.y_um) if tr.has_y else math.nan,
-            stiffness_x_nN_per_m=float(trap_stats.stiffness_nN_per_m(sx, temperature_K)),
-            n_samples=n, ringing_hz=ring, spectrum=spec,
-        ))
-    fit_pts = [p for p in points if p.spectrum is not None and p.gain_V_per_um > 0]
-    fit, err = None, None
-    if len({p.gain_V_per_um for p in fit_pts}) < 2:
-        err = "need spectra at two or more distinct positive gains"
-    else:
-        try:
-            fit = spectra.fit_gain_sweep([p.spectrum for p in fit_pts],  # type: ignore[misc]
-                                         [p.gain_V_per_um for p in fit_pts], f_min_hz, f_max_hz)
-        except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-            err = f"gain-sweep fit failed: {exc}"
-    return SweepSummary(tuple(points), fit, err, float(voltage_V), int(nperseg))
-
-
-# ---------------------------------------------------------------------------------------------
-# Stretching
-# ---------------------------------------------------------------------------------------------
 
 
 def molecule_profile(
@@ -801,31 +429,79 @@ def analyze_stretch(
     return stretch_summary(mols, len(ds.molecules), list(t_start), conformation_fraction)
 
 
-# ---------------------------------------------------------------------------------------------
-# Dispatch
-# ---------------------------------------------------------------------------------------------
+def stretch_summary_fields(run: RunData, elapsed_s: float | None = None) -> dict[str, Any]:
+    """summary.json of a stretch (or sort) run, from molecules.parquet and the event log."""
+    out = common_fields(run)
+    df = run.molecules
+    plan = run.meta.get("plan") or {}
+    if elapsed_s is None:
+        elapsed_s = experiment_time_s(run)
+    done = df[df["outcome"] == "stretched"] if len(df) else df
+    if run.run_kind == "sort" and len(df):
+        done = df[df["outcome"].isin(["sorted", "move_timeout", "unsorted"])]
+    n = int(len(done))
+    flags = done["flags"].fillna("") if n else pd.Series(dtype=str)
+    clean = done[flags == ""] if n else done
+    t_end = np.sort(done["t_end_s"].to_numpy(float)) if n else np.array([])
+    out.update(
+        molecules=n,
+        molecules_recorded=int(len(df)),
+        elapsed_s=float(elapsed_s),
+        molecules_per_hour=_f(n / (elapsed_s / 3600.0)) if elapsed_s > 0 else None,
+        intact_unperturbed_fraction=_f(len(clean) / n) if n else None,
+        median_extension_time_s=_f(np.nanmedian(done["extension_time_s"].to_numpy(float)))
+        if n and done["extension_time_s"].notna().any() else None,
+        median_max_extension_um=_f(np.nanmedian(done["max_extension_um"].to_numpy(float)))
+        if n and done["max_extension_um"].notna().any() else None,
+        time_to_10_molecules_s=_f(t_end[9]) if n >= 10 else None,
+        outcomes={str(k): int(v) for k, v in df["outcome"].value_counts().items()}
+        if len(df) else {},
+        screened_out=int(len([d for d in run.of_kind("transition")
+                              if str(d.get("reason", "")).startswith("screened out")])),
+        search_voltage_V=_f(plan.get("search_V")), stretch_voltage_V=_f(plan.get("stretch_V")),
+        gain_V_per_um=_f(plan.get("gain_V_per_um")), equilibrate_s=_f(plan.get("equilibrate_s")),
+        relax_s=_f(plan.get("relax_s", (plan.get("sort") or {}).get("relax_s"))),
+        duration_s=_f(plan.get("duration_s")),
+    )
+    out.update(time_in_state(run, n))
+    if "true_broken" in df.columns and n:
+        out.update(_flag_scores(done))
+    return out
 
 
-def analyze(
-    ds: Dataset,
-    *,
-    confinement_radius_um: float = 0.5,
-    latency_s: float | None = None,
-    nperseg: int = 256,
-    conformation_fraction: float = 0.5,
-    classify: bool = True,
-    progress: bool = True,
-) -> TrapSummary | SweepSummary | StretchSummary:
-    """The summary of any loaded dataset (trap and plain tables → :class:`TrapSummary`)."""
-    if isinstance(ds, TrapDataset):
-        return trap_summary(ds.held, ds.exposure_s, ds.temperature_K, ds.viscosity_Pa_s,
-                            confinement_radius_um, latency_s)
-    if isinstance(ds, TableDataset):
-        return trap_summary(ds.trajectory, ds.exposure_s, ds.temperature_K, ds.viscosity_Pa_s,
-                            confinement_radius_um, latency_s)
-    if isinstance(ds, SweepDataset):
-        return sweep_summary(ds.held, nperseg, voltage_V=ds.voltage_V,
-                             temperature_K=ds.temperature_K)
-    if isinstance(ds, StretchDataset):
-        return analyze_stretch(ds, conformation_fraction, classify, progress)
-    raise TypeError(f"not a dataset: {type(ds).__name__}")
+def time_in_state(run: RunData, n_molecules: int) -> dict[str, Any]:
+    """``time_in_state_s``: per state, the total time (``total_s``, from each transition into
+    the state to the next transition or the session's stop), the mean per finished molecule
+    (``per_molecule_s`` = total / molecules: the time budget of one molecule, failures
+    included), the number of times the state was entered (``visits``) and the mean time of
+    one visit (``per_visit_s``)."""
+    tr = [d for d in run.events if d["doc"] in ("transition", "stop")]
+    total: dict[str, float] = {}
+    visits: dict[str, int] = {}
+    for a, b in zip(tr, tr[1:], strict=False):
+        if a["doc"] != "transition":
+            continue
+        st = a["to_state"]
+        total[st] = total.get(st, 0.0) + max(float(b["t_s"]) - float(a["t_s"]), 0.0)
+        visits[st] = visits.get(st, 0) + 1
+    return {"time_in_state_s": {k: {"total_s": v, "per_molecule_s": (v / n_molecules
+                                                                        if n_molecules
+                                                                        else None),
+                                    "visits": visits[k], "per_visit_s": v / visits[k]}
+                                for k, v in total.items()}}
+
+
+def _flag_scores(done: pd.DataFrame) -> dict[str, Any]:
+    """Precision and recall of the data-derived flags against the twin's ground truth."""
+    out: dict[str, Any] = {}
+    flags = done["flags"].fillna("")
+    for name, truth_col in (("broken", "true_broken"), ("perturbed", "true_perturbed")):
+        if truth_col not in done:
+            continue
+        pred = flags.str.contains(name).to_numpy()
+        true = done[truth_col].astype("boolean").fillna(False).astype(bool).to_numpy()
+        tp = int(np.sum(pred & true))
+        out[f"{name}_flag_precision"] = _f(tp / pred.sum()) if pred.sum() else None
+        out[f"{name}_flag_recall"] = _f(tp / true.sum()) if true.sum() else None
+        out[f"{name}_true_count"] = int(true.sum())
+    return out
