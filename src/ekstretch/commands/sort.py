@@ -298,9 +298,6 @@ def sort(preset, config_path, seed, mixture, duration, classifier, threshold, lo
 
     sm = run_session(run, "sort", dashboard, as_json, ctrl, machine)
     thr = getattr(clf, "threshold", None)
-    sm.update(classifier=clf.name, threshold=thr, feature=getattr(clf, "feature", None),
-              mixture=",".join(f"{k}={v:g}" for k, v in s.sample.mixture.items()),
-              **{f"side_{k}": v for k, v in side_of_class.items()})
 
     def pct(v: Any) -> str:
         return f"{v:.0%}" if isinstance(v, float) and math.isfinite(v) else "n/a"

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ekstretch.analysis.summary.common import json_float
 from ekstretch.analysis.summary.stretch import stretch_summary_fields
 from ekstretch.data.reader import RunData
 
@@ -19,9 +20,17 @@ __all__ = ["sort_summary_fields", "summarize_sort"]
 
 
 def sort_summary_fields(run: RunData) -> dict[str, Any]:
-    """summary.json of a sort run."""
+    """summary.json of a sort run: the stretch fields, :func:`summarize_sort`, and from the
+    run's plan the classifier (``classifier``, ``threshold``, ``feature``), the ``mixture``
+    and each class's side (``side_<class>``)."""
     out = stretch_summary_fields(run)
     out.update(summarize_sort(run.molecules, out["elapsed_s"]))
+    plan = run.meta.get("plan") or {}
+    clf = plan.get("classifier") or {}
+    out.update(classifier=clf.get("name", clf.get("spec")), threshold=json_float(
+        clf.get("threshold")), feature=clf.get("feature"),
+        mixture=",".join(f"{k}={float(v):g}" for k, v in (plan.get("mixture") or {}).items()),
+        **{f"side_{k}": v for k, v in (plan.get("side_of_class") or {}).items()})
     return out
 
 
