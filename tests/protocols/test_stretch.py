@@ -313,7 +313,7 @@ def test_full_extension_window_spans_history_s():
     m = _protocol(history_s=1.0)
     assert m.ctx.ext_hist.maxlen == 21  # 21 samples at 50 ms span 1.00 s
     m = _protocol(capture_history_s=0.5)
-    assert m.ctx.pos_hist.maxlen == 11
+    assert m.ctx.capture_test.positions.maxlen == 11
 
 
 def test_lookahead_screens_the_next_candidate_instead_of_releasing():

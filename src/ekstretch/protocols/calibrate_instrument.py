@@ -46,7 +46,7 @@ from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Observation
 from ekstretch.engine.machine import Machine
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower, FollowingMachine
+from ekstretch.protocols.follow import Follower, FollowingMachine, TrappedTest
 from ekstretch.tracking.roi import TrackStatus
 
 __all__ = [
@@ -292,8 +292,8 @@ class HeldCalibrationProtocol(FollowingMachine):
         self.follower = Follower(sensor_shape, prov, pixel_um, p.search_px,
                                  p.roi_px, threshold, neighborhood, min_density, p.max_jump_um,
                                  None, p.min_intensity)
-        self._history: deque[tuple[float, float]] = deque(
-            maxlen=max(2, round(p.history_s / frame_s)))
+        self.trapped = TrappedTest(max(2, round(p.history_s / frame_s)), p.trapped_rms_um,
+                                   p.trapped_rms_y_um)
         self.acc_x, self.acc_y = Accumulator(), Accumulator()
         self._last: deque[_Last] = deque(maxlen=3)
         self.setpoint_um = 0.0
@@ -313,7 +313,7 @@ class HeldCalibrationProtocol(FollowingMachine):
     def on_enter(self, state: HeldState, t_s: float) -> None:
         """Counters reset; search forgets the object."""
         self._misses = 0
-        self._history.clear()
+        self.trapped.clear()
         if state == SEARCH:
             self.follower.to_search()
             self.setpoint_um = 0.0
@@ -426,15 +426,13 @@ class HeldCalibrationProtocol(FollowingMachine):
             self.step_sign = 0
             return self._cmd((vs, vs))
         if self.state == CAPTURE:
-            if obs.found:
-                self._history.append((obs.x_um, obs.y_um))
-            if len(self._history) == self._history.maxlen:
-                rx, ry = np.sqrt(np.mean(np.square(self._history), axis=0))
-                if rx < p.trapped_rms_um and ry < p.trapped_rms_y_um:
-                    self.setpoint_um = p.offset_um
-                    self.go(HOLD, t, f"trapped (RMS x {rx:.2f} µm, y {ry:.2f} µm); hold at "
-                            f"{self.setpoint_um:+g} µm")
-                    return self._cmd(self._p(obs, self.setpoint_um))
+            rms = self.trapped.add(obs)
+            if rms is not None:
+                rx, ry = rms
+                self.setpoint_um = p.offset_um
+                self.go(HOLD, t, f"trapped (RMS x {rx:.2f} µm, y {ry:.2f} µm); hold at "
+                        f"{self.setpoint_um:+g} µm")
+                return self._cmd(self._p(obs, self.setpoint_um))
             if t - self.t_state_s > p.capture_timeout_s:
                 self.go(SEARCH, t, "capture timeout")
                 return self._cmd((vs, vs))

@@ -1,17 +1,22 @@
 """Finding and following one object: the search frame, then a tracking ROI that follows it.
 
-Shared by every protocol (trap, stretch, sort): ``observe(frame, searching)`` either searches
+Shared by every protocol (trap, stretch, sort, the held calibration): ``observe(frame,
+searching)`` either searches
 the full search frame for the candidate nearest the stagnation point (then moves the camera ROI
 onto it) or tracks it in the ROI (re-centring the ROI as it moves). The ROI moves are requests
 (:meth:`Follower.take_roi`) that the protocol passes to the run engine in its command; the
 engine applies them after the frame's voltages are written. Positions are µm relative to
-the calibrated stagnation point in sensor coordinates, whatever the ROI.
+the calibrated stagnation point in sensor coordinates, whatever the ROI. :class:`TrappedTest`
+is the capture's decision they share: trapped when the running RMS of the position is small.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from ekstretch.engine.commands import Observation
 from ekstretch.engine.machine import Machine
@@ -118,6 +123,32 @@ class Follower:
         usable = res.status in (TrackStatus.OK, TrackStatus.LOST_EDGE)
         return Observation(usable, m.x_um, m.y_um, m.extension_x_um, m.intensity,
                            status=res.status.value, measurement=res, flags=res.flags.names)
+
+
+class TrappedTest:
+    """Trapped when the running RMS about the stagnation point (x = y = 0) of the last ``n``
+    found positions is below ``rms_x_um`` in x and ``rms_y_um`` in y (µm; the compressional
+    well is soft at low voltage, so y has its own, looser threshold)."""
+
+    def __init__(self, n: int, rms_x_um: float, rms_y_um: float) -> None:
+        self.rms_x_um, self.rms_y_um = rms_x_um, rms_y_um
+        self.positions: deque[tuple[float, float]] = deque(maxlen=n)
+
+    def clear(self) -> None:
+        """Forget the positions (a new capture)."""
+        self.positions.clear()
+
+    def add(self, obs: Observation) -> tuple[float, float] | None:
+        """Add this frame's position (if found); the running RMS (x, y) once trapped, else
+        None."""
+        if obs.found:
+            self.positions.append((obs.x_um, obs.y_um))
+        if len(self.positions) < (self.positions.maxlen or 0):
+            return None
+        rx, ry = np.sqrt(np.mean(np.square(self.positions), axis=0))
+        if rx < self.rms_x_um and ry < self.rms_y_um:
+            return float(rx), float(ry)
+        return None
 
 
 class FollowingMachine(Machine):

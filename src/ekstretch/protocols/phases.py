@@ -42,7 +42,7 @@ from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Feedback, Observation
 from ekstretch.engine.machine import ControlError
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower, FollowingMachine
+from ekstretch.protocols.follow import Follower, FollowingMachine, TrappedTest
 from ekstretch.tracking.roi import TrackStatus
 from ekstretch.tracking.search import find_candidates
 
@@ -207,7 +207,7 @@ class MoleculeContext:
         # the full-extension window spans history_s: n samples cover (n − 1) frame periods
         n = max(2, round(p.history_s / frame_s) + 1)
         nc = max(2, round(p.capture_history_s / frame_s) + 1)
-        self.pos_hist: deque[tuple[float, float]] = deque(maxlen=nc)
+        self.capture_test = TrappedTest(nc, p.trapped_rms_um, p.trapped_rms_y_um)
         self.ext_hist: deque[float] = deque(maxlen=n)
         self.next_id = first_molecule_id
         self.molecule: MoleculeState | None = None
@@ -230,7 +230,7 @@ class MoleculeContext:
         """On entering any state: counters and histories reset; search forgets the molecule."""
         self.misses = 0
         self.frame_in_state = 0
-        self.pos_hist.clear()
+        self.capture_test.clear()
         self.ext_hist.clear()
         if state == SEARCH:
             self.follower.to_search()
@@ -589,14 +589,11 @@ class Capture(Phase):
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
         c, p, t = self.c, self.c.params, frame.t_exposure_end_s
-        if obs.found:
-            c.pos_hist.append((obs.x_um, obs.y_um))
-        if len(c.pos_hist) == c.pos_hist.maxlen:
-            rx, ry = np.sqrt(np.mean(np.square(c.pos_hist), axis=0))
-            if rx < p.trapped_rms_um and ry < p.trapped_rms_y_um:
-                return c.begin(self.trapped, frame, obs, t,
-                               f"trapped: running RMS x {rx:.2f}, y {ry:.2f} µm over "
-                               f"{p.capture_history_s:g} s; field off")
+        rms = c.capture_test.add(obs)
+        if rms is not None:
+            return c.begin(self.trapped, frame, obs, t,
+                           f"trapped: running RMS x {rms[0]:.2f}, y {rms[1]:.2f} µm over "
+                           f"{p.capture_history_s:g} s; field off")
         if dt_state_s > p.capture_timeout_s:
             return c.begin(self.timeout, frame, obs, t, "capture timeout")
         return c.capture_fb(obs)

@@ -17,16 +17,13 @@ from __future__ import annotations
 
 import enum
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from ekstretch.engine.commands import Command, Feedback, Observation
 from ekstretch.engine.machine import ControlError
 from ekstretch.hardware.base import Frame
-from ekstretch.protocols.follow import Follower, FollowingMachine
+from ekstretch.protocols.follow import Follower, FollowingMachine, TrappedTest
 from ekstretch.tracking.roi import TrackStatus
 
 MAX_GAIN_V_PER_UM = 100.0
@@ -120,8 +117,8 @@ class TrapProtocol(FollowingMachine):
             sensor_shape, stagnation_px, pixel_um, p.search_px, p.roi_px, threshold,
             neighborhood, min_density, p.max_jump_um, p.exclude_band_um, p.min_intensity,
         )
-        self._history: deque[tuple[float, float]] = deque(
-            maxlen=max(2, round(p.history_s / frame_s)))
+        self.trapped = TrappedTest(max(2, round(p.history_s / frame_s)), p.trapped_rms_um,
+                                   p.trapped_rms_y_um)
         self.hold_gain = hold_gain_V_per_um
         cg = p.capture_gain_V_per_um
         self.capture_gain = (cg if cg is not None else (hold_gain_V_per_um or 1.0)) \
@@ -136,7 +133,7 @@ class TrapProtocol(FollowingMachine):
     def on_enter(self, state: TrapState, t_s: float) -> None:
         """Reset the counters; search forgets the object, hold starts its clock."""
         self._misses = 0
-        self._history.clear()
+        self.trapped.clear()
         if state == SEARCH:
             self.follower.to_search()
         if state == HOLD:
@@ -208,14 +205,12 @@ class TrapProtocol(FollowingMachine):
             self.go(SEARCH, t, f"lost during capture ({obs.status})")
             return self._cmd((vs, vs))
         if self.state == CAPTURE:
-            if obs.found:
-                self._history.append((obs.x_um, obs.y_um))
-            if len(self._history) == self._history.maxlen:
-                rx, ry = np.sqrt(np.mean(np.square(self._history), axis=0))
-                if rx < p.trapped_rms_um and ry < p.trapped_rms_y_um:
-                    self.go(HOLD, t, f"running RMS x {rx:.2f} µm < {p.trapped_rms_um}, "
-                            f"y {ry:.2f} µm < {p.trapped_rms_y_um}")
-                    return self._cmd(gain=self.hold_gain)
+            rms = self.trapped.add(obs)
+            if rms is not None:
+                rx, ry = rms
+                self.go(HOLD, t, f"running RMS x {rx:.2f} µm < {p.trapped_rms_um}, "
+                        f"y {ry:.2f} µm < {p.trapped_rms_y_um}")
+                return self._cmd(gain=self.hold_gain)
             if t - self.t_state_s > p.capture_timeout_s:
                 self.go(SEARCH, t, "capture timeout")
                 return self._cmd((vs, vs))
