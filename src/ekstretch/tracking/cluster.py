@@ -168,6 +168,9 @@ class ClusterWorkspace:
         # [3n, ...) bright neighbours of the pixel under test
         self.ibuf = np.empty(3 * n + neighborhood * neighborhood, dtype=np.int64)
         self.fbuf = np.empty(n, dtype=np.float64)  # squared distances of the start candidates
+        # generation stamps of the detection-image pixels computed in this call (the default
+        # tracker computes its smoothed image lazily, only where the clustering reads it)
+        self.det_stamp = np.zeros(n, dtype=np.int32)
         self.gen = 0
         self._det: np.ndarray | None = None
         self._resid: np.ndarray | None = None
@@ -189,6 +192,7 @@ class ClusterWorkspace:
         self.gen += 1
         if self.gen >= self._GEN_LIMIT:
             self.stamp.fill(0)
+            self.det_stamp.fill(0)
             self.gen = 1
         return self.gen
 

@@ -47,6 +47,7 @@ from ekstretch.tracking.cluster import (
     check_start,
     workspace_for,
 )
+from ekstretch.tracking.detect import _fill_residuals, _grow_det
 from ekstretch.tracking.threshold import (
     DEFAULT_ANNULUS_GAP_PX,
     DEFAULT_ANNULUS_WIDTH_PX,
@@ -55,7 +56,6 @@ from ekstretch.tracking.threshold import (
     LOCAL_MAX_SAMPLES,
     _background_below,
     _local_stats,
-    _smooth_into,
     check_box,
 )
 
@@ -541,15 +541,18 @@ _EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), r
 def _track_local(
     frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
     border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,
-    max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
+    max_tries, max_r2, stamp, gen, ibuf, fbuf, dst, res, extra,
 ):  # pragma: no cover - numba
     """Local background + detection image + threshold + cluster + moments, one dispatch.
 
-    With a sloped background plane, ``resid`` (float32) receives the frame minus the plane and
-    ``det`` (float32) its 3×3 binomial smoothing, NaN where ``resid <= 0`` (prefilter);
-    clustering runs on ``det`` (or ``resid`` without the prefilter), the moments on ``resid``
-    with background 0. With a constant background ``b0`` (no slope, a given threshold or
-    background) the same is done on the frame itself against ``threshold + b0``.
+    With a sloped background plane the clustering reads the 3×3 binomial smoothing of the
+    residual ``float32(frame − plane)``, NaN where the residual is ``<= 0`` (prefilter), each
+    value computed where it is first read (:mod:`ekstretch.tracking.detect`; ``det``, float32,
+    receives them and ``dst`` their stamps), and ``resid`` (float32) receives the residuals of
+    the cluster's pixels, on which the moments are taken with background 0; without the
+    prefilter ``resid`` receives the whole residual image and the clustering reads it. With a
+    constant background ``b0`` (no slope, a given threshold or background) the same is done on
+    the frame itself against ``threshold + b0``.
     ``thr_in``/``bg_in`` NaN mean automatic/estimated; a given ``thr_in`` is absolute (ADU).
     """
     ny, nx = frame.shape
@@ -578,30 +581,32 @@ def _track_local(
         else:
             thr = thr_in - b0
     npx = ny * nx
+    idx = ibuf[npx : 2 * npx]
     if sx == 0.0 and sy == 0.0:
-        # a constant background: work on the frame itself (no residual pass)
+        # a constant background: work on the frame itself (no residual image)
         thr_abs = thr + b0
-        if prefilter:
-            _smooth_into(frame, fbuf, det, True, b0)
-            n, _, _ = _grow(det, thr_abs, start_y, start_x, half, min_density, max_tries,
-                            max_r2, stamp, gen, ibuf, fbuf)
+        if prefilter:  # the detection image, computed where the clustering reads it
+            n, _, _ = _grow_det(frame, det, dst, False, b0, 0.0, 0.0, 0.0, 0.0, b0, thr_abs,
+                                start_y, start_x, half, min_density, max_tries, max_r2, stamp,
+                                gen, ibuf, fbuf)
         else:
             n, _, _ = _grow(frame, thr_abs, start_y, start_x, half, min_density, max_tries,
                             max_r2, stamp, gen, ibuf, fbuf)
-        _measure(frame, ibuf[npx : 2 * npx], n, b0, res)
+        _measure(frame, idx, n, b0, res)
     else:
-        for r in range(ny):
-            off = b0 + sy * (r - rc) - sx * cc
-            for c in range(nx):
-                resid[r, c] = float(frame[r, c]) - (off + sx * c)
-        if prefilter:
-            _smooth_into(resid, fbuf, det, True, 0.0)
-            n, _, _ = _grow(det, thr, start_y, start_x, half, min_density, max_tries, max_r2,
-                            stamp, gen, ibuf, fbuf)
+        if prefilter:  # the residuals' detection image, where the clustering reads it
+            n, _, _ = _grow_det(frame, det, dst, True, b0, sx, sy, rc, cc, 0.0, thr, start_y,
+                                start_x, half, min_density, max_tries, max_r2, stamp, gen,
+                                ibuf, fbuf)
+            _fill_residuals(frame, resid, idx, n, b0, sx, sy, rc, cc)
         else:
+            for r in range(ny):
+                off = b0 + sy * (r - rc) - sx * cc
+                for c in range(nx):
+                    resid[r, c] = float(frame[r, c]) - (off + sx * c)
             n, _, _ = _grow(resid, thr, start_y, start_x, half, min_density, max_tries, max_r2,
                             stamp, gen, ibuf, fbuf)
-        _measure(resid, ibuf[npx : 2 * npx], n, 0.0, res)
+        _measure(resid, idx, n, 0.0, res)
     extra[0] = thr
     extra[1] = med
     extra[2] = sigma
@@ -715,8 +720,8 @@ def track_frame_local(
         frame, ws.resid_image(), ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in,
         has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
         buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, int(min_density),
-        int(max_start_tries), max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, buf.res,
-        buf.extra,
+        int(max_start_tries), max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, ws.det_stamp,
+        buf.res, buf.extra,
     )  # fmt: skip
     thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()
     res = buf.res
