@@ -82,6 +82,18 @@ def _flood_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, p0, half, m
         qh += 1
         r = p // nx
         c = p - r * nx
+        rlo = max(r - half, 0)
+        rhi = min(r + half, ny - 1)
+        clo = max(c - half, 0)
+        chi = min(c + half, nx - 1)
+        # compute the window's detection values not computed yet (a cheap stamp test each),
+        # then count on plain reads, as _flood does
+        for rr in range(rlo, rhi + 1):
+            base = rr * nx
+            for cc_ in range(clo, chi + 1):
+                if dst[base + cc_] != gen:
+                    det[rr, cc_] = _det_value(frame, rr, cc_, sloped, b0, sx, sy, rc, cc, bg)
+                    dst[base + cc_] = gen
         m = 0
         if half == 2 and r >= 2 and r < ny - 2 and c >= 2 and c < nx - 2:
             for dr in range(-2, 3):
@@ -90,19 +102,13 @@ def _flood_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, p0, half, m
                 for dc in range(-2, 3):
                     cc_ = c + dc
                     nb[m] = base + cc_
-                    m += _bright(_det_at(frame, det, dst, gen, rr, cc_, sloped, b0, sx, sy, rc,
-                                         cc, bg), thr)
+                    m += _bright(det[rr, cc_], thr)
         else:
-            rlo = max(r - half, 0)
-            rhi = min(r + half, ny - 1)
-            clo = max(c - half, 0)
-            chi = min(c + half, nx - 1)
             for rr in range(rlo, rhi + 1):
                 base = rr * nx
                 for cc_ in range(clo, chi + 1):
                     nb[m] = base + cc_
-                    m += _bright(_det_at(frame, det, dst, gen, rr, cc_, sloped, b0, sx, sy, rc,
-                                         cc, bg), thr)
+                    m += _bright(det[rr, cc_], thr)
         if m - 1 >= min_density:
             out[nout] = p
             nout += 1
