@@ -404,3 +404,52 @@ def test_check_voltage_rejects_nan_negative_and_over_limit():
         with pytest.raises(VoltageLimitError):
             check_voltage(bad, 200.0, "V1")
     assert check_voltage(200.0, 200.0, "V1") == 200.0
+
+
+def test_garbage_is_collected_only_at_the_safe_point_and_gc_restored_after():
+    """No collection starts between frame in hand and voltages written (not even one a sink
+    thread's allocations would trigger): automatic collection is off during the run, what
+    existed before it is frozen, and the loop collects after each frame's write when due."""
+    import gc
+
+    import ekstretch.engine.engine as engine_mod
+
+    events = []
+    in_path = {"now": False}
+
+    def observe(frame):
+        in_path["now"] = True
+        junk = [[i] for i in range(3000)]  # allocations well past the gen-0 threshold
+        junk.append(junk)  # a cycle: only a collection frees it
+        return Observation(True, x_um=0.1)
+
+    def decide(m, frame, obs):
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        in_path["now"] = False
+        return Command(voltages=(10.0, 10.0))
+
+    def on_gc(phase, info):
+        if phase == "start":
+            events.append((in_path["now"], info["generation"]))
+
+    was_enabled = gc.isenabled()
+    calls = {"n": 0}
+    real = engine_mod.collect_if_due
+
+    def counting():
+        calls["n"] += 1
+        real()
+
+    engine_mod.collect_if_due = counting
+    gc.callbacks.append(on_gc)
+    try:
+        eng, cam, out, mem, runner = _engine()
+        res = _run(eng, runner, Scripted(observe=observe, decide=decide), max_frames=40)
+    finally:
+        gc.callbacks.remove(on_gc)
+        engine_mod.collect_if_due = real
+    assert res.stop_reason == "completed" and calls["n"] == 40
+    run_events = events[1:]  # the first is the full collection before the loop
+    assert len(run_events) >= 30  # the loop did collect (3000 allocations a frame)
+    assert not any(during for during, _ in run_events)
+    assert gc.isenabled() == was_enabled and gc.get_freeze_count() == 0

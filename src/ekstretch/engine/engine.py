@@ -19,11 +19,15 @@ of the next frame, on the loop's thread.
 
 from __future__ import annotations
 
+import gc
 import math
 import queue
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -47,7 +51,50 @@ INTERRUPT_REASONS = frozenset({"interrupted", "terminated"})
 
 SWITCH_INTERVAL_S = 2e-4
 """The interpreter's thread switch interval during a run (default 5 ms): the longest a sink
-thread holding the GIL can keep the loop waiting."""
+thread running Python code can keep the loop waiting for the GIL."""
+
+_gc_lock = threading.Lock()
+_gc_runs = 0
+_gc_was_enabled = True
+
+
+@contextmanager
+def collections_at_safe_points() -> Iterator[None]:
+    """Garbage collection off the control path for the duration of a run.
+
+    Everything allocated before the loop (modules, settings, the twin, compiled kernels) is
+    collected once and frozen (``gc.freeze``: no later collection scans it), and automatic
+    collection is off, so neither the loop nor a sink thread can start one while a frame is
+    being processed: the loop collects at its safe point instead (:func:`collect_if_due`,
+    after the voltages are written), by CPython's own thresholds. Nested or concurrent runs
+    share the state; the last one out restores it.
+    """
+    global _gc_runs, _gc_was_enabled
+    with _gc_lock:
+        if _gc_runs == 0:
+            _gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        _gc_runs += 1
+    try:
+        yield
+    finally:
+        with _gc_lock:
+            _gc_runs -= 1
+            if _gc_runs == 0:
+                gc.unfreeze()
+                if _gc_was_enabled:
+                    gc.enable()
+
+
+def collect_if_due() -> None:
+    """The collection CPython would have started by now, if any: when the youngest generation
+    is over its threshold, the oldest generation that is over its own."""
+    c0, c1, c2 = gc.get_count()
+    t0, t1, t2 = gc.get_threshold()
+    if t0 and c0 > t0:
+        gc.collect(2 if c2 > t2 else 1 if c1 > t1 else 0)
 
 
 Timing = Literal["asap", "frame"]
@@ -251,7 +298,7 @@ class RunEngine:
         try:
             # a sink thread holding the GIL delays the loop by at most this much
             sys.setswitchinterval(SWITCH_INTERVAL_S)
-            with terminating_signals():
+            with terminating_signals(), collections_at_safe_points():
                 machine.warmup()
                 roi = machine.initial_roi()
                 if roi is not None:
@@ -346,6 +393,7 @@ class RunEngine:
                                           machine, t_written)
                     if cmd.roi is not None and cmd.roi != frame.roi:
                         self.camera.set_roi(*cmd.roi)
+                    collect_if_due()
                     if not ok:
                         res.stop_reason = "writer_behind"
                         res.error = (f"sink {self.sinks.behind!r} fell behind (its bounded "

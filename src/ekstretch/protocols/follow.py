@@ -77,9 +77,7 @@ class Follower:
         img = np.zeros((64, 64), np.uint16)
         img[30:34, 20:44] = 500
         find_candidates(img, (32.0, 32.0), self.pixel_um, self.threshold)
-        self.tracker.reset((0.0, 0.0))
-        self.tracker.update(img, (0, 0))
-        self.tracker.reset()
+        self.tracker.warmup(img.dtype)
 
     def to_search(self) -> None:
         """Forget the object and show the search frame."""

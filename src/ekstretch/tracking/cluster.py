@@ -235,13 +235,13 @@ def workspace_for(shape: tuple[int, int]) -> ClusterWorkspace:
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, inline="always")
 def _bright(v, thr):  # pragma: no cover - numba
     # (v - v) == 0 rejects NaN and ±inf; it is constant-folded away for integer frames
     return (v > thr) & ((v - v) == 0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _flood(frame, thr, p0, half, min_density, stamp, gen, queue, out, nb):  # pragma: no cover
     """Grow the eligible set from flat pixel ``p0``; return (n_eligible, n_tested)."""
     ny, nx = frame.shape
@@ -291,7 +291,7 @@ def _flood(frame, thr, p0, half, min_density, stamp, gen, queue, out, nb):  # pr
     return nout, qh
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _grow(
     frame, thr, start_y, start_x, half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf
 ):  # pragma: no cover - numba

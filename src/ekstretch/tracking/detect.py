@@ -23,7 +23,7 @@ from ekstretch.tracking.cluster import _bright
 __all__: list[str] = []
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, inline="always")
 def _src(frame, r, c, sloped, b0, sx, sy, rc, cc):  # pragma: no cover - numba
     """The pixel the smoothing reads: the raw value, or with a sloped background the residual
     ``float32(frame − plane)`` (as the residual image holds it)."""
@@ -33,14 +33,14 @@ def _src(frame, r, c, sloped, b0, sx, sy, rc, cc):  # pragma: no cover - numba
     return float(frame[r, c])
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, inline="always")
 def _row3s(frame, r, c, cl, cr, sloped, b0, sx, sy, rc, cc):  # pragma: no cover - numba
     return (_src(frame, r, cl, sloped, b0, sx, sy, rc, cc)
             + 2.0 * _src(frame, r, c, sloped, b0, sx, sy, rc, cc)
             + _src(frame, r, cr, sloped, b0, sx, sy, rc, cc)) * 0.25
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _det_value(frame, r, c, sloped, b0, sx, sy, rc, cc, bg):  # pragma: no cover - numba
     """Detection value at (r, c): 3×3 binomial smoothing (edges replicated) rounded to float32,
     NaN unless the (residual) pixel is above ``bg``."""
@@ -57,7 +57,7 @@ def _det_value(frame, r, c, sloped, b0, sx, sy, rc, cc, bg):  # pragma: no cover
     return np.float32(np.nan)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, inline="always")
 def _det_at(frame, det, dst, gen, r, c, sloped, b0, sx, sy, rc, cc, bg):  # pragma: no cover
     """The detection value at (r, c), computed on first use in this call (``dst`` stamps)."""
     p = r * frame.shape[1] + c
@@ -67,7 +67,7 @@ def _det_at(frame, det, dst, gen, r, c, sloped, b0, sx, sy, rc, cc, bg):  # prag
     return det[r, c]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _flood_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, p0, half, min_density,
                stamp, gen, queue, out, nb):  # pragma: no cover - numba
     """:func:`ekstretch.tracking.cluster._flood` on the lazy detection image."""
@@ -121,7 +121,7 @@ def _flood_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, p0, half, m
     return nout, qh
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _consider(frame, det, dst, gen, r, c, sloped, b0, sx, sy, rc, cc, bg, thr, start_y,
               start_x, max_r2, pend, pend_d2, npend):  # pragma: no cover - numba
     """A ring pixel: appended to the start candidates if bright and within the radius."""
@@ -136,7 +136,7 @@ def _consider(frame, det, dst, gen, r, c, sloped, b0, sx, sy, rc, cc, bg, thr, s
     return npend
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _grow_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, start_y, start_x, half,
               min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf):  # pragma: no cover
     """:func:`ekstretch.tracking.cluster._grow` (ring search for start pixels in order of
@@ -208,7 +208,7 @@ def _grow_det(frame, det, dst, sloped, b0, sx, sy, rc, cc, bg, thr, start_y, sta
     return 0, ntested, tries
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fill_residuals(frame, resid, idx, n, b0, sx, sy, rc, cc):  # pragma: no cover - numba
     """``resid[r, c] = float32(frame − plane)`` at the cluster pixels ``idx[:n]`` only (what
     the moments read)."""

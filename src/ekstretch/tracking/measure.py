@@ -147,7 +147,7 @@ class Measurement:
         )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     """Moments of the cluster pixels ``idx[:n]`` (flat indices) into ``res``."""
     nx = frame.shape[1]
@@ -257,7 +257,7 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     _half_level_ends(frame, idx, n, bg, cmin, cmax, res)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _half_level_ends(frame, idx, n, bg, cmin, cmax, res):  # pragma: no cover - numba
     """Sub-pixel x of the cluster's two ends: where its x profile (background-subtracted
     intensity summed over the cluster's rows) falls to half of the level at that end.
@@ -307,7 +307,7 @@ def _half_level_ends(frame, idx, n, bg, cmin, cmax, res):  # pragma: no cover - 
     res[_XR] = min(xr, m - 0.5)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _track(
     frame,
     thr,
@@ -537,7 +537,7 @@ def track_frame(
 _EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), raw sigma
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _track_local(
     frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
     border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,

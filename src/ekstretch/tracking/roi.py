@@ -384,6 +384,23 @@ class RoiTracker:
         xs, ys = self.stagnation_px
         self._last_px = (xs + x_um / self.pixel_um, ys + y_um / self.pixel_um)
 
+    def warmup(self, dtype: np.dtype | type = np.uint16) -> None:
+        """Load (or compile) every kernel signature :meth:`update` can use, for camera frames
+        of ``dtype`` and the float32 crops of the recovery, before a live loop starts (a
+        first use on the control path costs milliseconds to seconds); the tracker's state
+        is left as it was reset to."""
+        img = np.zeros((64, 64), dtype)
+        img[30:34, 20:44] = 100
+        for frame in (img, img.astype(np.float32)):
+            for threshold, background in ((self.threshold, self.background), (50.0, 0.0)):
+                track_frame_local(
+                    frame, (32.0, 32.0), self.pixel_um, threshold, self.neighborhood,
+                    self.min_density, k_sigma=self.k_sigma, prefilter=self.prefilter,
+                    box=(20, 30, 24, 4), start_px=(32.0, 32.0), background=background)
+        self.reset((0.0, 0.0))
+        self.update(img, (0, 0))
+        self.reset()
+
     # -- helpers ---------------------------------------------------------------------------
 
     def _reference(self) -> tuple[float, float, float, float, float]:

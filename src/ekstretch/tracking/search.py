@@ -132,7 +132,7 @@ def find_candidates(
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _label_regions(  # pragma: no cover - numba
     frame, thr, bg, diagonal, min_pixels, seen, stack, pix, region
 ):

@@ -60,7 +60,7 @@ class BackgroundStats:
     n_samples: int
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _sample_grid(frame, max_samples, buf):  # pragma: no cover - numba
     """Copy finite pixels of a strided grid (≤ max_samples points) into ``buf``; return count."""
     ny, nx = frame.shape
@@ -78,7 +78,7 @@ def _sample_grid(frame, max_samples, buf):  # pragma: no cover - numba
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _median_sigma(frame, max_samples, buf):  # pragma: no cover - numba
     """Median and robust sigma of the sampled pixels; (nan, nan, 0) when none is finite."""
     n = _sample_grid(frame, max_samples, buf)
@@ -93,7 +93,7 @@ def _median_sigma(frame, max_samples, buf):  # pragma: no cover - numba
     return med, sigma, n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _background_below(frame, threshold, max_samples, buf):  # pragma: no cover - numba
     """Median of the sampled pixels that are not bright (≤ threshold).
 
@@ -213,12 +213,12 @@ SMOOTH_NOISE_FACTOR = 0.375
 tracker measures the smoothed image's sigma directly)."""
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, inline="always")
 def _row3(frame, r, c, cl, cr):  # pragma: no cover - numba
     return (float(frame[r, cl]) + 2.0 * float(frame[r, c]) + float(frame[r, cr])) * 0.25
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _smooth_at(frame, r, c):  # pragma: no cover - numba
     """The detection-image value at (r, c): the same float64 operations, in the same order,
     as :func:`_smooth_into`, rounded to float32."""
@@ -231,7 +231,7 @@ def _smooth_at(frame, r, c):  # pragma: no cover - numba
     return np.float32(t * 0.25)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _smooth_into(frame, tmp, out, mask, bg):  # pragma: no cover - numba
     """3×3 binomial smoothing of ``frame`` into ``out`` (float32): ``[1, 2, 1]/4`` along each
     row (edge pixels replicated), then the same along each column, sums in float64. With
@@ -266,7 +266,7 @@ def _smooth_into(frame, tmp, out, mask, bg):  # pragma: no cover - numba
                 out[r, c] = (tmp[bu + c] + 2.0 * tmp[bm + c] + tmp[bd + c]) * 0.25
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux):  # pragma: no cover - numba
     """Append sample (r, c): raw value, detection value, row, column and the difference to
     the next pixel of the row (the previous one at the last column; NaN if none)."""
@@ -288,7 +288,7 @@ def _take(frame, prefilter, r, c, n, raw_buf, det_buf, aux):  # pragma: no cover
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _annulus_sample(
     frame, prefilter, r0, r1, c0, c1, outer, max_samples, raw_buf, det_buf, aux
 ):  # pragma: no cover - numba
@@ -340,7 +340,7 @@ def _annulus_sample(
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _robust(buf, n):  # pragma: no cover - numba
     """(median, 1.4826·MAD, falling back to the std when the MAD is 0) of ``buf[:n]``."""
     s = buf[:n].copy()
@@ -353,7 +353,7 @@ def _robust(buf, n):  # pragma: no cover - numba
     return med, sigma
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _clipped_std(x, n, clip):  # pragma: no cover - numba
     """Std of the finite ``x[:n]`` within ``clip`` robust sigmas of their median (NaN if
     fewer than 2)."""
@@ -381,7 +381,7 @@ def _clipped_std(x, n, clip):  # pragma: no cover - numba
     return math.sqrt(max(acc2 / k - mean * mean, 0.0))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
     """Robust plane ``b0 + sx·(c − cc) + sy·(r − rc)`` through the raw samples into
     ``plane = [b0, sx, sy, rc, cc]``: least squares over the samples within 4 sigma of the
@@ -437,7 +437,7 @@ def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
                     + sv * (sx * sxy - sxx * sy)) / det
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _local_stats(
     frame, prefilter, has_box, r0, r1, c0, c1, gap, width, border, max_samples, raw_buf,
     det_buf, aux, plane,
