@@ -78,10 +78,10 @@ def _measurement(m: Measurement) -> list:
 def outputs() -> dict[str, list]:
     """Every scene's tracker outputs (see the module docstring)."""
     out: dict[str, list] = {}
-    for frames in (_dna_frames, _bead_frames):
+    for scene, frames in (("dna", _dna_frames), ("bead", _bead_frames)):
         tracker: RoiTracker | None = None
         rows = []
-        for name, image, origin, st, pixel_um in frames():
+        for _, image, origin, st, pixel_um in frames():
             if tracker is None:
                 tracker = RoiTracker(st, pixel_um, max_jump_um=None)
             r = tracker.update(image, origin)
@@ -101,7 +101,7 @@ def outputs() -> dict[str, list]:
             f32 = image.astype(np.float32)
             f32[: ny // 3, : nx // 3] = np.nan
             rows.append(_measurement(track_frame_local(f32, loc, pixel_um)))
-        out[name] = rows
+        out[scene] = rows
     return out
 
 

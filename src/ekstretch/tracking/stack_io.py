@@ -220,11 +220,12 @@ def _ome_metadata(xml: str, name: str) -> tuple[float | None, float | None, int 
     else:  # fall back to the plane time stamps
         stamps = []
         for el in pixels:
-            if _local(el.tag) == "Plane" and el.get("DeltaT") is not None:
+            delta = el.get("DeltaT")
+            if _local(el.tag) == "Plane" and delta is not None:
                 u = el.get("DeltaTUnit", "s")
                 if u in _TIME_TO_S and el.get("TheC", "0") == "0" and el.get("TheZ", "0") == "0":
                     try:
-                        t = float(el.get("DeltaT"))
+                        t = float(delta)
                     except ValueError:
                         continue
                     if math.isfinite(t):
