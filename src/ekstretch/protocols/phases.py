@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ekstretch.analysis.stretching import extension_time_s
 from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Feedback, Observation
 from ekstretch.engine.machine import ControlError
@@ -424,8 +425,6 @@ def stretch_row(c: MoleculeContext, m: MoleculeState, outcome: str,
     """The columns every molecule protocol writes for a finished molecule (the stretch
     numbers from its first ``n_stretch`` frames; ``relax_s``: the field-off relaxation
     recorded after the stretch, 0 without one; ``flags`` empty, the protocol fills them)."""
-    from ekstretch.analysis.stretching import extension_time_s
-
     n = m.n_stretch
     t = np.asarray(m.t[:n]) - m.t_stretch_s
     ext = np.asarray(m.extension[:n], dtype=float)
