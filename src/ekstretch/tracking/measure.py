@@ -59,7 +59,7 @@ from ekstretch.tracking.threshold import (
     check_box,
 )
 
-__all__ = ["Measurement", "measure_cluster", "track_frame", "track_frame_local"]
+__all__ = ["Measurement", "measure_cluster", "run_local", "track_frame", "track_frame_local"]
 
 # layout of the kernel result vector
 _N, _CX, _CY, _INT, _R0, _R1, _C0, _C1, _ANG, _LMAJ, _LMIN, _SMAJ, _SMIN, _BG, _XL, _XR = range(16)
@@ -347,7 +347,11 @@ def _to_measurement(
     pixel_um: float,
     threshold: float,
     noise_sigma: float = math.nan,
+    x0: int = 0,
+    y0: int = 0,
 ) -> Measurement:
+    """The result vector as a Measurement; ``x_px``, ``y_px`` and ``bbox`` shifted by
+    ``(x0, y0)``."""
     n, cx, cy, intensity, r0, r1, c0, c1, ang, lmaj, lmin, smaj, smin, bg, xl, xr = res.tolist()
     if n == 0:
         return Measurement.empty(bg, threshold, noise_sigma)
@@ -358,13 +362,13 @@ def _to_measurement(
         True,
         (cx - xs) * pixel_um,
         (cy - ys) * pixel_um,
-        cx,
-        cy,
+        cx + x0 if x0 else cx,
+        cy + y0 if y0 else cy,
         (xr - xl) * pixel_um,
         (r1 - r0 + 1) * pixel_um,
         intensity,
         int(n),
-        (c0, r0, c1 - c0 + 1, r1 - r0 + 1),
+        (c0 + x0, r0 + y0, c1 - c0 + 1, r1 - r0 + 1),
         ang,
         lmaj * pixel_um,
         lmin * pixel_um,
@@ -714,13 +718,30 @@ def track_frame_local(
     ws = workspace_for(frame.shape) if workspace is None else workspace
     if ws.shape != frame.shape:
         raise ValueError(f"workspace is for shape {ws.shape}, frame has shape {frame.shape}")
+    return run_local(frame, xs, ys, sx, sy, pixel_um, thr_in, float(k_sigma), bg_in,
+                     bool(prefilter), has_box, r0, r1, c0, c1, int(gap_px), int(width_px),
+                     int(border_px), half, int(min_density), int(max_start_tries), max_r2, ws)
+
+
+def run_local(
+    frame: np.ndarray, xs: float, ys: float, sx: float, sy: float, pixel_um: float,
+    thr_in: float, k_sigma: float, bg_in: float, prefilter: bool, has_box: bool, r0: int,
+    r1: int, c0: int, c1: int, gap: int, width: int, border: int, half: int, min_density: int,
+    max_tries: int, max_r2: float, ws: ClusterWorkspace, x0: int = 0, y0: int = 0,
+) -> Measurement:
+    """:func:`track_frame_local` on validated input (the live tracker validates its settings
+    once): stagnation ``(xs, ys)`` and start ``(sx, sy)`` in frame px, ``thr_in``/``bg_in``
+    NaN for automatic/estimated, the box as inclusive rows/cols, ``half``/``max_r2`` from
+    :func:`~ekstretch.tracking.cluster.check_cluster_params`, ``ws`` for the frame's shape.
+    ``x_px``, ``y_px`` and ``bbox`` of the result are shifted by the origin ``(x0, y0)`` (the
+    frame's position on the sensor); everything else is in the frame's coordinates."""
     ws.reserve(2 * half + 1)
     buf = _local_buffers_for_thread()
     _track_local(
-        frame, ws.resid_image(), ws.det_image(), bool(prefilter), thr_in, float(k_sigma), bg_in,
-        has_box, r0, r1, c0, c1, int(gap_px), int(width_px), int(border_px), LOCAL_MAX_SAMPLES,
-        buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, int(min_density),
-        int(max_start_tries), max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, ws.det_stamp,
+        frame, ws.resid_image(), ws.det_image(), prefilter, thr_in, k_sigma, bg_in,
+        has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
+        buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, min_density,
+        max_tries, max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, ws.det_stamp,
         buf.res, buf.extra,
     )  # fmt: skip
     thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()
@@ -730,4 +751,4 @@ def track_frame_local(
     if not math.isfinite(bg):
         bg = b0
     res[_BG] = bg  # the plane at the object (the moments were taken relative to the plane)
-    return _to_measurement(res, frame.shape, (xs, ys), pixel_um, thr + bg, sigma)
+    return _to_measurement(res, frame.shape, (xs, ys), pixel_um, thr + bg, sigma, x0, y0)

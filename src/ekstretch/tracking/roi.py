@@ -71,8 +71,14 @@ from ekstretch.tracking.cluster import (
     check_start,
     workspace_for,
 )
-from ekstretch.tracking.measure import Measurement, track_frame_local
-from ekstretch.tracking.threshold import DEFAULT_DETECT_K_SIGMA, DEFAULT_K_SIGMA
+from ekstretch.tracking.measure import Measurement, run_local, track_frame_local
+from ekstretch.tracking.threshold import (
+    DEFAULT_ANNULUS_GAP_PX,
+    DEFAULT_ANNULUS_WIDTH_PX,
+    DEFAULT_BORDER_PX,
+    DEFAULT_DETECT_K_SIGMA,
+    DEFAULT_K_SIGMA,
+)
 
 __all__ = [
     "MIN_HISTORY",
@@ -319,7 +325,12 @@ class RoiTracker:
             raise ValueError(f"pixel_um must be a finite number > 0 (µm), got {pixel_um!r}")
         if max_jump_um is not None and not max_jump_um > 0:
             raise ValueError(f"max_jump_um must be > 0 or None, got {max_jump_um!r}")
-        check_cluster_params(neighborhood, min_density, max_start_tries, max_start_radius_px)
+        self._half, self._max_r2 = check_cluster_params(neighborhood, min_density,
+                                                        max_start_tries, max_start_radius_px)
+        if threshold is not None and math.isnan(float(threshold)):
+            raise ValueError("threshold must be a number (ADU), got NaN")
+        if background is not None and not math.isfinite(float(background)):
+            raise ValueError(f"background must be finite (ADU), got {background!r}")
         if not (isinstance(history_frames, int) and history_frames >= MIN_HISTORY):
             raise ValueError(f"history_frames must be an integer >= {MIN_HISTORY}, got "
                              f"{history_frames!r}")
@@ -337,7 +348,9 @@ class RoiTracker:
         self.prefilter = (threshold is None) if prefilter is None else bool(prefilter)
         if k_sigma is None:
             k_sigma = DEFAULT_DETECT_K_SIGMA if self.prefilter else DEFAULT_K_SIGMA
-        self.k_sigma = k_sigma
+        if not (math.isfinite(k_sigma) and k_sigma >= 0):
+            raise ValueError(f"k_sigma must be a finite number >= 0, got {k_sigma!r}")
+        self.k_sigma = float(k_sigma)
         self.background = background
         self.max_start_tries = max_start_tries
         self.max_start_radius_px = max_start_radius_px
@@ -445,22 +458,22 @@ class RoiTracker:
         of the result in sensor px, and the cluster's flat pixel indices in ``frame``."""
         x0, y0 = origin
         xs, ys = self.stagnation_px
-        if box is not None:
+        if box is None:
+            has_box, r0, r1, c0, c1 = False, 0, 0, 0, 0
+        else:
             bx, by, bw, bh = box
-            box = (bx - x0, by - y0, bw, bh)
-        m = track_frame_local(
-            frame, (xs - x0, ys - y0), self.pixel_um, threshold, self.neighborhood,
-            self.min_density, k_sigma=self.k_sigma, prefilter=self.prefilter, box=box,
-            start_px=(start_px[0] - x0, start_px[1] - y0), background=background,
-            max_start_tries=self.max_start_tries, max_start_radius_px=self.max_start_radius_px,
+            has_box, r0, r1, c0, c1 = True, by - y0, by - y0 + bh - 1, bx - x0, bx - x0 + bw - 1
+        ws = workspace_for(frame.shape)
+        # the settings were validated once, in __init__ (track_frame_local checks them each call)
+        m = run_local(
+            frame, xs - x0, ys - y0, start_px[0] - x0, start_px[1] - y0, self.pixel_um,
+            math.nan if threshold is None else float(threshold), self.k_sigma,
+            math.nan if background is None else float(background), self.prefilter, has_box,
+            r0, r1, c0, c1, DEFAULT_ANNULUS_GAP_PX, DEFAULT_ANNULUS_WIDTH_PX, DEFAULT_BORDER_PX,
+            self._half, int(self.min_density), int(self.max_start_tries), self._max_r2, ws, x0,
+            y0,
         )
-        pixels = workspace_for(frame.shape).out[: m.n_pixels]
-        if m.found:
-            bx, by, bw, bh = m.bbox
-            m = dataclasses.replace(
-                m, x_px=m.x_px + x0, y_px=m.y_px + y0, bbox=(bx + x0, by + y0, bw, bh)
-            )
-        return m, pixels
+        return m, ws.out[: m.n_pixels]
 
     def _consistent(self, m: Measurement, ref: tuple[float, ...], margin: float) -> bool:
         """A recovered cluster must be near the last position, not merged, and hold at least
