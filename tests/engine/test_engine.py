@@ -449,7 +449,7 @@ def test_garbage_is_collected_only_at_the_safe_point_and_gc_restored_after():
         gc.callbacks.remove(on_gc)
         engine_mod.collect_if_due = real
     assert res.stop_reason == "completed" and calls["n"] == 40
-    run_events = events[1:]  # the first is the full collection before the loop
+    run_events = events
     assert len(run_events) >= 30  # the loop did collect (3000 allocations a frame)
     assert not any(during for during, _ in run_events)
     assert gc.isenabled() == was_enabled and gc.get_freeze_count() == 0

@@ -63,7 +63,7 @@ def collections_at_safe_points() -> Iterator[None]:
     """Garbage collection off the control path for the duration of a run.
 
     Everything allocated before the loop (modules, settings, the twin, compiled kernels) is
-    collected once and frozen (``gc.freeze``: no later collection scans it), and automatic
+    frozen (``gc.freeze``: no collection during the run scans it), and automatic
     collection is off, so neither the loop nor a sink thread can start one while a frame is
     being processed: the loop collects at its safe point instead (:func:`collect_if_due`,
     after the voltages are written), by CPython's own thresholds. Nested or concurrent runs
@@ -73,8 +73,7 @@ def collections_at_safe_points() -> Iterator[None]:
     with _gc_lock:
         if _gc_runs == 0:
             _gc_was_enabled = gc.isenabled()
-            gc.collect()
-            gc.freeze()
+            gc.freeze()  # O(1); garbage frozen with the rest is collected after the run
             gc.disable()
         _gc_runs += 1
     try:
