@@ -89,7 +89,10 @@ def collections_at_safe_points() -> Iterator[None]:
 
 def collect_if_due() -> None:
     """The collection CPython would have started by now, if any: when the youngest generation
-    is over its threshold, the oldest generation that is over its own."""
+    is over its threshold, the oldest generation that is over its own (nothing if automatic
+    collection was off before the run)."""
+    if not _gc_was_enabled:  # collection was off before the run: leave it off
+        return
     c0, c1, c2 = gc.get_count()
     t0, t1, t2 = gc.get_threshold()
     if t0 and c0 > t0:
