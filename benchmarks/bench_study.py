@@ -1,16 +1,21 @@
 """A study of 8 trap cells on a local Dask cluster: 2 worker processes against 1, same run.
 
-    python benchmarks/bench_study.py [--cells 8] [--hold 2s] [--out DIR] [--json]
+    python benchmarks/bench_study.py [--cells 8] [--hold 2s] [--repeats 1] [--out DIR] [--json]
 
 The cells are a gain sweep run as a study (:func:`ekstretch.study.run_sweep_study`, what
 ``ekstretch sweep --gains … --workers N`` runs): bead190, asap timing, Vs = 20 V, gains
 1.0, 1.25, … V/µm, hold ``--hold`` each, the twin's exact calibration shared by every cell,
-seed 1. The study runs first with ``--workers 1`` and then with ``--workers 2`` into separate
-folders (each a fresh LocalCluster, whose start-up is counted). Reported: wall time of each,
-the speed-up, and whether every cell's summary is identical between the two (all keys but the
-host's wall-clock ones). Target: speed-up ≥ 1.7 with identical summaries. On a shared,
-loaded machine the speed-up is bounded by the free cores: the load average before and after
-is printed beside it.
+seed 1. Each study runs into its own folder on a fresh LocalCluster, whose start-up is counted.
+
+Order bias: the first study to run pays the numba compile (the cells' on-disk cache) and the
+twin's field solve (``EKSTRETCH_CACHE_DIR``), which made a cold ``workers 1`` look 3.8× slower
+than ``workers 2``. So one untimed warm-up cell runs first (a 1-cell study, its wall printed),
+and every repeat times both studies, alternating the order (repeat 1: 1 then 2 workers,
+repeat 2: 2 then 1, …). Reported: each study's wall, each repeat's speed-up, their median,
+and whether every cell's summary is identical between all the studies (all keys but the
+host's wall-clock ones). Target: speed-up ≥ 1.7 with identical summaries. On a shared, loaded
+machine the speed-up is bounded by the free cores: the load average before and after is
+printed beside it.
 """
 
 from __future__ import annotations
@@ -18,10 +23,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -34,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", type=int, default=8)
     ap.add_argument("--hold", default="2s")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="timed pairs; the order alternates (1→2, 2→1, …)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -41,34 +50,55 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cal = write_truth_calibration(out / "calibration.json", "bead190", seed=1)
     gains = [round(1.0 + 0.25 * i, 4) for i in range(args.cells)]
-    segments = [("asap", g) for g in gains]
     options = {"preset": "bead190", "calibration": str(cal)}
-    res: dict = {"cells": args.cells, "hold": args.hold, "gains_V_per_um": gains,
-                 "cpu_count": os.cpu_count(), "load_before": os.getloadavg()}
-    tables = {}
-    for workers in (1, 2):
+    res: dict[str, Any] = {"cells": args.cells, "hold": args.hold, "gains_V_per_um": gains,
+                           "cpu_count": os.cpu_count(), "load_before": os.getloadavg()}
+
+    def study(folder: Path, segments: list[tuple[str, float]], workers: int
+              ) -> tuple[float, list[Any], int]:
         t0 = time.perf_counter()
-        df, study = run_sweep_study(out / f"workers{workers}", segments, voltage_V=20.0,
-                                    hold=args.hold, options=options, seed=1, workers=workers)
-        res[f"wall_s_workers{workers}"] = time.perf_counter() - t0
-        res[f"failed_workers{workers}"] = study.failed
-        tables[workers] = [strip_wall_clock(json.loads(
-            (out / f"workers{workers}" / "cells" / c / "summary.json").read_text()))
-            for c in df["cell"]]
+        df, st = run_sweep_study(folder, segments, voltage_V=20.0, hold=args.hold,
+                                 options=options, seed=1, workers=workers)
+        wall = time.perf_counter() - t0
+        summaries = [strip_wall_clock(json.loads(
+            (folder / "cells" / c / "summary.json").read_text())) for c in df["cell"]]
+        return wall, summaries, st.failed
+
+    # warm-up: one cell compiles the numba kernels and solves the field (cached on disk)
+    res["warmup_wall_s"], _, _ = study(out / "warmup", [("asap", gains[-1])], 1)
+    runs: list[dict[str, Any]] = []
+    summaries: list[list[Any]] = []
+    for r in range(args.repeats):
+        order = (1, 2) if r % 2 == 0 else (2, 1)
+        walls: dict[int, float] = {}
+        for workers in order:
+            wall, sm, failed = study(out / f"r{r + 1}_workers{workers}",
+                                     [("asap", g) for g in gains], workers)
+            walls[workers] = wall
+            summaries.append(sm)
+            runs.append({"repeat": r + 1, "workers": workers, "wall_s": wall,
+                         "failed": failed})
+        res.setdefault("speedups", []).append(walls[1] / walls[2])
+        res.setdefault("orders", []).append(list(order))
+    res["runs"] = runs
     res["load_after"] = os.getloadavg()
-    res["speedup"] = res["wall_s_workers1"] / res["wall_s_workers2"]
-    res["identical_summaries"] = tables[1] == tables[2]
+    res["speedup_median"] = statistics.median(res["speedups"])
+    res["identical_summaries"] = all(s == summaries[0] for s in summaries)
+    res["failed"] = sum(r["failed"] for r in runs)
     res["out"] = str(out)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
         print(f"{args.cells} trap cells ({args.hold} hold each) on {os.cpu_count()} cores, load "
-              f"{res['load_before'][0]:.1f} → {res['load_after'][0]:.1f}: 1 worker "
-              f"{res['wall_s_workers1']:.1f} s, 2 workers {res['wall_s_workers2']:.1f} s, "
-              f"speed-up ×{res['speedup']:.2f}; identical per-cell summaries: "
-              f"{res['identical_summaries']}; failed cells {res['failed_workers1']}, "
-              f"{res['failed_workers2']}")
-    return 0 if res["identical_summaries"] and not res["failed_workers2"] else 1
+              f"{res['load_before'][0]:.1f} → {res['load_after'][0]:.1f}; warm-up cell "
+              f"{res['warmup_wall_s']:.1f} s")
+        for r in runs:
+            print(f"  repeat {r['repeat']}: {r['workers']} worker(s) {r['wall_s']:.1f} s"
+                  f" (failed {r['failed']})")
+        print(f"speed-up per repeat {', '.join(f'×{s:.2f}' for s in res['speedups'])} "
+              f"(orders {res['orders']}), median ×{res['speedup_median']:.2f}; identical "
+              f"per-cell summaries: {res['identical_summaries']}")
+    return 0 if res["identical_summaries"] and not res["failed"] else 1
 
 
 if __name__ == "__main__":

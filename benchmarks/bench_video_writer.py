@@ -11,9 +11,12 @@ each molecule is written
   as it arrives, then at the molecule's end streamed into ``video.ome.tif`` and the raw file
   removed;
 * ``zarr``: as :class:`ekstretch.data.writer.MoleculeRecording` does now — each frame
-  blosc-zstd-compressed (bit shuffle, the default codec) and written as its own chunk of
-  ``video.ome.zarr`` as it arrives;
-* ``zarr_byteshuffle``: the same with byte shuffle (smaller files, more CPU).
+  blosc-zstd-compressed (the default codec: byte shuffle, one blosc block per frame) and
+  written as its own chunk of ``video.ome.zarr`` as it arrives;
+* ``zarr_bitshuffle``: the previous default (bit shuffle, 256 KiB blocks: faster, larger);
+* ``zarr_shuffle_autoblock``: byte shuffle with blosc's automatic (small) blocks.
+
+``--molecules N`` takes the first N recorded molecules only (memory: all frames are held).
 
 Reported: CPU per frame (``time.process_time``: user + system of this process, so blosc's
 threads and the kernel's write work count) and wall per frame, the median over repeats, the
@@ -78,8 +81,12 @@ def _disk_bytes(path: Path) -> int:
 WRITERS = {
     "tiff": _tiff_writer,
     "zarr": _zarr_writer,
-    "zarr_byteshuffle": lambda folder, frames, px, dt: _zarr_writer(
-        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "shuffle"}),
+    "zarr_bitshuffle": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle",
+                                 "blocksize": 1 << 18}),
+    "zarr_shuffle_autoblock": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "shuffle",
+                                 "blocksize": 0}),
 }
 
 
@@ -87,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--source", required=True, type=Path)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--molecules", type=int, default=None)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     src = args.source
@@ -97,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     mols = pd.read_parquet(src / "molecules.parquet")
     videos: dict[int, np.ndarray] = {}
     for mid in mols["molecule_id"]:
+        if args.molecules is not None and len(videos) >= args.molecules:
+            break
         vp = video_path(src / "molecules" / f"mol_{int(mid):05d}")
         if vp is not None and video_frame_count(vp) > 0:
             videos[int(mid)] = np.asarray(open_video(vp)[:], dtype=np.uint16)

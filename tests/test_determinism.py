@@ -30,6 +30,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from ekstretch.data.writer import frame_files
+
 #: keys whose values are wall-clock times or durations of the host
 WALL_CLOCK_KEYS = frozenset({
     "wall_s", "start_time", "wall_time_iso", "processing_us", "control_path_us", "timestamp",
@@ -195,8 +197,8 @@ def dataset_differences(a: str | Path, b: str | Path) -> list[str]:
 
     files_a, files_b = files(a), files(b)
     out = [f"{p}: only in {a if p in files_a else b}" for p in sorted(files_a ^ files_b)]
-    parts_a = sorted((a / "frames").glob("part-*.parquet"))
-    parts_b = sorted((b / "frames").glob("part-*.parquet"))
+    parts_a = frame_files(a / "frames")
+    parts_b = frame_files(b / "frames")
     if parts_a or parts_b:
         out += frame_record_differences(parts_a, parts_b)
     for rel in sorted(files_a & files_b):

@@ -4,6 +4,7 @@ corrupted (lock, --force, journal first, torn lines)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -14,9 +15,15 @@ import pyarrow.parquet as pq
 import pytest
 import zarr
 
-from ekstretch.data.reader import open_run, read_events
+from ekstretch.data.reader import open_run, read_events, read_frames
 from ekstretch.data.runfolder import RunFolderError, acquire_lock, prepare_new, release_lock
-from ekstretch.data.writer import MOLECULE_COLUMNS, DatasetWriter, repair_log
+from ekstretch.data.writer import (
+    MOLECULE_COLUMNS,
+    DatasetWriter,
+    compact_frames,
+    frame_files,
+    repair_log,
+)
 from ekstretch.engine import documents
 
 
@@ -64,9 +71,10 @@ def _write_run(root):
 def test_a_run_reads_back_with_pandas_pyarrow_and_zarr(tmp_path):
     root = tmp_path / "run"
     images = _write_run(root)
-    # per-frame records: chunks of ≤ chunk_s, integers as integers, units in the schema
-    parts = sorted((root / "frames").glob("part-*.parquet"))
-    assert len(parts) == 3
+    # per-frame records: chunks of ≤ chunk_s compacted into one file when the writer closed,
+    # integers as integers, units in the schema
+    parts = sorted((root / "frames").iterdir())
+    assert [p.name for p in parts] == ["frames-00001-00003.parquet"]
     frames = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
     assert len(frames) == 12 and frames["frame"].tolist() == list(range(12))
     assert frames["frame"].dtype == np.int64 and frames["roi_x0_px"].dtype == np.int64
@@ -162,3 +170,96 @@ def test_a_second_writer_is_refused_with_who_holds_the_folder(tmp_path):
         holder.stdout.close()
     acquire_lock(root)  # the kernel dropped the dead holder's lock
     release_lock(root)
+
+
+def _session(root, frames, chunk_s=0.5, close=True):
+    """One writer session of ``frames`` frame documents (numbers ``frames``)."""
+    w = DatasetWriter(root, pixel_um=0.2, frame_s=0.1, chunk_s=chunk_s)
+    w(_start())
+    for n in frames:
+        w(_frame(n))
+    if close:
+        w.close()
+    else:
+        w._flush_frames()  # what a kill leaves: the chunks written so far, no compaction
+        w._log.close()
+    return w
+
+
+def test_frame_chunks_are_compacted_on_close_and_every_crash_state_reads_the_same(tmp_path):
+    root = tmp_path / "run"
+    root.mkdir()
+    _session(root, range(40), close=False)  # 8 chunks of 5 frames, not compacted (a kill)
+    frames = root / "frames"
+    parts = sorted(frames.glob("part-*.parquet"))
+    assert len(parts) == 8
+    expected = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+    assert expected["frame"].tolist() == list(range(40))
+    saved = tmp_path / "parts"
+    shutil.copytree(frames, saved)
+
+    out = compact_frames(frames)
+    assert out is not None and sorted(p.name for p in frames.iterdir()) == [
+        "frames-00001-00008.parquet"]
+    compacted = read_frames(root)
+    pd.testing.assert_frame_equal(compacted, expected)
+    # zstd, the state strings dictionary-encoded, the units kept
+    col = pq.ParquetFile(out).metadata.row_group(0)
+    names = pq.ParquetFile(out).schema_arrow.names
+    state = col.column(names.index("state"))
+    assert state.compression == "ZSTD" and "RLE_DICTIONARY" in state.encodings
+    assert json.loads(pq.read_schema(out).metadata[b"units"])["x_um"] == "um"
+
+    # a kill after the rename, before every part was removed: both, read once
+    for p in sorted(saved.glob("part-*.parquet"))[3:]:
+        shutil.copy(p, frames / p.name)
+    assert [p.name for p in frame_files(frames)] == ["frames-00001-00008.parquet"]
+    pd.testing.assert_frame_equal(read_frames(root), expected)
+    # a kill while the compacted file was written: parts and a half-written temporary file
+    head = out.read_bytes()[:100]
+    shutil.rmtree(frames)
+    shutil.copytree(saved, frames)
+    (frames / "frames-00001-00008.parquet.tmp").write_bytes(head)
+    pd.testing.assert_frame_equal(read_frames(root), expected)
+    # parts only, after that kill: the next close compacts them and removes the temporary
+    assert compact_frames(frames) is not None
+    assert [p.name for p in frames.iterdir()] == ["frames-00001-00008.parquet"]
+    pd.testing.assert_frame_equal(read_frames(root), expected)
+    # a single chunk compacted but not removed: the same range twice, read once
+    one = tmp_path / "one"
+    one.mkdir()
+    _session(one, range(3), close=False)
+    shutil.copy(one / "frames" / "part-00001.parquet", tmp_path / "p1")
+    compact_frames(one / "frames")
+    shutil.copy(tmp_path / "p1", one / "frames" / "part-00001.parquet")
+    assert [p.name for p in frame_files(one / "frames")] == ["frames-00001-00001.parquet"]
+    assert read_frames(one)["frame"].tolist() == [0, 1, 2]
+
+
+def test_a_resumed_run_appends_after_the_compacted_file_and_is_compacted_into_one(tmp_path):
+    root = tmp_path / "run"
+    root.mkdir()
+    _session(root, range(20))
+    assert [p.name for p in (root / "frames").iterdir()] == ["frames-00001-00004.parquet"]
+    _session(root, range(20, 33), close=False)  # the resumed session, killed
+    assert sorted(p.name for p in (root / "frames").iterdir()) == [
+        "frames-00001-00004.parquet", "part-00005.parquet", "part-00006.parquet",
+        "part-00007.parquet"]
+    assert read_frames(root)["frame"].tolist() == list(range(33))
+    _session(root, range(33, 35))  # resumed again, closed: everything in one file
+    assert [p.name for p in (root / "frames").iterdir()] == ["frames-00001-00008.parquet"]
+    assert read_frames(root)["frame"].tolist() == list(range(35))
+
+
+def test_a_damaged_chunk_is_not_compacted_away(tmp_path):
+    root = tmp_path / "run"
+    root.mkdir()
+    _session(root, range(15), close=False)
+    bad = root / "frames" / "part-00002.parquet"
+    bad.write_bytes(bad.read_bytes()[:50])
+    before = sorted(p.name for p in (root / "frames").iterdir())
+    assert compact_frames(root / "frames") is None
+    assert sorted(p.name for p in (root / "frames").iterdir()) == before
+    notes: list[str] = []
+    assert read_frames(root, notes)["frame"].tolist() == [*range(5), *range(10, 15)]
+    assert "part-00002.parquet" in notes[0]

@@ -32,7 +32,7 @@ def good_run(tmp_path_factory):
     return root
 
 
-FILES = ["run.json", "events.jsonl", "molecules.parquet", "frames/part-00001.parquet",
+FILES = ["run.json", "events.jsonl", "molecules.parquet", "frames/frames-00001-00003.parquet",
          "molecules/mol_00001/trajectory.parquet"]
 
 

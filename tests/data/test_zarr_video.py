@@ -54,7 +54,8 @@ def test_video_reads_back_bit_identical_with_zarr_and_dask_and_has_the_ome_scale
     assert video_scale(path) == {"t_s": 0.02, "y_um": 0.16, "x_um": 0.16}
     codecs = json.loads((path / "0" / "zarr.json").read_text())["codecs"]
     assert codecs[1]["name"] == "blosc" and codecs[1]["configuration"]["cname"] == "zstd"
-    assert codecs[1]["configuration"]["shuffle"] == "bitshuffle"
+    assert codecs[1]["configuration"]["shuffle"] == "shuffle"
+    assert codecs[1]["configuration"]["blocksize"] == 40 * 56 * 2  # one block per frame
     # compressed on disk: Poisson noise of σ ≈ 10 ADU carries ≈ 5 of the 16 bits
     on_disk = sum(p.stat().st_size for p in (path / "0" / "c").rglob("*") if p.is_file())
     assert on_disk < 0.6 * v.nbytes

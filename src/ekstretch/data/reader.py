@@ -18,7 +18,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from ekstretch.data.runfolder import RunFolderError, read_json
-from ekstretch.data.writer import molecule_table
+from ekstretch.data.writer import frame_files, molecule_table
 
 
 def read_events(path: Path) -> tuple[list[dict[str, Any]], int]:
@@ -112,9 +112,10 @@ class RunData:
 
 
 def read_frames(root: Path, notes: list[str] | None = None) -> pd.DataFrame:
-    """All per-frame records of a run (chunks in order). A damaged chunk is left out and
-    named in ``notes`` (its ≤ 0.5 s of records are lost, the rest of the run is not)."""
-    parts = sorted((root / "frames").glob("part-*.parquet"))
+    """All per-frame records of a run (chunks and compacted files in order,
+    :func:`~ekstretch.data.writer.frame_files`). A damaged chunk is left out and named in
+    ``notes`` (its ≤ 0.5 s of records are lost, the rest of the run is not)."""
+    parts = frame_files(root / "frames")
     tables = []
     for p in parts:
         try:

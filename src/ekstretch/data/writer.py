@@ -5,8 +5,12 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
     DIR/run.json              the start document of the first session (+ ``sessions``)
     DIR/events.jsonl          every document but frames, one JSON line each, fsync'd in batches
                               (start/molecule_end/stop at once); a torn last line is repaired
-    DIR/frames/part-NNNNN.parquet   the per-frame records in chunks of ≤ 1 s (written whole,
-                              then renamed: a kill loses at most the chunk being filled)
+    DIR/frames/part-NNNNN.parquet   the per-frame records of a running session in chunks of
+                              ≤ 0.5 s (written whole, then renamed: a kill loses at most the
+                              chunk being filled)
+    DIR/frames/frames-AAAAA-BBBBB.parquet   the chunks A…B compacted into one file when the
+                              session closes (zstd, strings dictionary-encoded); see
+                              :func:`compact_frames` and :func:`frame_files`
     DIR/molecules.parquet     one row per finished molecule (stretch, sort)
     DIR/molecules/mol_NNNNN/  video.ome.zarr (OME-Zarr, one compressed chunk per frame, written
                               as the frames arrive) + trajectory.parquet of each recorded molecule
@@ -77,13 +81,84 @@ def table_with_units(df: pd.DataFrame) -> pa.Table:
     return table.replace_schema_metadata(meta)
 
 
-def write_parquet_atomic(df: pd.DataFrame, path: Path) -> None:
+PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "use_dictionary": True}
+"""How every table of a run folder is written: zstd (≈ 10 % smaller than snappy on the frame
+records, as fast), dictionary-encoded columns (the state and status strings repeat)."""
+
+
+def write_parquet_atomic(df: pd.DataFrame, path: Path, row_group_size: int | None = None
+                         ) -> None:
     """Parquet with units, written to a temporary name, fsync'd, then renamed."""
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table_with_units(df), tmp)
+    pq.write_table(table_with_units(df), tmp, row_group_size=row_group_size,
+                   **PARQUET_OPTIONS)
     with open(tmp, "rb") as fh:
         os.fsync(fh.fileno())
     tmp.replace(path)
+
+
+# ---------------------------------------------------------------- per-frame record files
+def _frame_range(path: Path) -> tuple[int, int] | None:
+    """The chunk numbers a frame-record file holds: ``part-N`` → (N, N), ``frames-A-B`` →
+    (A, B); None for any other name."""
+    parts = path.name.removesuffix(".parquet").split("-")
+    try:
+        if parts[0] == "part" and len(parts) == 2:
+            return int(parts[1]), int(parts[1])
+        if parts[0] == "frames" and len(parts) == 3:
+            return int(parts[1]), int(parts[2])
+    except ValueError:
+        return None
+    return None
+
+
+def frame_files(folder: Path) -> list[Path]:
+    """The frame-record files of ``DIR/frames`` to read, in order.
+
+    A file whose chunks another file also holds is left out (a chunk compacted but not yet
+    removed when the run was killed, or an older compacted file merged into a newer one), so
+    parts only, the compacted file only, and both give the same records."""
+    ranged = [(r, p) for p in folder.glob("*.parquet") if (r := _frame_range(p)) is not None]
+
+    def covered(r: tuple[int, int], p: Path) -> bool:
+        return any(q != p and o[0] <= r[0] and r[1] <= o[1]
+                   and (o != r or (p.name.startswith("part-") and q.name.startswith("frames-")))
+                   for o, q in ranged)
+
+    return [p for r, p in sorted(ranged, key=lambda rp: rp[0]) if not covered(r, p)]
+
+
+def compact_frames(folder: Path) -> Path | None:
+    """Merge every frame-record file of ``folder`` into one ``frames-A-B.parquet``.
+
+    Crash-safe: the merged table is written under a temporary name, fsync'd, renamed and the
+    folder fsync'd before the files it covers are removed; :func:`frame_files` reads any state
+    a kill leaves. Nothing is merged (and nothing removed) when a file cannot be read — its
+    records stay where they are — or when there is one file already. Returns the file."""
+    for tmp in folder.glob("*.tmp"):
+        tmp.unlink()
+    files = frame_files(folder)
+    ranges = [_frame_range(p) for p in files]
+    if len(files) < 2 and not any(p.name.startswith("part-") for p in files):
+        return None
+    try:
+        tables = [pq.read_table(p).to_pandas() for p in files]
+    except Exception:  # noqa: BLE001 - a damaged chunk: keep the chunks as they are
+        return None
+    first = min(r[0] for r in ranges if r is not None)
+    last = max(r[1] for r in ranges if r is not None)
+    out = folder / f"frames-{first:05d}-{last:05d}.parquet"
+    write_parquet_atomic(pd.concat(tables, ignore_index=True), out, row_group_size=1 << 16)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    for p in folder.glob("*.parquet"):
+        r = _frame_range(p)
+        if p != out and r is not None and first <= r[0] and r[1] <= last:
+            p.unlink()
+    return out
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -208,8 +283,8 @@ class DatasetWriter:
         self._t_first = 0.0
         (self.root / "frames").mkdir(parents=True, exist_ok=True)
         (self.root / "molecules").mkdir(exist_ok=True)
-        self._part = 1 + max((int(p.stem.split("-")[1]) for p in
-                              (self.root / "frames").glob("part-*.parquet")), default=0)
+        self._part = 1 + max((r[1] for p in (self.root / "frames").glob("*.parquet")
+                              if (r := _frame_range(p)) is not None), default=0)
         repair_log(self.root / "events.jsonl")
         for video in (self.root / "molecules").glob(f"mol_*/{VIDEO_NAME}"):
             if not (video.parent / "trajectory.parquet").exists():  # cut by a kill
@@ -274,7 +349,7 @@ class DatasetWriter:
         df = _frame_table(self._rows)
         path = self.root / "frames" / f"part-{self._part:05d}.parquet"
         tmp = path.with_name(path.name + ".tmp")
-        pq.write_table(table_with_units(df), tmp)
+        pq.write_table(table_with_units(df), tmp, **PARQUET_OPTIONS)
         tmp.replace(path)
         self._part += 1
         self.frames_written += len(self._rows)
@@ -302,8 +377,9 @@ class DatasetWriter:
             self._rec = None
 
     def close(self) -> None:
-        """Write what is buffered and close the log."""
+        """Write what is buffered, compact the frame records into one file, close the log."""
         self._flush_frames()
+        compact_frames(self.root / "frames")
         if self._rec is not None:
             self._rec.abandon()
             self._rec = None

@@ -3,7 +3,7 @@
 Layout of ``mol_NNNNN/video.ome.zarr``::
 
     zarr.json        the group: OME-NGFF ``multiscales`` (axes t [s], y, x [µm], the scale)
-    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, blosc-zstd + bitshuffle
+    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, blosc-zstd + shuffle
     0/c/T/0/0        one compressed chunk per frame
 
 The writer encodes each chunk with the same Blosc library zarr-python uses and writes it under
@@ -39,12 +39,15 @@ LEGACY_VIDEO_NAME = "video.ome.tif"
 ARRAY = "0"
 """The full-resolution array of the multiscales group."""
 
-CODEC: dict[str, Any] = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle",
-                         "blocksize": 1 << 18}
-"""The lossless codec (zarr's blosc codec configuration): zstd level 1 on bit-shuffled 16-bit
-pixels in 256 KiB blocks. On the twin's stretched-molecule frames (448×448) it gives ≈ 3.9×
-for the CPU of the raw + OME-TIFF writer it replaced; byte shuffle (``"shuffle"``) gives
-≈ 4.7× for ≈ 1.7× that CPU (benchmarks/bench_video_writer.py, docs/benchmarks.md)."""
+CODEC: dict[str, Any] = {"cname": "zstd", "clevel": 1, "shuffle": "shuffle",
+                         "blocksize": "frame"}
+"""The lossless codec (zarr's blosc codec configuration): zstd level 1 on byte-shuffled 16-bit
+pixels, one blosc block per frame (``"frame"``: the chunk's bytes; an int gives a fixed block
+size). On the twin's stretched-molecule frames (448×448, noise of a few ADU) byte shuffle lets
+zstd entropy-code the low bytes: ≈ 0.21 of the raw size, against ≈ 0.255 with bit shuffle
+(which splits each pixel's noise over independent bit planes). With the frame as one block it
+costs ≈ 1.5× bit shuffle's encode time instead of ≈ 3× with blosc's small automatic blocks
+(benchmarks/bench_video_writer.py, docs/benchmarks.md)."""
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE,
             "bitshuffle": Blosc.BITSHUFFLE}
 
@@ -71,6 +74,12 @@ def _json_atomic(path: Path, obj: Any, sync: bool) -> None:
     tmp.replace(path)
 
 
+def _blocksize(shape_yx: tuple[int, int], codec: dict[str, Any]) -> int:
+    """The blosc block size in bytes (``"frame"``: one block per 16-bit frame)."""
+    size = codec.get("blocksize", "frame")
+    return 2 * int(shape_yx[0]) * int(shape_yx[1]) if size == "frame" else int(size)
+
+
 def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any]) -> dict[str, Any]:
     """The array's zarr.json (Zarr v3), with zero frames."""
     h, w = (int(v) for v in shape_yx)
@@ -84,7 +93,7 @@ def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any]) -> dict[st
                    {"name": "blosc", "configuration": {
                        "typesize": 2, "cname": codec["cname"], "clevel": int(codec["clevel"]),
                        "shuffle": codec["shuffle"],
-                       "blocksize": int(codec.get("blocksize", 0))}}],
+                       "blocksize": _blocksize((h, w), codec)}}],
         "attributes": {},
         "zarr_format": 3,
         "node_type": "array",
@@ -123,7 +132,7 @@ class ZarrVideoWriter:
         self._write_shape(0, sync=False)
         self._blosc = Blosc(cname=self.codec["cname"], clevel=int(self.codec["clevel"]),
                             shuffle=_SHUFFLE[self.codec["shuffle"]],
-                            blocksize=int(self.codec.get("blocksize", 0)))
+                            blocksize=_blocksize(self.shape_yx, self.codec))
         self.n_frames = 0
         self._shape_frames = 0
         self.bytes_written = 0
