@@ -165,6 +165,7 @@ def velocity_samples(
         tt = np.array([frame_times_s[int(f)] for f in fr], dtype=np.float64)
         dt = tt[i1] - tt[i0]
     else:
+        assert frame_s is not None  # checked above
         dt = np.full(i0.size, float(frame_s))
     if np.any(~(dt > 0)):
         raise ValueError("frame times must increase with the frame number")

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -161,6 +161,13 @@ def check_control(action: Any, value: Any) -> float | None:
     return v
 
 
+class _Request(Protocol):
+    """The engine's ``request`` (:meth:`ekstretch.engine.engine.RunEngine.request`)."""
+
+    def __call__(self, action: str, value: Any = None, source: str = "request") -> Future:
+        ...
+
+
 class LiveHub:
     """A run's dashboard sink and control client (see the module doc).
 
@@ -180,8 +187,8 @@ class LiveHub:
         self.image_period_s = 1.0 / image_hz
         self.publish_period_s = 1.0 / publish_hz
         self._wall = clock
-        self._publish: Callable[[dict[str, Any]], None] | None = None
-        self._request: Callable[[str, float | None], Future] | None = None
+        self._publish: Callable[[dict[str, Any]], object] | None = None
+        self._request: _Request | None = None
         self._engine: Any = None
         self._limits_from_machine = False
         self._rows: list[tuple[float, ...]] = []
@@ -226,8 +233,9 @@ class LiveHub:
         self._engine = engine
         self._request = engine.request
 
-    def set_publisher(self, publish: Callable[[dict[str, Any]], None] | None) -> None:
-        """Where updates go (set by the server); called on the sink thread, must not block."""
+    def set_publisher(self, publish: Callable[[dict[str, Any]], object] | None) -> None:
+        """Where updates go (set by the server); called on the sink thread, must not block
+        (its return value is ignored)."""
         self._publish = publish
         self._next_publish = 0.0
 
@@ -318,9 +326,9 @@ class LiveHub:
 
     def _keep_image(self, doc: dict[str, Any]) -> None:
         img = np.asarray(doc["image"])
-        roi = tuple(int(doc.get(k) or 0) for k in ("roi_x0_px", "roi_y0_px", "roi_w_px",
-                                                    "roi_h_px"))
-        x0, y0 = roi[0], roi[1]
+        x0, y0, w, h = (int(doc.get(k) or 0) for k in ("roi_x0_px", "roi_y0_px", "roi_w_px",
+                                                        "roi_h_px"))
+        roi = (x0, y0, w, h)
         centroid = bbox = None
         threshold = math.nan
         m = doc.get("measurement")
@@ -333,7 +341,8 @@ class LiveHub:
                 threshold = float(m.threshold)
             elif hasattr(m, "bbox"):  # a search candidate: frame px
                 centroid = (float(m.x_px), float(m.y_px))
-                bbox = tuple(int(v) for v in m.bbox)
+                bx, by, bw, bh = (int(v) for v in m.bbox)
+                bbox = (bx, by, bw, bh)
         st = self.stagnation_px
         self._image_seq += 1
         self._image = ImageSnapshot(

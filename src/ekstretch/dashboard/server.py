@@ -78,6 +78,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
+from starlette.types import Message, Receive, Scope, Send
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from ekstretch.dashboard.hub import ControlError, LiveHub
@@ -342,7 +343,7 @@ class _Guard:
     def __init__(self, app: Any, ctx: _Context) -> None:
         self.app, self.ctx = app, ctx
 
-    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             if scope["type"] == "lifespan":
                 await self.app(scope, receive, send)
@@ -351,7 +352,7 @@ class _Guard:
         ctx.stats["requests"] += 1
         timeout = ctx.write_timeout_s
 
-        async def guarded_send(message: dict) -> None:
+        async def guarded_send(message: Message) -> None:
             if message["type"] == "http.response.start":
                 message["headers"] = list(message.get("headers", [])) + SECURITY_HEADERS
             try:
@@ -476,7 +477,7 @@ class _StreamResponse(Response):
         super().__init__(None)
         self.ctx = ctx
 
-    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         ctx, store = self.ctx, self.ctx.store
         assert store is not None
         if ctx.stats["streams_open"] >= MAX_STREAMS:
@@ -912,7 +913,7 @@ class DashboardServer:
                 base["updates"] = ctx.store.updates
             return base
         rid = next(self._ids)
-        ev, out = threading.Event(), {}
+        ev, out = threading.Event(), dict[str, Any]()
         self._stats_waiters[rid] = (ev, out)
         try:
             with self._ctl_lock:

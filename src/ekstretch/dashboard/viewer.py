@@ -89,7 +89,7 @@ class DatasetViewer:
         df = pd.read_parquet(mp).sort_values("molecule_id")
         rows = []
         for r in df.to_dict("records"):
-            row = {k: _clean(v) for k, v in r.items()}
+            row = {str(k): _clean(v) for k, v in r.items()}
             row["molecule_id"] = int(row["molecule_id"])
             row["has_video"] = video_path(self._folder(row["molecule_id"])) is not None
             rows.append(row)

@@ -20,7 +20,7 @@ Classic TIFF unless the pixel data exceed 3.9 GB (then BigTIFF, which needs a re
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +98,7 @@ def write_ome_tiff(
     tmp = path.with_name(path.name + ".partial")
     count = 0
 
-    def counted() -> Iterable[np.ndarray]:
+    def counted() -> Iterator[np.ndarray]:
         nonlocal count
         for f in frames:
             if f.shape != shape_yx:

@@ -39,6 +39,7 @@ it answers ``ready`` once armed (or ``error: …``).
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import json
 import logging
@@ -250,7 +251,7 @@ class _Watch:
                 self.zeros.append(resolve(PREPARERS[kind])(spec))
             else:
                 fn = resolve(ZEROERS[kind])
-                self.zeros.append(lambda fn=fn, spec=spec: fn(spec))
+                self.zeros.append(functools.partial(fn, spec))
 
     def t(self) -> float:
         return time.perf_counter() - self.t0

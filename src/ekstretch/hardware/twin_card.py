@@ -156,7 +156,7 @@ class TwinCard:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                 start_new_session=True, env=child_env())
         try:
-            line = _read_line(proc.stdout, _READY_TIMEOUT_S)  # type: ignore[arg-type]
+            line = _read_line(proc.stdout, _READY_TIMEOUT_S)
             if line != "ready":
                 raise CardError(f"twin card process did not start (exit {proc.poll()}, "
                                 f"said {line!r})")
@@ -305,9 +305,10 @@ class TwinCard:
         mm = getattr(self, "_mm", None)
         if mm is not None:
             mm.close()
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)
-            self._fd = None
+        fd = getattr(self, "_fd", -1)  # not there when __init__ failed before opening
+        if fd >= 0:
+            os.close(fd)
+            self._fd = -1
 
     @property
     def pid(self) -> int | None:
