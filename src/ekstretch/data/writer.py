@@ -86,12 +86,10 @@ PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "use_dictionary": True
 records, as fast), dictionary-encoded columns (the state and status strings repeat)."""
 
 
-def write_parquet_atomic(df: pd.DataFrame, path: Path, row_group_size: int | None = None
-                         ) -> None:
+def write_parquet_atomic(df: pd.DataFrame, path: Path) -> None:
     """Parquet with units, written to a temporary name, fsync'd, then renamed."""
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table_with_units(df), tmp, row_group_size=row_group_size,
-                   **PARQUET_OPTIONS)
+    pq.write_table(table_with_units(df), tmp, **PARQUET_OPTIONS)
     with open(tmp, "rb") as fh:
         os.fsync(fh.fileno())
     tmp.replace(path)
@@ -142,13 +140,26 @@ def compact_frames(folder: Path) -> Path | None:
     if len(files) < 2 and not any(p.name.startswith("part-") for p in files):
         return None
     try:
-        tables = [pq.read_table(p).to_pandas() for p in files]
+        # one thread, no pre-buffering: ≈ 1 ms of CPU per small chunk (read_table: ≈ 2.5)
+        tables = [pq.ParquetFile(p, pre_buffer=False).read(use_threads=False) for p in files]
     except Exception:  # noqa: BLE001 - a damaged chunk: keep the chunks as they are
         return None
     first = min(r[0] for r in ranges if r is not None)
     last = max(r[1] for r in ranges if r is not None)
     out = folder / f"frames-{first:05d}-{last:05d}.parquet"
-    write_parquet_atomic(pd.concat(tables, ignore_index=True), out, row_group_size=1 << 16)
+    units: dict[str, str] = {}
+    for t in tables:
+        units.update(json.loads((t.schema.metadata or {}).get(b"units", b"{}")))
+    same = all(t.schema.equals(tables[0].schema, check_metadata=False) for t in tables)
+    meta = dict(tables[0].schema.metadata or {}) if same else {}  # pandas' only if it fits all
+    meta[b"units"] = json.dumps(units).encode()
+    table = pa.concat_tables([t.replace_schema_metadata(None) for t in tables],
+                             promote_options="permissive").replace_schema_metadata(meta)
+    tmp = out.with_name(out.name + ".tmp")
+    pq.write_table(table, tmp, row_group_size=1 << 16, **PARQUET_OPTIONS)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    tmp.replace(out)
     fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -377,9 +388,9 @@ class DatasetWriter:
             self._rec = None
 
     def close(self) -> None:
-        """Write what is buffered, compact the frame records into one file, close the log."""
+        """Write what is buffered, close the log, compact the frame records into one file
+        (last: if it fails, the chunks stay and read the same)."""
         self._flush_frames()
-        compact_frames(self.root / "frames")
         if self._rec is not None:
             self._rec.abandon()
             self._rec = None
@@ -387,6 +398,7 @@ class DatasetWriter:
             self._log.flush()
             os.fsync(self._log.fileno())
             self._log.close()
+        compact_frames(self.root / "frames")
 
 
 _FRAME_SKIP = frozenset({"doc", "schema_version", "seq", "image", "measurement", "recording",
