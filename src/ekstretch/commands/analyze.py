@@ -265,23 +265,41 @@ def _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conf
               help="HTML file to write [default: DIR/report.html, or TABLE.report.html].")
 def report(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
            conformation_fraction, out_file) -> None:
-    """Write one self-contained HTML report (figures embedded) reproducing the paper's
-    figures for what the run holds: trap (Fig. 3), gain sweep (Fig. 4), stretching (Fig. 5),
-    sorting (Fig. 6)."""
-    from ekstretch.analysis.report import build_report
+    """Write one HTML report (figures embedded; every figure also as PNG and SVG in
+    report_figures/ beside it): the run's conditions first, then the paper's figures for what
+    the run holds — trap (Fig. 3), gain sweep (Fig. 4), stretching (Fig. 5), sorting (Fig. 6),
+    calibration — and the twin's ground truth in its own section."""
+    from ekstretch.analysis.report import build_report, figures_dir_for
 
     t0 = time.perf_counter()
-    ds, summary = _load_and_analyze(path, exposure_ms, frame_ms, radius_um, latency_ms, nperseg,
-                                    no_conformations, conformation_fraction, progress=True)
     p = Path(path)
     out = Path(out_file) if out_file else (p / "report.html" if p.is_dir()
                                            else p.with_name(p.name + ".report.html"))
-    text = build_report(ds, summary)
+    if p.is_dir() and _run_kind(p) == "calibrate":
+        from ekstretch.analysis.report_calibrate import build_calibrate_report
+
+        try:
+            rep = build_calibrate_report(p, figures_dir_for(out))
+        except ValueError as exc:
+            raise click.ClickException(f"{path}: cannot report: {exc}") from None
+        kind = "calibrate"
+    else:
+        ds, summary = _load_and_analyze(path, exposure_ms, frame_ms, radius_um, latency_ms,
+                                        nperseg, no_conformations, conformation_fraction,
+                                        progress=True)
+        rep = build_report(ds, summary, figures_dir_for(out), nperseg=nperseg)
+        kind = ds.kind
     try:
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(out)
+        rep.write(out)
     except OSError as exc:
         raise click.ClickException(f"cannot write {out}: {exc}") from None
-    click.echo(f"wrote {out} ({len(text) / 1e6:.2f} MB, {ds.kind}, "
+    click.echo(f"wrote {out} ({len(rep.html) / 1e6:.2f} MB, {kind}, {len(rep.figures)} "
+               f"figures as PNG + SVG in {out.parent / rep.figures_dir}/, "
                f"{time.perf_counter() - t0:.1f} s)")
+
+
+def _run_kind(p: Path) -> str | None:
+    try:
+        return json.loads((p / "run.json").read_text()).get("run_kind")
+    except (OSError, ValueError, AttributeError):
+        return None
