@@ -145,7 +145,7 @@ def conditions(meta: dict[str, Any], summary: dict[str, Any] | None) -> list[Con
         summ("strain_rate_per_s", "strain rate ε̇ at the stretching voltage (calibrated "
              "ε̇ per volt × Vs), 1/s", strain)
     tau = _num(obj.get("relaxation_time_s"))
-    if tau:
+    if tau and kind != "sort":  # a sort mixture has one τ per preset
         add("settings.object.relaxation_time_s", tau, "longest relaxation time τ of the "
             "object (its settings), s", "run.json")
         add("settings.object.contour_length_um", obj.get("contour_length_um"),

@@ -163,25 +163,30 @@ def _analyze_table(path: str, exposure_ms: float | None, frame_ms: float | None,
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Several run folders: write the combined tables here (runs.parquet, "
                    "molecules.parquet).")
+@click.option("--report", "report_file", type=click.Path(dir_okay=False), default=None,
+              help="Several run folders: write the combined HTML report here [default: "
+                   "OUT/report.html with --out].")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Several run folders: analyse them on a local Dask cluster of N processes.")
 @click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
               help="Several run folders: analyse them on an existing Dask cluster.")
 def analyze(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
-            conformation_fraction, temperature_K, as_json, out_dir, workers, scheduler) -> None:
+            conformation_fraction, temperature_K, as_json, out_dir, report_file, workers,
+            scheduler) -> None:
     """Analyse a run folder (trap, sweep, stretch) or a trajectory table (CSV/TSV/Parquet with
     t_s, x_um[, y_um], or one column of x_um with --frame-ms): positional RMS, stiffness
     (equipartition and from the PSD fit, with the motion-blur correction), corner frequency,
     diffusion coefficient, confinement estimate; gain-sweep spectra, γ_eff fit and
     instability gain; extension times and conformations.
 
-    Several run folders (or --out/--workers/--scheduler) are a batch: one row per run and one
-    per recorded molecule of every run, as Dask tasks with --workers/--scheduler (the same
-    numbers as one after another)."""
-    if len(paths) > 1 or out_dir or workers or scheduler:
+    Several run folders (or --out/--workers/--scheduler/--report) are a batch: one row per run
+    and one per recorded molecule of every run, as Dask tasks with --workers/--scheduler (the
+    same numbers as one after another), and a combined HTML report (OUT/report.html with
+    --out, or --report FILE)."""
+    if len(paths) > 1 or out_dir or workers or scheduler or report_file:
         return _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg,
                       no_conformations, conformation_fraction, as_json, out_dir, workers,
-                      scheduler)
+                      scheduler, report_file)
     path = paths[0]
     if Path(path).is_file():
         from ekstretch.analysis.theory import DEFAULT_TEMPERATURE_K
@@ -207,7 +212,8 @@ def analyze(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_con
 
 
 def _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conformations,
-           conformation_fraction, as_json, out_dir, workers, scheduler) -> None:
+           conformation_fraction, as_json, out_dir, workers, scheduler,
+           report_file=None) -> None:
     """``ekstretch analyze DIR DIR …``: the combined tables of many run folders."""
     from ekstretch.batch import batch_analyze
 
@@ -242,6 +248,16 @@ def _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conf
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         write_parquet_atomic(runs, Path(out_dir) / "runs.parquet")
         write_parquet_atomic(mols, Path(out_dir) / "molecules.parquet")
+    report_path = Path(report_file) if report_file else (Path(out_dir) / "report.html"
+                                                         if out_dir else None)
+    if report_path is not None:
+        from ekstretch.analysis.report import figures_dir_for
+        from ekstretch.analysis.report_batch import build_batch_report
+
+        try:
+            build_batch_report(runs, mols, figures_dir_for(report_path)).write(report_path)
+        except OSError as exc:
+            raise click.ClickException(f"cannot write {report_path}: {exc}") from None
     if as_json:
         for row in runs.to_dict("records"):
             click.echo(json.dumps({k: (None if isinstance(v, float) and v != v else v)
@@ -250,7 +266,8 @@ def _batch(paths, exposure_ms, frame_ms, radius_um, latency_ms, nperseg, no_conf
         cols = [c for c in ("path", "kind", "error") if c in runs.columns]
         click.echo(runs[cols].to_string(index=False))
         click.echo(f"{len(runs)} runs, {len(mols)} molecules"
-                   + (f"; wrote {out_dir}/runs.parquet and molecules.parquet" if out_dir else ""))
+                   + (f"; wrote {out_dir}/runs.parquet and molecules.parquet" if out_dir else "")
+                   + (f"; report {report_path}" if report_path else ""))
     bad = runs[runs["error"].notna()] if "error" in runs.columns else runs.iloc[:0]
     for r in bad.to_dict("records"):
         click.echo(f"{r['path']}: {r['error']}", err=True)
