@@ -227,11 +227,14 @@ class _Checker(HTMLParser):
 
 
 def check_html(text: str, sections: set[str], figure_ids: set[str]) -> None:
-    """Well-formed, self-contained (no http(s)/external src), expected sections and figures,
-    every image a decodable PNG."""
+    """Well-formed, self-contained (no http(s) reference; images embedded; links only to the
+    figure files beside it or within the page), expected sections and figures, every image a
+    decodable PNG, the conditions section first."""
     assert text.startswith("<!DOCTYPE html>")
     assert not re.search(r"https?://", text)
-    assert not re.search(r"""(src|href)=["'](?!data:)""", text)
+    assert not re.search(r"""src=["'](?!data:)""", text)
+    assert not re.search(r"""href=["'](?![\w.]+_figures/[\w.-]+\.(png|svg)["']|#)""", text)
+    assert re.search(r'<section id="(\w+)"', text).group(1) == "conditions"
     c = _Checker()
     c.feed(text)
     assert not c.errors and not c.stack
@@ -245,16 +248,19 @@ def check_html(text: str, sections: set[str], figure_ids: set[str]) -> None:
 
 def test_report_trap(tmp_path: Path) -> None:
     ds = load_dataset(write_trap_run(tmp_path / "t", n_hold=800))
-    text = build_report(ds, analyze(ds))
-    check_html(text, {"summary", "trap", "numbers"},
-               {"fig-trap-trajectories", "fig-trap-histograms"})
+    rep = build_report(ds, analyze(ds))
+    text = rep.html
+    check_html(text, {"conditions", "summary", "trap", "truth", "numbers"},
+               {"fig-trap-trajectories", "fig-trap-xy", "fig-trap-histograms", "fig-trap-psd"})
     assert "stiffness_x_blur_corrected_nN_per_m" in text
+    assert {f.fig_id for f in rep.figures} == {"fig-trap-trajectories", "fig-trap-xy",
+                                                "fig-trap-histograms", "fig-trap-psd"}
 
 
 def test_report_sweep(tmp_path: Path) -> None:
     ds = load_dataset(write_sweep_run(tmp_path / "sw", _ar2_sweep([2.0, 6.0, 10.0], n=3000),
                                       frame_s=0.037))
-    text = build_report(ds, analyze(ds))
+    text = build_report(ds, analyze(ds)).html
     check_html(text, {"summary", "sweep-asap"},
                {"fig-asap-sweep-rms", "fig-asap-sweep-psd", "fig-asap-sweep-gamma"})
     assert "instability_gain_V_per_um" in text
@@ -263,10 +269,11 @@ def test_report_sweep(tmp_path: Path) -> None:
 def test_report_stretch_and_sort(tmp_path: Path) -> None:
     extra = {1: {"class": "long", "side": "right"}, 2: {"class": "short", "side": "left"}}
     ds = load_dataset(write_stretch_run(tmp_path / "st", [0.5, 1.0], extra_columns=extra))
-    text = build_report(ds, analyze(ds, progress=False))
+    text = build_report(ds, analyze(ds, progress=False)).html
     check_html(text, {"summary", "stretch", "sort"},
                {"fig-stretch-series", "fig-stretch-aligned", "fig-extension-time",
-                "fig-conformation-examples", "fig-conformation-snapshots", "fig-sort"})
+                "fig-conformation-examples", "fig-conformation-snapshots", "fig-sort",
+                "fig-conformation-counts"})
 
 
 # --- CLI -------------------------------------------------------------------------------------

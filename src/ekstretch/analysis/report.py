@@ -146,7 +146,7 @@ class Report:
         HTML (atomically: a temporary file renamed). Returns the HTML path."""
         out = Path(out_html)
         fdir = out.parent / self.figures_dir
-        fdir.mkdir(parents=True, exist_ok=True)
+        fdir.mkdir(exist_ok=True)  # the HTML's folder must exist: no folders made up
         for f in self.figures:
             (fdir / f"{f.fig_id}.png").write_bytes(f.png)
             if f.svg:
