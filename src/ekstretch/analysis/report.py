@@ -526,16 +526,10 @@ def _learned_conformations(ds: StretchDataset, page: Page) -> str:
 
 
 def _frames_of(ds: StretchDataset) -> Any:
-    """All frame records of the run (``frames/``; an empty frame if unreadable)."""
-    import pandas as pd
+    """All frame records of the run (``frames/``; a damaged chunk is left out)."""
+    from ekstretch.data.reader import read_frames
 
-    from ekstretch.data.reader import open_run
-    from ekstretch.data.runfolder import RunFolderError
-
-    try:
-        return open_run(ds.path).frames
-    except (RunFolderError, OSError, ValueError):
-        return pd.DataFrame()
+    return read_frames(Path(ds.path), notes=[])
 
 
 def relaxation_curves(frames: Any) -> list[tuple[str, np.ndarray, np.ndarray]]:
