@@ -22,6 +22,7 @@ SWEEP_FIGS = {"fig-asap-sweep-rms", "fig-asap-sweep-psd", "fig-asap-sweep-gamma"
 STRETCH_FIGS = {"fig-stretch-series", "fig-stretch-aligned", "fig-stretch-strain",
                 "fig-stretch-wi", "fig-extension-time", "fig-conformation-counts"}
 SORT_FIGS = {"fig-sort", "fig-sort-relaxation", "fig-stretch-aligned", "fig-extension-time"}
+NARROW = {"fig-calibration-streak"}
 CALIBRATE_FIGS = {"fig-calibration-streak", "fig-calibration-steps",
                   "fig-calibration-convergence"}
 
@@ -92,7 +93,8 @@ def check_in_browser(page, html_path: Path, figure_ids: set[str]) -> dict:
     for fid in figure_ids & set(info["images"]):
         complete, w, h, shown_w = info["images"][fid]
         assert complete and w > 0 and h > 0, (fid, info["images"][fid])
-        assert shown_w > 0.9 * info["bodyWidth"] - 100, (fid, shown_w)  # full width
+        wide = 0.55 if fid in NARROW else 0.9  # full width; a square image at 60 %
+        assert shown_w > wide * info["bodyWidth"] - 100, (fid, shown_w)
     # every figure also as PNG and SVG beside the HTML, linked under it
     fig_dir = html_path.parent / "report_figures"
     for fid in info["images"]:

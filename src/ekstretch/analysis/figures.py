@@ -314,7 +314,7 @@ def conformation_snapshots(
     band_px = max(int(round(band_um / pixel_um)), 8)
     n_rows = max(len(rows), 1)
     n_cols = max((len(s) for _, s in rows), default=1) or 1
-    fig = _fig(max(2.4 * n_cols, FULL_WIDTH_IN), 1.4 * n_rows + 0.3)
+    fig = _fig(max(2.4 * n_cols, FULL_WIDTH_IN), 0.9 * n_rows + 0.3)
     axes = fig.subplots(n_rows, n_cols, squeeze=False)
     for ax in axes.ravel():
         ax.set_axis_off()
@@ -484,7 +484,8 @@ def extension_vs_wi(points: Sequence[tuple[str, float, float]],
     ax.set_xlabel("Weissenberg number Wi = ε̇·τ")
     ax.set_ylabel("final extension (µm)")
     ax.set_xlim(left=0)
-    ax.set_ylim(bottom=0)
+    top = max([e for _, _, e in points] + [contour_um or 0.0, 1.0])
+    ax.set_ylim(0, 1.08 * top)
     if points:
         ax.legend(fontsize=7, frameon=False, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig

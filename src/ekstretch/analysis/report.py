@@ -75,7 +75,7 @@ table{border-collapse:collapse;font-size:.85em;margin:.5em 0}
 td,th{border:1px solid #ddd;padding:.2em .6em;text-align:right}
 th{background:#f4f4f4}td.k,td.t{text-align:left}td.k{font-family:monospace}
 figure{display:block;margin:1em 0;width:100%}
-figure img{display:block;width:100%;height:auto}
+figure img{display:block;width:100%;height:auto}figure.narrow img{width:60%}
 figcaption{font-size:.85em;color:#444}figcaption .files{color:#777;white-space:nowrap}
 .note{color:#555;font-size:.85em}.failed{color:#b00}
 section.truth{background:#fff8e6;border:1px solid #e8d9a8;padding:0 1em 1em}
@@ -107,7 +107,8 @@ class Page:
     figures: list[ReportFigure] = field(default_factory=list)
     svg: bool = True
 
-    def figure(self, fig: Any, caption: str, fig_id: str) -> str:
+    def figure(self, fig: Any, caption: str, fig_id: str, narrow: bool = False) -> str:
+        """The HTML of one figure (``narrow``: an image shown at 60 % of the page width)."""
         png = figures.to_png(fig)
         svg = figures.to_svg(fig) if self.svg else b""
         self.figures.append(ReportFigure(fig_id, caption, png, svg))
@@ -116,7 +117,8 @@ class Page:
         base = f"{html.escape(self.figures_dir)}/{fid}"
         files = (f' <span class="files">[<a href="{base}.png">PNG</a> · '
                  f'<a href="{base}.svg">SVG</a>]</span>') if self.svg else ""
-        return (f'<figure id="{fid}"><img alt="{fid}" src="data:image/png;base64,{data}">'
+        cls = ' class="narrow"' if narrow else ""
+        return (f'<figure id="{fid}"{cls}><img alt="{fid}" src="data:image/png;base64,{data}">'
                 f"<figcaption>{html.escape(caption)}{files}</figcaption></figure>")
 
     def files_section(self) -> tuple[str, str, str]:
@@ -469,9 +471,10 @@ def _snapshot_times(m: MoleculeAnalysis) -> list[float]:
 
 
 
-def _learned_conformations(ds: StretchDataset, page: Page) -> str:
+def _learned_conformations(ds: StretchDataset, page: Page | None = None) -> str:
     """Labels of ``ekstretch classify`` (DIR/conformations.parquet): counts and extension time
     per class, example trajectories per class, and the unsupervised view of the dynamics."""
+    page = page or Page()
     path = Path(ds.path) / "conformations.parquet"
     if not path.exists():
         return ""
@@ -618,7 +621,7 @@ def _stretch_sections(ds: StretchDataset, s: StretchSummary, page: Page,
                                 "Final extension vs Weissenberg number Wi = ε̇·τ (ε̇ from the "
                                 "recorded Vs of each molecule's stretch; τ = "
                                 f"{tau:.3g} s, the object's relaxation time); one strain rate "
-                                "per run: `ekstretch analyze RUN RUN …` compares several.",
+                                "per run: ekstretch analyze RUN RUN … compares several.",
                                 "fig-stretch-wi"))
     else:
         figs.append('<p class="note" id="fig-stretch-wi">Extension vs Wi: not defined (no '

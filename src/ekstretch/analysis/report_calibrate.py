@@ -81,7 +81,7 @@ def build_calibrate_report(path: str | Path, figures_dir: str = "report_figures"
                                      "point"),
             "Streak image of the sample in the flow (its region of the sensor) with the "
             "calibrated stagnation point (+, ±σ ellipse); scale bar in µm.",
-            "fig-calibration-streak"))
+            "fig-calibration-streak", narrow=True))
     else:
         figs.append('<p class="note" id="fig-calibration-streak">No streak image in this run '
                     "(tracer velocimetry or an older run).</p>")

@@ -123,9 +123,17 @@ def conditions(meta: dict[str, Any], summary: dict[str, Any] | None) -> list[Con
         sort = plan.get("sort") or {}
         add("plan.sort.relax_s", sort.get("relax_s"), "field-off relaxation after the "
             "decision, s", "run.json")
+    inst = plan.get("instrument_plan") or {}  # a calibration's own protocol settings
+    if kind == "calibrate":
+        add("plan.instrument_plan.step_V", inst.get("step_V"), "open-loop step d of "
+            "V1 = Vs ± d, V", "run.json")
+        add("plan.instrument_plan.streak_s", inst.get("streak_s"), "streak (long exposure) "
+            "length, s", "run.json")
+        add("plan.max_duration_s", plan.get("max_duration_s"), "give up after, s", "run.json")
     if kind != "sweep":
-        summ("gain_V_per_um", "proportional gain, V/µm", plan.get("gain_V_per_um",
-                                                                  control.get("gain_V_per_um")))
+        summ("gain_V_per_um", "proportional gain, V/µm",
+             inst.get("gain_V_per_um", plan.get("gain_V_per_um",
+                                                control.get("gain_V_per_um"))))
     summ("controller", "feedback law", plan.get("controller", control.get("controller")))
     summ("timing", "loop timing (asap: act right after tracking; frame: one-frame latency)",
          plan.get("timing", control.get("timing")))
