@@ -110,9 +110,10 @@ def dumbbell_image(ext_um: float, shape: tuple[int, int], blob: float, rng) -> n
 
 def write_stretch_run(root: Path, taus: list[float], final_um: float = 30.0,
                       shape: tuple[int, int] = (48, 256), n_frames: int = 80,
-                      extra_columns: dict | None = None) -> Path:
+                      extra_columns: dict | None = None, relax_frames: int = 0) -> Path:
     """A stretch run written with the real dataset writer: exponential stretching
-    ``final × (1 − e^{−t/τ})`` (t from field-on), dumbbell images."""
+    ``final × (1 − e^{−t/τ})`` (t from field-on), dumbbell images; then ``relax_frames``
+    recorded with the field off (state ``relax``, the extension decaying as e^{−t/τ})."""
     rng = np.random.default_rng(2)
     settings = {"timing": {"frame_s": 0.05, "exposure_s": 0.05}}
     w = _open(root, "stretch", settings, {"duration_s": 60.0},
@@ -129,6 +130,14 @@ def write_stretch_run(root: Path, taus: list[float], final_um: float = 30.0,
                                                                 rng=rng))
             d["extension_um"] = ext[k]
             d["V1_V"] = d["V2_V"] = 50.0
+            w(d)
+        for k in range(relax_frames):
+            t_k = t_on + t_rel[-1] + 0.05 * (k + 1)
+            e_k = max(ext[-1] * np.exp(-0.05 * (k + 1) / tau), 1.0)
+            d = _frame_doc(t_k, 1000 * i + n_frames + k, 0.0, 0.0, "relax", molecule_id=i,
+                           recording=True, image=dumbbell_image(e_k, shape, blob=8.0, rng=rng))
+            d["extension_um"] = e_k
+            d["V1_V"] = d["V2_V"] = 0.0
             w(d)
         row = {"molecule_id": i, "t_start_s": t_on, "t_end_s": t_on + t_rel[-1],
                "max_extension_um": float(ext.max()), "extension_time_s": np.nan,

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_datasets import write_trap_run
+from test_datasets import write_stretch_run, write_trap_run
 
 from ekstretch.analysis import figures
 from ekstretch.analysis.datasets import load_dataset
@@ -144,3 +144,23 @@ def test_sort_legend_is_beside_the_axes() -> None:
     r = canvas.get_renderer()
     leg = ax.get_legend().get_window_extent(r)
     assert leg.x0 >= ax.get_window_extent(r).x1
+
+
+def test_stretch_report_plots_the_recorded_relaxation(tmp_path: Path) -> None:
+    """Frames recorded with the field off after the stretch (state relax) are plotted as the
+    relaxation, and are not part of the stretching statistics: the final extension and the
+    extension time equal those of the same run without them."""
+    taus = [0.5, 1.0]
+    with_relax = load_dataset(write_stretch_run(tmp_path / "r", taus, relax_frames=40))
+    without = load_dataset(write_stretch_run(tmp_path / "n", taus))
+    a, b = analyze(with_relax, classify=False), analyze(without, classify=False)
+    for m, n in zip(a.molecules, b.molecules, strict=True):
+        assert m.final_extension_um == pytest.approx(n.final_extension_um)
+        assert m.extension_time_s == pytest.approx(n.extension_time_s)
+        assert m.t_s.size == n.t_s.size
+    text = build_report(with_relax, a, svg=False).html
+    assert '<figure id="fig-stretch-relaxation">' in text
+    assert "not recorded" not in text[text.index('id="stretch"'):text.index('id="summary"')]
+    text = build_report(without, b, svg=False).html
+    assert '<p class="note" id="fig-stretch-relaxation">Relaxation after field-off: not ' \
+        "recorded" in text

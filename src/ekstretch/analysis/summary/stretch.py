@@ -379,9 +379,18 @@ def _seed_function(ds: StretchDataset, traj: Any) -> Any:
     return seed
 
 
+AFTER_STRETCH_STATES = ("relax", "move", "release")
+"""States recorded after the stretch (the relaxation with the field off, a sort's move): not
+part of the stretching trajectory the extension statistics are about."""
+
+
 def _analyze_loaded(ds: StretchDataset, m: MoleculeData, conformation_fraction: float,
                     classify: bool) -> MoleculeAnalysis:
     traj = m.trajectory.sort_values("t_s")
+    if "state" in traj.columns:  # the frames up to the end of the stretch (a prefix: the
+        after = np.flatnonzero(traj["state"].isin(AFTER_STRETCH_STATES).to_numpy())
+        if after.size:  # video frame k stays the trajectory's row k)
+            traj = traj.iloc[: int(after[0])]
     t_abs = traj["t_s"].to_numpy(float)
     t_on = m.row.get("t_start_s")
     if t_on is None or not math.isfinite(float(t_on)):
