@@ -41,7 +41,7 @@ def twin_runs(tmp_path_factory):
                   "--timing", "asap", "--duration", "3", "--seed", "1", "--calibration",
                   str(cals["bead190"])],
         "stretch": ["stretch", "--object", "t4", "--duration", "40", "--equilibrate", "2",
-                    "--seed", "1", "--calibration", str(cals["t4"])],
+                    "--relax", "2s", "--seed", "1", "--calibration", str(cals["t4"])],
         "sort": ["sort", "--duration", "40", "--seed", "1", "--calibration",
                  str(cals["lambda"])],
         "calibrate": ["calibrate", "--object", "bead190", "--seed", "1", "--streak", "2s"],
@@ -153,10 +153,9 @@ def test_stretch_report_in_chromium(twin_runs, page):
     assert summary["strain_rate_per_s"] == pytest.approx(rate)
     assert summary["weissenberg_number"] == pytest.approx(
         rate * meta["settings"]["object"]["relaxation_time_s"])
-    # relaxation: a figure when the run recorded frames in state relax, else "not recorded"
-    relax = page.inner_text("#stretch")
-    assert "fig-stretch-relaxation" in info["ids"]
-    assert ("not recorded" in relax) != ("fig-stretch-relaxation" in info["images"])
+    # --relax 2s: the relaxation after field-off is recorded and plotted
+    assert "fig-stretch-relaxation" in info["images"]
+    assert "not recorded" not in page.inner_text("#stretch")
     assert "true_broken" in info["truthText"] or "broken_true_count" in info["truthText"]
     assert "broken_true_count" not in page.inner_text("#summary")
 

@@ -3,7 +3,7 @@
 Common keys (every kind): ``run_kind``, ``object``, ``seed``, ``backend``, ``software_version``,
 ``stop_reason``, ``error``, ``frames``, ``dropped_frames``, ``overruns``, ``camera_rearms``,
 ``paused_s``, ``control_path_median_ms``, ``control_path_p999_ms``, ``control_path_max_ms``,
-``wall_s``, ``sessions``.
+``wall_s``, ``sessions``, ``controller``.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ def common_fields(run: RunData) -> dict[str, Any]:
         "sessions": int(m.get("sessions", 1)),
         "frame_time_s": (s.get("timing") or {}).get("frame_s"),
         "exposure_s": (s.get("timing") or {}).get("exposure_s"),
+        "controller": (m.get("plan") or {}).get("controller",
+                                                (s.get("control") or {}).get("controller")),
     }
     if stops:
         last = stops[-1]

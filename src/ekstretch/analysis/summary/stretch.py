@@ -472,6 +472,16 @@ def stretch_summary_fields(run: RunData, elapsed_s: float | None = None) -> dict
         relax_s=_f(plan.get("relax_s", (plan.get("sort") or {}).get("relax_s"))),
         duration_s=_f(plan.get("duration_s")),
     )
+    # the flow while stretching: ε̇ = calibrated strain rate per volt × Vs; Wi = ε̇·τ with the
+    # object's longest relaxation time τ (its settings; None for beads and for a sort
+    # mixture, which has one τ per preset)
+    cal = run.meta.get("calibration") or {}
+    strain = _f(float(cal.get("strain_rate_per_s_per_V", math.nan))
+                * float(plan.get("stretch_V", math.nan)))
+    tau = _f((run.settings.get("object") or {}).get("relaxation_time_s"))
+    out.update(strain_rate_per_s=strain,
+               weissenberg_number=strain * tau if strain is not None and tau
+               and run.run_kind == "stretch" else None)
     out.update(time_in_state(run, n))
     if "true_broken" in df.columns and n:
         out.update(_flag_scores(done))
