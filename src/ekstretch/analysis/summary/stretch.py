@@ -379,9 +379,18 @@ def _seed_function(ds: StretchDataset, traj: Any) -> Any:
     return seed
 
 
+AFTER_STRETCH_STATES = ("relax", "move", "release")
+"""States recorded after the stretch (the relaxation with the field off, a sort's move): not
+part of the stretching trajectory the extension statistics are about."""
+
+
 def _analyze_loaded(ds: StretchDataset, m: MoleculeData, conformation_fraction: float,
                     classify: bool) -> MoleculeAnalysis:
     traj = m.trajectory.sort_values("t_s")
+    if "state" in traj.columns:  # the frames up to the end of the stretch (a prefix: the
+        after = np.flatnonzero(traj["state"].isin(AFTER_STRETCH_STATES).to_numpy())
+        if after.size:  # video frame k stays the trajectory's row k)
+            traj = traj.iloc[: int(after[0])]
     t_abs = traj["t_s"].to_numpy(float)
     t_on = m.row.get("t_start_s")
     if t_on is None or not math.isfinite(float(t_on)):
@@ -463,6 +472,16 @@ def stretch_summary_fields(run: RunData, elapsed_s: float | None = None) -> dict
         relax_s=_f(plan.get("relax_s", (plan.get("sort") or {}).get("relax_s"))),
         duration_s=_f(plan.get("duration_s")),
     )
+    # the flow while stretching: ε̇ = calibrated strain rate per volt × Vs; Wi = ε̇·τ with the
+    # object's longest relaxation time τ (its settings; None for beads and for a sort
+    # mixture, which has one τ per preset)
+    cal = run.meta.get("calibration") or {}
+    strain = _f(float(cal.get("strain_rate_per_s_per_V", math.nan))
+                * float(plan.get("stretch_V", math.nan)))
+    tau = _f((run.settings.get("object") or {}).get("relaxation_time_s"))
+    out.update(strain_rate_per_s=strain,
+               weissenberg_number=strain * tau if strain is not None and tau
+               and run.run_kind == "stretch" else None)
     out.update(time_in_state(run, n))
     if "true_broken" in df.columns and n:
         out.update(_flag_scores(done))
