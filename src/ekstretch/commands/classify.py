@@ -18,28 +18,19 @@ import click
                    "this fraction of the final one.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False, exists=True),
               default=None, help="A model .npz (with its .json card) instead of the shipped one.")
-@click.option("--replay-truth", is_flag=True,
-              help="Twin runs: replay the run first to recover the true chains (costs about "
-                   "the run's simulation time), so the accuracy can be reported.")
-def classify(run_dir, as_json, fraction, model_path, replay_truth) -> None:
+def classify(run_dir, as_json, fraction, model_path) -> None:
     """Label each molecule (and each frame) of RUN_DIR as dumbbell, half-dumbbell, extended,
     folded, kinked or coiled, with probabilities; writes molecules/mol_N/conformations.parquet
-    and RUN_DIR/conformations.parquet. On a twin run with its truth, reports the accuracy."""
+    and RUN_DIR/conformations.parquet. On a twin run (which records its true chains) also
+    reports the accuracy against the truth."""
     from ekstretch.conformations.apply import ClassifyError, classify_run, summary_dict
     from ekstretch.conformations.model import ModelError, load_model
-    from ekstretch.conformations.twin import ReplayError
-    from ekstretch.conformations.twin import replay_truth as replay
 
     t0 = time.perf_counter()
     try:
         model = load_model(model_path)
     except ModelError as exc:
         raise click.ClickException(str(exc)) from None
-    if replay_truth:
-        try:
-            replay(run_dir)
-        except ReplayError as exc:
-            raise click.ClickException(str(exc)) from None
     try:
         labels = classify_run(run_dir, model, fraction)
     except ClassifyError as exc:

@@ -17,8 +17,8 @@ Written into the dataset::
                                                 dominant_conformation, frames_<class>…,
                                                 rule_conformation[, true_conformation]
 
-When the twin's truth is there (``truth_labels.parquet``, see
-:mod:`ekstretch.conformations.twin`) the accuracy against it is computed too.
+When the twin's truth is there (``truth_chain.parquet``, recorded by a twin run; labels by
+:mod:`ekstretch.conformations.truth`) the accuracy against it is computed too.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from ekstretch.conformations.features import (
 from ekstretch.conformations.fit import full_proba, metrics
 from ekstretch.conformations.labels import CLASSES, COARSE
 from ekstretch.conformations.model import TreeModel, load_model
-from ekstretch.conformations.twin import TRUTH_LABELS
+from ekstretch.conformations.truth import truth_labels
 from ekstretch.data.zarr_video import video_path
 
 PER_MOLECULE = "conformations.parquet"
@@ -106,10 +106,9 @@ def label_molecule(model: TreeModel, folder: Path, meta: dict[str, Any],
         df[f"p_{c}"] = proba[:, j]
     df["coarse"] = [COARSE[v] for v in lab]
     df["rule_label"] = rule
-    truth_path = folder / TRUTH_LABELS
-    if truth_path.exists():
-        tl = pd.read_parquet(truth_path)[["frame", "label"]].rename(
-            columns={"label": "true_label"})
+    truth = truth_labels(folder)
+    if truth is not None:
+        tl = truth[["frame", "label"]].rename(columns={"label": "true_label"})
         df = df.merge(tl, on="frame", how="left")
     k = conformation_moment(mol.t_s, mol.extension_um, fraction)
     counts = df["label"].value_counts()

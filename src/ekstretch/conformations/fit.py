@@ -25,7 +25,7 @@ from ekstretch.conformations.features import (
     run_meta,
 )
 from ekstretch.conformations.labels import CLASSES, COARSE, COARSE_CLASSES
-from ekstretch.conformations.twin import TRUTH_LABELS
+from ekstretch.conformations.truth import truth_labels
 
 MOMENT_FRACTIONS = (0.3, 0.5, 0.7)
 _CACHE = "conformation_features.npz"
@@ -75,8 +75,8 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
     mols = pd.read_parquet(run_dir / "molecules.parquet").set_index("molecule_id")
     Xs, ys, infos = [], [], []
     for folder in sorted((run_dir / "molecules").glob("mol_*")):
-        tl = folder / TRUTH_LABELS
-        if not tl.exists() or not (folder / "trajectory.parquet").exists():
+        tl = truth_labels(folder)
+        if tl is None or not (folder / "trajectory.parquet").exists():
             continue
         mid = int(folder.name.split("_")[1])
         t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
@@ -84,7 +84,7 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
         if len(traj) < 3:
             continue
         X = molecule_features(mol)
-        truth = traj[["frame"]].merge(pd.read_parquet(tl), on="frame", how="left")
+        truth = traj[["frame", "t_s"]].merge(tl, on="frame", how="left")
         ok = truth["label"].notna().to_numpy()
         names_idx = [names.index(f"rule_is_{c}") for c in CLASSES]
         oh = X[:, names_idx]

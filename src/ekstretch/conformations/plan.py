@@ -47,17 +47,20 @@ def optics_conditions(base_psf_um: float = 0.30, base_bg: float = 100.0,
 
 
 def default_plan() -> list[RunSpec]:
-    """Training: T4 at 30–80 V (12 runs of 4 min) and λ at 80 and 120 V (2); test: held-out
+    """Training: T4 at 30–80 V (15 runs of 4 min) and λ at 80, 100 and 120 V (3); test: held-out
     seeds, T4 at 30, 50 and 80 V (7 runs) and λ at 80 and 120 V (2); perturbation: seed 7000
     (T4, 50 V) with each optics change of :func:`optics_conditions` (paired with the nominal
     test run of that seed; the PSF −20 % condition also with seed 7001). Sized for a shared
-    2-core machine (≈ 25 CPU-minutes)."""
+    2-core machine (≈ 30 CPU-minutes)."""
     runs: list[RunSpec] = []
     t4_train = {30.0: 7, 40.0: 2, 50.0: 1, 65.0: 1, 80.0: 1}
     for vi, (v, n) in enumerate(t4_train.items()):
         runs += [RunSpec("train", "t4", 1000 + 7 * vi + k, v, 240.0) for k in range(n)]
     runs += [RunSpec("train", "lambda", 1035 + 4 * vj, v, 240.0)
              for vj, v in enumerate((80.0, 120.0))]
+    # more stretched frames (half-dumbbells, folds) at the faster strain rates, and λ at 100 V
+    runs += [RunSpec("train", "t4", 1042 + k, v, 240.0) for k, v in enumerate((50.0, 65.0, 80.0))]
+    runs.append(RunSpec("train", "lambda", 1045, 100.0, 240.0))
     for vi, v in enumerate((30.0, 50.0, 80.0)):
         runs += [RunSpec("test", "t4", 5000 + 3 * vi + k, v, 240.0) for k in range(2)]
     runs += [RunSpec("test", "lambda", 5009 + vj, v, 240.0) for vj, v in enumerate((80.0, 120.0))]

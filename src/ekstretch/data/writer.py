@@ -10,6 +10,7 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
     DIR/molecules.parquet     one row per finished molecule (stretch, sort)
     DIR/molecules/mol_NNNNN/  video.ome.zarr (OME-Zarr, one compressed chunk per frame, written
                               as the frames arrive) + trajectory.parquet of each recorded molecule
+                              (+ truth_chain.parquet on the twin: the true chain of each frame)
 
 A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
 and tabled second (molecules.parquet rewritten atomically), so a kill between the two loses
@@ -45,6 +46,13 @@ MOLECULE_COLUMNS: dict[str, tuple[str, str | None]] = {
     "n_frames": ("int64", None),
 }
 """Contract columns of molecules.parquet (protocols may add more after them)."""
+
+TRUTH_CHAIN = "truth_chain.parquet"
+"""Twin runs: per recorded frame the true chain of the frame's ``true_id`` (the simulated
+object nearest the measurement) at the end of the exposure — one row per bead: ``frame``,
+``object_id``, ``contour_um``, ``bead`` (contour order), ``x_um``, ``y_um`` (relative to the true
+stagnation point). Frames whose ``true_id`` is not a DNA chain (nothing tracked, a bead) have no
+rows. Conformation labels are derived from it (:mod:`ekstretch.conformations.truth`)."""
 
 TRAJECTORY_COLUMNS = ("t_s", "frame", "state", "x_um", "y_um", "extension_um",
                       "intensity_adu", "V1_V", "V2_V", "roi_x0_px", "roi_y0_px", "found",
@@ -118,13 +126,16 @@ class MoleculeRecording:
         self.molecule_id, self.folder, self.shape = molecule_id, folder, shape
         self.pixel_um, self.frame_s = pixel_um, frame_s
         self.rows: list[dict[str, Any]] = []
+        self.truth: list[tuple[int, int, float, np.ndarray]] = []
         self.n_frames = 0
         folder.mkdir(parents=True, exist_ok=True)
         self._video: ZarrVideoWriter | None = ZarrVideoWriter(
             folder / VIDEO_NAME, shape, pixel_um, frame_s)
 
-    def add(self, image: np.ndarray, row: dict[str, Any]) -> None:
-        """Append one frame (cropped/padded to the recording's shape) and its record."""
+    def add(self, image: np.ndarray, row: dict[str, Any], truth: Any = None) -> None:
+        """Append one frame (cropped/padded to the recording's shape) and its record; on the
+        twin (``truth``: the frame's :class:`~ekstretch.physics.scene.FrameTruth`) also the
+        true chain of the record's ``true_id``."""
         assert self._video is not None, "add() after finish() or abandon()"
         h, w = self.shape
         if image.shape == (h, w) and image.dtype == np.uint16:
@@ -136,12 +147,20 @@ class MoleculeRecording:
             self._video.add(img)
         self.rows.append(row)
         self.n_frames += 1
+        tid = row.get("true_id")
+        if truth is not None and tid is not None and tid >= 0:
+            chain = truth.chain_of(int(tid))
+            if chain is not None:
+                self.truth.append((int(row["frame"]), int(tid), chain[1], chain[0]))
 
     def finish(self) -> None:
-        """Complete the video (its shape covers every frame) and write trajectory.parquet."""
+        """Complete the video (its shape covers every frame), write the truth (twin) and then
+        trajectory.parquet (last: its presence marks a complete molecule)."""
         if self._video is not None:
             self._video.close()
             self._video = None
+        if self.truth:
+            write_parquet_atomic(truth_chain_table(self.truth), self.folder / TRUTH_CHAIN)
         write_parquet_atomic(_frame_table(self.rows, TRAJECTORY_COLUMNS),
                              self.folder / "trajectory.parquet")
 
@@ -150,6 +169,19 @@ class MoleculeRecording:
         if self._video is not None:
             self._video.close()
             self._video = None
+
+
+def truth_chain_table(chains: list[tuple[int, int, float, np.ndarray]]) -> pd.DataFrame:
+    """The :data:`TRUTH_CHAIN` table of ``(frame, object_id, contour_um, beads (N+1, 2) µm)``
+    per frame."""
+    n = np.array([len(c[3]) for c in chains])
+    xy = np.concatenate([c[3] for c in chains])
+    return pd.DataFrame({
+        "frame": np.repeat(np.array([c[0] for c in chains], np.int64), n),
+        "object_id": np.repeat(np.array([c[1] for c in chains], np.int64), n),
+        "contour_um": np.repeat(np.array([c[2] for c in chains], float), n),
+        "bead": np.concatenate([np.arange(k, dtype=np.int64) for k in n]),
+        "x_um": xy[:, 0], "y_um": xy[:, 1]})
 
 
 def _frame_table(rows: list[dict[str, Any]], columns: tuple[str, ...] | None = None
@@ -263,7 +295,7 @@ class DatasetWriter:
                 self._rec = MoleculeRecording(
                     mid, self.root / "molecules" / f"mol_{mid:05d}", img.shape, self.pixel_um,
                     self.frame_s)
-            self._rec.add(doc["image"], row)
+            self._rec.add(doc["image"], row, doc.get("truth"))
         if len(self._rows) >= self.chunk_frames or \
                 time.monotonic() - self._t_first >= self.chunk_wall_s:
             self._flush_frames()
@@ -313,5 +345,5 @@ class DatasetWriter:
             self._log.close()
 
 
-_FRAME_SKIP = frozenset({"doc", "schema_version", "seq", "image", "measurement", "recording",
-                         "exposure_s"})
+_FRAME_SKIP = frozenset({"doc", "schema_version", "seq", "image", "measurement", "truth",
+                         "recording", "exposure_s"})

@@ -3,8 +3,8 @@
 Every document is a plain dict with ``doc`` (its kind), ``schema_version``, ``seq`` (its number in
 the run) and ``t_s`` (experiment time). Kinds: ``start``, ``descriptor``, ``frame``,
 ``transition``, ``molecule_start``, ``molecule_end``, ``control``, ``event``, ``stop`` — their
-fields are listed in docs/engine.md. ``frame`` documents also carry the frame's ``image`` and the
-tracker's ``measurement`` (not serialised).
+fields are listed in docs/engine.md. ``frame`` documents also carry the frame's ``image``, the
+tracker's ``measurement`` and, on the twin, the frame's ``truth`` (not serialised).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ SCHEMA_VERSION = 1
 KINDS = ("start", "descriptor", "frame", "transition", "molecule_start", "molecule_end",
          "control", "event", "stop")
 
-NOT_SERIALISED = ("image", "measurement")
+NOT_SERIALISED = ("image", "measurement", "truth")
 """Keys of frame documents that stay in memory (sinks use them; the log does not)."""
 
 WALL_CLOCK_KEYS = frozenset({"wall_time_iso", "wall_s", "processing_us", "control_path_us",

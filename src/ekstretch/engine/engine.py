@@ -458,7 +458,7 @@ class RunEngine:
             "delay_s": (self.settings.frame_s if self.settings.timing == "frame" else
                         frame.t_available_s - frame.t_exposure_end_s
                         + self.settings.processing_s),
-            "image": frame.image, "measurement": obs.measurement,
+            "image": frame.image, "measurement": obs.measurement, "truth": frame.truth,
         }
         if cmd.record:
             doc.update(cmd.record)

@@ -23,6 +23,8 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol, runtime_checkable
 
+from ekstretch.engine.documents import NOT_SERIALISED
+
 
 @runtime_checkable
 class Sink(Protocol):
@@ -169,6 +171,9 @@ class SinkRunner:
         return all([w.finish(timeout_s) for w in self._workers])
 
 
+_NOT_COLUMNS = frozenset({*NOT_SERIALISED, "doc", "schema_version"})
+
+
 class MemorySink:
     """Collects a run's documents in memory (tuning holds, tests, notebooks): ``frames`` are
     the frame records as columns (images dropped), ``docs`` every other document."""
@@ -184,7 +189,7 @@ class MemorySink:
         """Keep the document (a frame's record without its image)."""
         if doc["doc"] == "frame":
             self._rows.append({k: v for k, v in doc.items()
-                               if k not in ("image", "measurement", "doc", "schema_version")})
+                               if k not in _NOT_COLUMNS})
         else:
             self.docs.append(doc)
 

@@ -332,7 +332,8 @@ class SimulatedMicroscope:
             lit = world.illuminated_s(p.bead_idx + p.chain_idx)
             bright = p.photons_per_s * np.exp(-bleach_rate * lit)
         scene = exposure_scene(p, bead_samples, chain_samples, bright * exp_s,
-                               self._pixel_map(), self.stagnation_um, (v1m, v2m))
+                               self._pixel_map(), self.stagnation_um, (v1m, v2m),
+                               p.chain_pos)  # the world is at t_end: the chains' last beads
         image = self.renderer.frame(scene.emitters_xy_px, scene.photons, self.roi, exp_s,
                                     self.rng)
         world.illuminate(exp_s)

@@ -7,7 +7,8 @@ The world's positions at K blur times of an exposure (:meth:`World.sample_exposu
   exposure's photons — beads as points, chains as emitters spread along their springs
   (``optics.emitters_from_chains``); per sample the beads first, then the chains;
 * the :class:`FrameTruth`: per object its exposure-averaged position (relative to the true
-  stagnation point) and x extension, in the order beads then chains.
+  stagnation point) and x extension, in the order beads then chains, and the beads of every
+  chain at the end of the exposure (the true chain a conformation label is computed from).
 
 Pure: arrays in, arrays out (numba kernels; sums in a fixed order, so the same positions
 give the same bits). Pixel convention: ``(col + 0.5, row + 0.5)`` is a pixel centre;
@@ -17,7 +18,7 @@ sensor px = (device µm − view offset)/pixel + sensor size/2.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -31,8 +32,12 @@ __all__ = ["FrameTruth", "PixelMap", "Scene", "exposure_scene"]
 
 @dataclass(frozen=True)
 class FrameTruth:
-    """Ground truth of one frame (exposure-averaged), positions relative to the true
-    stagnation point, µm."""
+    """Ground truth of one frame, positions relative to the true stagnation point, µm.
+
+    Per object (beads, then chains): ``object_id``, ``kind``, ``preset``, ``broken``, the
+    exposure-averaged ``x_um``, ``y_um`` and x ``extension_um``, and ``contour_um`` (0 for a
+    bead). The chains' beads at the end of the exposure: chain ``j`` (object ``n_beads + j``)
+    is ``chain_xy_um[chain_start[j]:chain_start[j + 1]]`` (see :meth:`chain_of`)."""
 
     object_id: np.ndarray
     kind: np.ndarray
@@ -43,6 +48,20 @@ class FrameTruth:
     extension_um: np.ndarray
     v1_V: float
     v2_V: float
+    contour_um: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    chain_start: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    chain_xy_um: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def chain_of(self, object_id: int) -> tuple[np.ndarray, float] | None:
+        """The beads ((N+1, 2) µm, a copy) at the end of the exposure and the contour (µm) of
+        the DNA chain ``object_id``; None when it is not a chain of this frame."""
+        hit = np.flatnonzero(self.object_id == object_id)
+        n_beads = len(self.object_id) - (len(self.chain_start) - 1)
+        if not hit.size or hit[0] < n_beads:
+            return None
+        k, j = int(hit[0]), int(hit[0]) - n_beads
+        return (self.chain_xy_um[self.chain_start[j]:self.chain_start[j + 1]].copy(),
+                float(self.contour_um[k]))
 
 
 @dataclass(frozen=True)
@@ -244,6 +263,7 @@ def exposure_scene(
     pixels: PixelMap,
     stagnation_um: tuple[float, float],
     mean_voltages_V: tuple[float, float],
+    chain_end_um: np.ndarray | None = None,
 ) -> Scene:
     """The emitters and the truth of one exposure.
 
@@ -255,6 +275,8 @@ def exposure_scene(
         pixels: the device → ROI pixel map.
         stagnation_um: the true stagnation point, device µm (the truth is relative to it).
         mean_voltages_V: the exposure's time-averaged (V1, V2), V (recorded in the truth).
+        chain_end_um: the chains' beads at the end of the exposure, (chain beads, 2) device µm
+            (recorded in the truth; None: not recorded).
 
     Raises:
         ValueError: a chain position is not finite.
@@ -304,5 +326,9 @@ def exposure_scene(
         extension_um=text,
         v1_V=mean_voltages_V[0],
         v2_V=mean_voltages_V[1],
+        contour_um=packed.contour_um.copy() if len(packed.contour_um) else np.zeros(nb + nc),
+        chain_start=packed.chain_start.copy(),
+        chain_xy_um=(chain_end_um - (sx, sy) if chain_end_um is not None and nc
+                     else np.zeros((0, 2))),
     )
     return Scene(exy, eph, truth)

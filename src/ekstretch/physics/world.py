@@ -80,6 +80,7 @@ class Packed:
     preset: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     broken: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     photons_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    contour_um: np.ndarray = field(default_factory=lambda: np.zeros(0))  # 0 for beads
     max_chain_beads: int = 0
 
 
@@ -399,6 +400,7 @@ class World:
         p.preset = np.array([o.preset for o in objs], dtype=object)
         p.broken = np.array([o.broken for o in objs], dtype=bool)
         p.photons_per_s = np.array([o.photons_per_s for o in objs], dtype=np.float64)
+        p.contour_um = np.array([o.contour_um for o in objs], dtype=np.float64)
         self._packed = p
         self._dirty = False
 
