@@ -19,7 +19,7 @@ PACKAGE = "ekstretch"
 
 # subpackages whose __init__ their owners are still rewriting: remove a name once its
 # __init__ has a docstring and __all__ (the test below fails to say so)
-PENDING_INIT = {"conformations"}
+PENDING_INIT: set[str] = set()
 
 
 def _modules(src: Path = SRC) -> dict[str, tuple[Path, bool]]:

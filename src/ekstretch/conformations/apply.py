@@ -35,6 +35,7 @@ import pandas as pd
 
 from ekstretch.conformations.features import (
     feature_names,
+    field_on_times,
     load_molecule,
     molecule_features,
     run_meta,
@@ -147,8 +148,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
     if kind not in ("stretch", "sort"):
         raise ClassifyError(f"{run_dir}: a {kind!r} run; classify needs a stretch or sort run")
     model = model or load_model()
-    mp = run_dir / "molecules.parquet"
-    mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()
+    t_on = field_on_times(run_dir)
     out = RunLabels(preset=str(meta.get("settings", {}).get("object", {}).get("name", "")))
     folders = [f for f in sorted((run_dir / "molecules").glob("mol_*"))
                if (f / "trajectory.parquet").exists() and video_path(f) is not None]
@@ -157,8 +157,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
                             "trajectory and a video)")
     for folder in folders:
         mid = int(folder.name.split("_")[1])
-        t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
-        ml = label_molecule(model, folder, meta, t_on, fraction)
+        ml = label_molecule(model, folder, meta, t_on.get(mid), fraction)
         out.molecules.append(ml)
         if write:
             _atomic_parquet(ml.frames, folder / PER_MOLECULE)

@@ -132,6 +132,7 @@ def cluster_dynamics(curves: npt.ArrayLike, shapes: npt.ArrayLike | None = None,
         sil = silhouette(P, lab) if 1 < len(set(lab)) < n else float("nan")
         if best is None or (np.isfinite(sil) and not sil <= best[1]):
             best = (lab, sil, kk)
+    assert best is not None  # candidates is never empty
     lab, sil, kk = best
     order = np.argsort(-np.bincount(lab, minlength=kk), kind="stable")
     remap = np.empty(kk, int)
@@ -149,6 +150,7 @@ def run_dynamics(run_dir: str | Path, t_max_s: float = 8.0, n_t: int = 33,
     shapes (with_shapes) the mean normalised profile bins in 4 time bins, flattened."""
     from ekstretch.conformations.features import (
         N_BINS,
+        field_on_times,
         load_molecule,
         molecule_features,
         run_meta,
@@ -156,15 +158,14 @@ def run_dynamics(run_dir: str | Path, t_max_s: float = 8.0, n_t: int = 33,
 
     run_dir = Path(run_dir)
     meta = run_meta(run_dir)
-    mp = run_dir / "molecules.parquet"
-    mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()
+    starts = field_on_times(run_dir)
     t_grid = np.linspace(0.0, t_max_s, n_t)
     ids, curves, shapes = [], [], []
     for folder in sorted((run_dir / "molecules").glob("mol_*")):
         if not (folder / "trajectory.parquet").exists():
             continue
         mid = int(folder.name.split("_")[1])
-        t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
+        t_on = starts.get(mid)
         if with_shapes:
             mol, traj = load_molecule(folder, meta, t_on)
             t, ext = mol.t_s, mol.extension_um

@@ -311,4 +311,15 @@ def load_molecule(folder: Path, meta: dict[str, Any], t_start_s: float | None = 
 
 def run_meta(run_dir: Path) -> dict[str, Any]:
     """run.json of a dataset."""
-    return json.loads((Path(run_dir) / "run.json").read_text())
+    meta: dict[str, Any] = json.loads((Path(run_dir) / "run.json").read_text())
+    return meta
+
+
+def field_on_times(run_dir: Path) -> dict[int, float]:
+    """Each finished molecule's field-on time (``t_start_s`` of molecules.parquet), s."""
+    path = Path(run_dir) / "molecules.parquet"
+    if not path.exists():
+        return {}
+    m = pd.read_parquet(path, columns=["molecule_id", "t_start_s"])
+    return dict(zip(m["molecule_id"].to_numpy(int).tolist(),
+                    m["t_start_s"].to_numpy(float).tolist(), strict=True))

@@ -20,6 +20,7 @@ import pandas as pd
 
 from ekstretch.conformations.features import (
     feature_names,
+    field_on_times,
     load_molecule,
     molecule_features,
     run_meta,
@@ -73,14 +74,14 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
                 return LabelledSet(z["X"], z["y"].astype(str), info)
     meta = run_meta(run_dir)
     mols = pd.read_parquet(run_dir / "molecules.parquet").set_index("molecule_id")
+    t_on = field_on_times(run_dir)
     Xs, ys, infos = [], [], []
     for folder in sorted((run_dir / "molecules").glob("mol_*")):
         tl = truth_labels(folder)
         if tl is None or not (folder / "trajectory.parquet").exists():
             continue
         mid = int(folder.name.split("_")[1])
-        t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
-        mol, traj = load_molecule(folder, meta, t_on)
+        mol, traj = load_molecule(folder, meta, t_on.get(mid))
         if len(traj) < 3:
             continue
         X = molecule_features(mol)

@@ -174,7 +174,8 @@ def save_model(path: str | Path, arrays: dict[str, np.ndarray], card: dict[str, 
     """Write ``path`` (.npz, compressed) and ``path.with_suffix('.json')`` (the card with the
     file's SHA-256)."""
     path = Path(path)
-    np.savez_compressed(path, **arrays)
+    named: dict[str, Any] = dict(arrays)  # (not savez's allow_pickle keyword)
+    np.savez_compressed(path, **named)
     card = {**card, "format": MODEL_FORMAT, "version": MODEL_VERSION,
             "sha256": sha256_of(path), "bytes": path.stat().st_size}
     path.with_suffix(".json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
