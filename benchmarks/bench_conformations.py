@@ -14,6 +14,10 @@ seed (7000, and 7001 for the narrower PSF; T4, 50 V) re-run with the PSF width �
 background ×2 and the bleaching rate ×2, against the nominal run of seed 7000.
 
 ``timing``: wall time of ``ekstretch classify RUN --json`` (in-process), with its output.
+
+``select``: the class weightings of :data:`WEIGHTINGS` compared by out-of-fold scores on the
+training runs only (3 folds by run; the held-out runs are not looked at): exact and coarse
+accuracy, recall and precision per class — how the shipped weighting was chosen.
 """
 
 from __future__ import annotations
@@ -124,7 +128,11 @@ def markdown(out: dict[str, Any]) -> str:
                  f" | {_pct(mm['model']['accuracy_coarse'])} | {_pct(mm['rules']['accuracy'])} |"
                  f" {_pct(mm['rules']['accuracy_coarse'])} |")
     fr = out["nominal"]["frames"]
-    lines += ["", "recall: " + ", ".join(f"{c} {_pct(v)} ({fr['support'][c]})"
+    lines += ["", "| class | " + " | ".join(CLASSES) + " |", "|---" * (len(CLASSES) + 1) + "|",
+              "| frames | " + " | ".join(str(fr["support"][c]) for c in CLASSES) + " |",
+              "| recall | " + " | ".join(_pct(fr["recall"][c]) for c in CLASSES) + " |",
+              "| precision | " + " | ".join(_pct(fr["precision"][c]) for c in CLASSES) + " |",
+              "", "recall: " + ", ".join(f"{c} {_pct(v)} ({fr['support'][c]})"
                                           for c, v in fr["recall"].items()),
               f"Brier {fr['brier']:.3f}, ECE {fr['ece']:.3f}", "",
               "| truth \\ model | " + " | ".join(CLASSES) + " |",
@@ -146,6 +154,30 @@ def markdown(out: dict[str, Any]) -> str:
                      f"{_pct(f['accuracy_coarse'])} | {f['brier']:.3f} | "
                      f"{_pct(mo['accuracy'])} ({mo['n']}) | {_pct(r['accuracy'])} |")
     return "\n".join(lines)
+
+
+WEIGHTINGS: dict[str, dict[str, float] | None] = {
+    "none": None,
+    "half-dumbbell x2": {"half-dumbbell": 2.0},
+    "half-dumbbell x2, folded/kinked x3": {"half-dumbbell": 2.0, "folded": 3.0, "kinked": 3.0},
+}
+
+
+def select(data: Path) -> dict[str, Any]:
+    from ekstretch.conformations.fit import FIT_PARAMS, out_of_fold_scores
+
+    train = combine([run_set(r) for r in plan_runs(data, "train")])
+    out: dict[str, Any] = {"frames": int(len(train.y)),
+                           "support": {c: int(np.sum(train.y == c)) for c in CLASSES}}
+    for name, w in WEIGHTINGS.items():
+        t0 = time.perf_counter()
+        z, y = out_of_fold_scores(train, params={**FIT_PARAMS, "class_weight": w})
+        m = metrics(y, np.array(CLASSES)[z.argmax(axis=1)])
+        out[name] = {"accuracy": m["accuracy"], "accuracy_coarse": m["accuracy_coarse"],
+                     "recall": m["recall"], "precision": m["precision"],
+                     "s": time.perf_counter() - t0}
+        print(name, json.dumps(out[name]), flush=True)
+    return out
 
 
 def timing(run: Path) -> dict[str, Any]:
@@ -172,8 +204,15 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--markdown", action="store_true", help="print the docs' tables")
     t = sub.add_parser("timing")
     t.add_argument("--run", type=Path, required=True)
+    sel = sub.add_parser("select")
+    sel.add_argument("--data", type=Path, required=True)
     args = ap.parse_args(argv)
-    out = evaluate(args.data, args.model) if args.what == "evaluate" else timing(args.run)
+    if args.what == "evaluate":
+        out = evaluate(args.data, args.model)
+    elif args.what == "select":
+        out = select(args.data)
+    else:
+        out = timing(args.run)
     if getattr(args, "markdown", False):
         print(markdown(out))
     else:

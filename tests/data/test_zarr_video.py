@@ -17,6 +17,7 @@ import zarr
 from ekstretch.data.writer import DatasetWriter
 from ekstretch.data.zarr_video import (
     ZarrVideoWriter,
+    read_video,
     read_video_frames,
     repair_video,
     video_frame_count,
@@ -59,6 +60,13 @@ def test_video_reads_back_bit_identical_with_zarr_and_dask_and_has_the_ome_scale
     on_disk = sum(p.stat().st_size for p in (path / "0" / "c").rglob("*") if p.is_file())
     assert on_disk < 0.6 * v.nbytes
     assert [f.tolist() for f in read_video_frames(path, [0, 6])] == [v[0].tolist(), v[6].tolist()]
+    np.testing.assert_array_equal(read_video(path), v)  # the direct chunk decoder
+    # an array zarr-python wrote with another layout is read through zarr
+    other = tmp_path / "other.zarr"
+    arr2 = zarr.create_array(str(other / "0"), shape=v.shape, chunks=(2, 20, 56),
+                             dtype="uint16")
+    arr2[:] = v
+    np.testing.assert_array_equal(read_video(other), v)
 
 
 def test_the_shape_lags_the_chunks_and_repair_recovers_every_complete_chunk(tmp_path):

@@ -156,6 +156,8 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, proba: np.ndarray | None = N
     out["accuracy_coarse"] = float(np.mean(ct == cp))
     out["recall"] = {c: (float(np.mean(yp[yt == c] == c)) if np.any(yt == c) else None)
                      for c in classes}
+    out["precision"] = {c: (float(np.mean(yt[yp == c] == c)) if np.any(yp == c) else None)
+                        for c in classes}
     out["recall_coarse"] = {c: (float(np.mean(cp[ct == c] == c)) if np.any(ct == c) else None)
                             for c in COARSE_CLASSES}
     out["support"] = {c: int(np.sum(yt == c)) for c in classes}
@@ -198,11 +200,10 @@ def fit_trees(train: LabelledSet, params: dict[str, Any] | None = None) -> Any:
     return clf
 
 
-def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
-    """Softmax temperature minimising the log loss of out-of-fold raw scores (folds by run, so
-    no run is scored by a model trained on it); 1 = the trees' own probabilities."""
-    from scipy.optimize import minimize_scalar
-
+def out_of_fold_scores(train: LabelledSet, n_folds: int = 3,
+                       params: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw scores (n, len(CLASSES); −50 for a class a fold never saw) of every training row
+    by a model fitted without its run (folds by run), and the rows' labels (same order)."""
     from ekstretch.conformations.model import _from_arrays, export_trees
 
     runs = np.array(sorted(set(train.info["run"])))
@@ -211,7 +212,7 @@ def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
     for k in range(n_folds):
         test_runs = set(runs[folds == k])
         te = train.info["run"].isin(test_runs).to_numpy()
-        clf = fit_trees(train.subset(~te))
+        clf = fit_trees(train.subset(~te), params)
         m = _from_arrays(export_trees(clf, feature_names()), {})
         z = np.full((int(te.sum()), len(CLASSES)), -50.0)
         raw = m.raw_scores(train.X[te])
@@ -219,8 +220,17 @@ def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
             z[:, CLASSES.index(c)] = raw[:, j]
         scores.append(z)
         ys.append(train.y[te])
-    z = np.concatenate(scores)
-    idx = np.array([CLASSES.index(v) for v in np.concatenate(ys)])
+    return np.concatenate(scores), np.concatenate(ys)
+
+
+def fit_temperature(train: LabelledSet, n_folds: int = 3,
+                    params: dict[str, Any] | None = None) -> float:
+    """Softmax temperature minimising the log loss of out-of-fold raw scores (folds by run, so
+    no run is scored by a model trained on it); 1 = the trees' own probabilities."""
+    from scipy.optimize import minimize_scalar
+
+    z, y = out_of_fold_scores(train, n_folds, params)
+    idx = np.array([CLASSES.index(v) for v in y])
 
     def nll(log_t: float) -> float:
         zz = z / np.exp(log_t)
@@ -268,7 +278,7 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
     clf = fit_trees(train)
     t_fit = time.perf_counter() - t0 - t_feat
     arrays = export_trees(clf, feature_names(), train.X[:2000])
-    arrays["temperature"] = np.array(fit_temperature(train))
+    arrays["temperature"] = np.array(fit_temperature(train, params=FIT_PARAMS))
     t_cal = time.perf_counter() - t0 - t_feat - t_fit
     out = out or package_model_path()
     out.parent.mkdir(parents=True, exist_ok=True)

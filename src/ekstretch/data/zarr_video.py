@@ -218,6 +218,34 @@ def open_video(path: str | Path) -> Any:
     return tifffile.imread(path)
 
 
+def read_video(path: str | Path) -> np.ndarray:
+    """All frames of a video as one (T, Y, X) uint16 array. An OME-Zarr video in the layout
+    :class:`ZarrVideoWriter` writes (one blosc chunk per frame, little-endian) is decoded
+    chunk by chunk with Blosc directly — the same bytes zarr-python reads, in ≈ half its time
+    (no asynchronous store); any other Zarr array, or an OME-TIFF, through :func:`open_video`."""
+    path = Path(path)
+    if path.name.endswith(".zarr"):
+        meta = json.loads((path / ARRAY / "zarr.json").read_text(encoding="utf-8"))
+        n, h, w = (int(v) for v in meta["shape"])
+        names = [c["name"] for c in meta["codecs"]]
+        if (meta["chunk_grid"]["configuration"]["chunk_shape"] == [1, h, w]
+                and names == ["bytes", "blosc"] and meta["data_type"] == "uint16"
+                and meta["codecs"][0]["configuration"].get("endian") == "little"
+                and meta["chunk_key_encoding"]["configuration"].get("separator") == "/"):
+            blosc = Blosc()
+            out = np.empty((n, h, w), np.uint16)
+            for k in range(n):
+                chunk = path / ARRAY / "c" / str(k) / "0" / "0"
+                if chunk.exists():
+                    out[k] = np.frombuffer(blosc.decode(chunk.read_bytes()),
+                                           "<u2").reshape(h, w)
+                else:  # a missing chunk reads as the fill value, as in zarr
+                    out[k] = int(meta.get("fill_value", 0))
+            return out
+    video = np.asarray(open_video(path)[:])
+    return video[None] if video.ndim == 2 else video
+
+
 def video_scale(path: str | Path) -> dict[str, float]:
     """``{"t_s": frame time, "y_um": pixel, "x_um": pixel}`` of an OME-Zarr video."""
     attrs = json.loads((Path(path) / "zarr.json").read_text(encoding="utf-8"))["attributes"]
