@@ -1,11 +1,13 @@
 """The truth rule on hand-built chains whose conformation is known by construction."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from ekstretch.conformations.labels import (
     CLASSES,
     COARSE,
+    as_labels,
     chain_label,
     chain_labels,
     class_index,
@@ -94,3 +96,7 @@ def test_helpers():
     assert list(class_index(["coiled", "dumbbell"])) == [5, 0]
     with pytest.raises(ValueError, match="unknown conformation"):
         class_index(["banana"])
+    # a pandas string column with a missing value keeps whole labels
+    col = pd.DataFrame({"frame": [1, 2, 3]}).merge(
+        pd.DataFrame({"frame": [1, 3], "label": ["dumbbell", "coiled"]}), how="left")["label"]
+    assert list(as_labels(col)) == ["dumbbell", "nan", "coiled"]

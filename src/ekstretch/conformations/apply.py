@@ -41,7 +41,7 @@ from ekstretch.conformations.features import (
     run_meta,
 )
 from ekstretch.conformations.fit import full_proba, metrics
-from ekstretch.conformations.labels import CLASSES, COARSE
+from ekstretch.conformations.labels import CLASSES, COARSE, as_labels
 from ekstretch.conformations.model import TreeModel, load_model
 from ekstretch.conformations.truth import truth_labels
 from ekstretch.data.zarr_video import video_path
@@ -176,8 +176,8 @@ def truth_metrics(labels: RunLabels) -> dict[str, Any] | None:
     df = pd.concat(frames, ignore_index=True)
     df = df[df["true_label"].notna()]
     proba = df[[f"p_{c}" for c in CLASSES]].to_numpy()
-    fr = metrics(df["true_label"].to_numpy(str), df["label"].to_numpy(str), proba)
-    rules = metrics(df["true_label"].to_numpy(str), df["rule_label"].to_numpy(str))
+    fr = metrics(as_labels(df["true_label"]), as_labels(df["label"]), proba)
+    rules = metrics(as_labels(df["true_label"]), as_labels(df["rule_label"]))
     rows = [m.row for m in labels.molecules if m.row.get("true_conformation")]
     mol_true = np.array([r["true_conformation"] for r in rows], str)
     mol_pred = np.array([r["conformation"] for r in rows], str)

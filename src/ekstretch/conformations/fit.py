@@ -25,7 +25,7 @@ from ekstretch.conformations.features import (
     molecule_features,
     run_meta,
 )
-from ekstretch.conformations.labels import CLASSES, COARSE, COARSE_CLASSES
+from ekstretch.conformations.labels import CLASSES, COARSE, COARSE_CLASSES, as_labels
 from ekstretch.conformations.truth import truth_labels
 
 MOMENT_FRACTIONS = (0.3, 0.5, 0.7)
@@ -103,7 +103,7 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
             "flags": str(mols.loc[mid, "flags"] or "") if mid in mols.index else "",
         })
         Xs.append(X[ok])
-        ys.append(truth["label"].to_numpy(str)[ok])
+        ys.append(as_labels(truth["label"])[ok])
         infos.append(info)
     if Xs:
         out = LabelledSet(np.concatenate(Xs), np.concatenate(ys),
@@ -252,8 +252,8 @@ def evaluate_model(model: Any, s: LabelledSet) -> dict[str, Any]:
     return {
         "frames": metrics(s.y, pred, proba),
         "moments": metrics(s.y[mom], pred[mom], proba[mom]),
-        "rules_frames": metrics(s.y, s.info["rule"].to_numpy(str)),
-        "rules_moments": metrics(s.y[mom], s.info["rule"].to_numpy(str)[mom]),
+        "rules_frames": metrics(s.y, as_labels(s.info["rule"])),
+        "rules_moments": metrics(s.y[mom], as_labels(s.info["rule"])[mom]),
         "molecules": int(s.info.groupby(["run", "molecule_id"]).ngroups),
     }
 

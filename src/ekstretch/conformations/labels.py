@@ -70,6 +70,13 @@ def coarse(labels: Iterable[str]) -> list[str]:
     return [COARSE.get(lab, lab) for lab in labels]
 
 
+def as_labels(values: Iterable[object]) -> np.ndarray:
+    """Labels (a pandas column, a list) as a numpy ``str`` array, missing ones as ``"nan"``.
+    (Not ``Series.to_numpy(str)``: on a pandas 3 string column with a missing value it cuts
+    every label to its first character.)"""
+    return np.asarray([str(v) for v in values], dtype=str)
+
+
 def class_index(labels: Iterable[str]) -> np.ndarray:
     """Index of each label in :data:`CLASSES` (ValueError for an unknown label)."""
     idx = {c: i for i, c in enumerate(CLASSES)}
