@@ -163,13 +163,15 @@ WEIGHTINGS: dict[str, dict[str, float] | None] = {
 }
 
 
-def select(data: Path) -> dict[str, Any]:
+def select(data: Path, only: list[str] | None = None) -> dict[str, Any]:
     from ekstretch.conformations.fit import FIT_PARAMS, out_of_fold_scores
 
     train = combine([run_set(r) for r in plan_runs(data, "train")])
     out: dict[str, Any] = {"frames": int(len(train.y)),
                            "support": {c: int(np.sum(train.y == c)) for c in CLASSES}}
     for name, w in WEIGHTINGS.items():
+        if only and name not in only:
+            continue
         t0 = time.perf_counter()
         z, y = out_of_fold_scores(train, params={**FIT_PARAMS, "class_weight": w})
         m = metrics(y, np.array(CLASSES)[z.argmax(axis=1)])
@@ -206,11 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--run", type=Path, required=True)
     sel = sub.add_parser("select")
     sel.add_argument("--data", type=Path, required=True)
+    sel.add_argument("--only", action="append", default=None, help="a weighting's name")
     args = ap.parse_args(argv)
     if args.what == "evaluate":
         out = evaluate(args.data, args.model)
     elif args.what == "select":
-        out = select(args.data)
+        out = select(args.data, args.only)
     else:
         out = timing(args.run)
     if getattr(args, "markdown", False):

@@ -442,3 +442,5 @@ def test_every_run_kind_twice_gives_the_same_dataset(kind, cal_files, tmp_path):
     assert_same_datasets(a, b)
     if kind in ("stretch", "sort"):
         assert (a / "molecules.parquet").exists()
+        # the twin's truth recorded at run time is part of the compared dataset
+        assert list(a.glob("molecules/mol_*/truth_chain.parquet"))

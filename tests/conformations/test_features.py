@@ -58,3 +58,25 @@ def test_no_molecule_gives_an_empty_profile():
     rng = np.random.default_rng(6)
     prof, _ = frame_profile(rng.poisson(110.0, (64, 200)), (100.0, 32.0))
     assert prof.size == 0
+
+
+def test_asymmetry_features_tell_one_coiled_end_from_two():
+    """On imaged strands (noise, PSF): a blob at one end gives a positive end-excess
+    difference, a small min/max end ratio and a positive skewness; blobs at both ends
+    (a dumbbell) give ≈ 0, ≈ 1 and ≈ 0."""
+    from ekstretch.conformations.features import _shape_vector
+
+    rng = np.random.default_rng(7)
+    names = feature_names()
+
+    def feats(blobs):
+        prof, _ = frame_profile(strand_image(rng, 50, 250, 48, blob_px=blobs), (150.0, 48.0))
+        v = _shape_vector(prof, 0.18, 73.2, prof.sum())
+        return {k: v[names.index(k)] for k in ("end_excess_diff_1.5um", "end_excess_ratio_1.5um",
+                                               "end_peak_ratio", "profile_skewness")}
+
+    half, dumb = feats([55]), feats([55, 244])
+    assert half["end_excess_diff_1.5um"] > 0.02 and half["end_excess_ratio_1.5um"] < 0.5
+    assert half["end_peak_ratio"] < 0.5 and half["profile_skewness"] > 0.15
+    assert abs(dumb["end_excess_diff_1.5um"]) < 0.01 and dumb["end_excess_ratio_1.5um"] > 0.8
+    assert dumb["end_peak_ratio"] > 0.8 and abs(dumb["profile_skewness"]) < 0.1

@@ -213,7 +213,7 @@ def summary_dict(labels: RunLabels, model: TreeModel) -> dict[str, Any]:
                        "probability": r["conformation_probability"],
                        "dominant": r["dominant_conformation"]}
                       for r in table.to_dict("records")],
-        "model": {"version": model.card.get("version"),
+        "model": {"version": model.card.get("version"), "release": model.card.get("release"),
                   "sha256": str(model.card.get("sha256", ""))[:16],
                   "trained_frames": model.card.get("trained_on", {}).get("frames")},
         "truth": labels.truth is not None,

@@ -50,7 +50,8 @@ RULE_FEATURES = (
     "excess_width_left_um", "excess_width_middle_um", "excess_width_right_um",
 )
 END_WINDOWS_UM = (1.0, 1.5, 2.0, 3.0)
-N_SCALARS = 8 + 2 * len(END_WINDOWS_UM) + 2
+N_ASYMMETRY = len(END_WINDOWS_UM) + 3
+N_SCALARS = 8 + 2 * len(END_WINDOWS_UM) + 2 + N_ASYMMETRY
 N_CONTEXT = N_BINS + len(QUANTILES) + N_SCALARS
 """Leading shape features that are also averaged over the neighbouring frames."""
 _SMOOTH_PX = 1.5
@@ -118,10 +119,12 @@ def feature_names() -> list[str]:
              + [f"end_excess_{side}_{w:g}um" for side in ("left", "right")
                 for w in END_WINDOWS_UM]
              + ["end_excess_max_1.5um", "end_excess_min_1.5um"]
+             + [f"end_excess_diff_{w:g}um" for w in END_WINDOWS_UM]
+             + ["end_excess_ratio_1.5um", "end_peak_ratio", "profile_skewness"]
              + [f"rule_{n}" for n in RULE_FEATURES]
              + [f"rule_is_{c}" for c in CLASSES])
     time = ["track_ext_over_final", "track_ext_rate_per_s", "t_since_on_s",
-            "track_ext_over_contour", "frame_fraction"]
+            "track_ext_over_contour", "frame_fraction", "intensity_over_expected"]
     ctx = [f"ctx_{n}" for n in shape[:N_CONTEXT]]
     return shape + time + ctx
 
@@ -167,8 +170,9 @@ def _shape_vector(prof: np.ndarray, pixel_um: float, contour_um: float,
         rule = [np.nan] * len(RULE_FEATURES)
         onehot = [0.0] * len(CLASSES)
         ext = np.nan
-    out[i: i + 8] = [float(p.max()) / lv, float(p[:third].max()) / lv,
-                     float(p[-third:].max()) / lv, float(p[third:-third].max()) / lv
+    peak_left, peak_right = float(p[:third].max()) / lv, float(p[-third:].max()) / lv
+    out[i: i + 8] = [float(p.max()) / lv, peak_left, peak_right,
+                     float(p[third:-third].max()) / lv
                      if p.size > 2 * third else float(p.max()) / lv,
                      support_um, support_um / contour_um, ext / contour_um,
                      total / intensity_ref if intensity_ref > 0 else np.nan]
@@ -176,9 +180,32 @@ def _shape_vector(prof: np.ndarray, pixel_um: float, contour_um: float,
     ends = _end_excess(p, level, pixel_um, contour_um)
     out[i: i + ends.size] = ends
     i += ends.size
+    out[i: i + N_ASYMMETRY] = _asymmetry(p, ends, peak_left, peak_right)
+    i += N_ASYMMETRY
     out[i: i + len(RULE_FEATURES)] = rule
     i += len(RULE_FEATURES)
     out[i: i + len(CLASSES)] = onehot
+    return out
+
+
+def _asymmetry(p: np.ndarray, ends: np.ndarray, end_peak_left: float,
+               end_peak_right: float) -> np.ndarray:
+    """What tells one coiled end from two: per window of :data:`END_WINDOWS_UM` the left
+    minus the right end excess (of :func:`_end_excess`), the smaller over the larger end excess
+    at 1.5 µm, the right over the left end peak, and the intensity-weighted skewness of the
+    position along the profile (0 for a symmetric one, as a dumbbell's; a half-dumbbell
+    oriented brighter half left has it > 0)."""
+    nw = len(END_WINDOWS_UM)
+    out = np.full(N_ASYMMETRY, np.nan)
+    out[:nw] = ends[:nw] - ends[nw: 2 * nw]
+    hi, lo = ends[2 * nw], ends[2 * nw + 1]
+    out[nw] = lo / hi if np.isfinite(hi) and hi > 0 else np.nan
+    out[nw + 1] = end_peak_right / end_peak_left if end_peak_left > 0 else np.nan
+    w = p / p.sum()
+    x = np.arange(p.size, dtype=float)
+    mu = float(w @ x)
+    var = float(w @ (x - mu) ** 2)
+    out[nw + 2] = float(w @ (x - mu) ** 3) / var ** 1.5 if var > 0 else 0.0
     return out
 
 
@@ -225,7 +252,11 @@ class MoleculeInput:
         col_px, row_px: tracked position per frame in the frame's pixel index (NaN: lost).
         extension_um: tracked extension per frame (NaN: lost).
         pixel_um: sample-plane pixel size, µm.
-        contour_um: the stained contour of the object (from the run's settings), µm.
+        contour_um: the molecule's stained contour, µm: the object's (from the run's settings)
+            times ``intensity_over_expected`` when that is below 1 (a broken fragment holds
+            less contour, and its intensity says how much less).
+        intensity_over_expected: the molecule's total intensity (tracked, median over its
+            first 1 s) over that of an intact molecule (the run's settings; NaN: unknown).
     """
 
     video: np.ndarray
@@ -235,6 +266,7 @@ class MoleculeInput:
     extension_um: np.ndarray
     pixel_um: float
     contour_um: float
+    intensity_over_expected: float = math.nan
 
 
 def molecule_profiles(mol: MoleculeInput) -> list[np.ndarray]:
@@ -263,7 +295,8 @@ def molecule_features(mol: MoleculeInput, context: int = 2) -> np.ndarray:
     dt = np.where(t[k2] > t[k0], t[k2] - t[k0], 1.0)
     rate = (ext[k2] - ext[k0]) / dt / final
     time = np.column_stack([ext / final, rate, t - t[0], ext / mol.contour_um,
-                            np.arange(n) / max(n - 1, 1)])
+                            np.arange(n) / max(n - 1, 1),
+                            np.full(n, mol.intensity_over_expected)])
     n_ctx = N_CONTEXT
     ctx = np.empty((n, n_ctx))
     base = shape[:, :n_ctx]
@@ -283,15 +316,13 @@ def _stagnation_px(meta: dict[str, Any]) -> tuple[float, float]:
 def load_molecule(folder: Path, meta: dict[str, Any], t_start_s: float | None = None
                   ) -> tuple[MoleculeInput, pd.DataFrame]:
     """A molecule folder of a dataset → (:class:`MoleculeInput`, its trajectory)."""
-    from ekstretch.data.zarr_video import open_video, video_path
+    from ekstretch.data.zarr_video import read_video, video_path
 
     traj = pd.read_parquet(folder / "trajectory.parquet")
     vp = video_path(folder)
     if vp is None:
         raise FileNotFoundError(f"{folder}: no video (video.ome.zarr or video.ome.tif)")
-    video = np.asarray(open_video(vp)[:])
-    if video.ndim == 2:
-        video = video[None]
+    video = read_video(vp)
     n = min(len(traj), video.shape[0])
     traj = traj.iloc[:n].reset_index(drop=True)
     video = video[:n]
@@ -305,8 +336,35 @@ def load_molecule(folder: Path, meta: dict[str, Any], t_start_s: float | None = 
     t0 = t_start_s if t_start_s is not None and np.isfinite(t_start_s) else t[0]
     obj = meta["settings"]["object"]
     contour = float(obj.get("contour_length_um") or 0.0) or 5.0
+    ratio = intensity_ratio(t - t0, traj["intensity_adu"].to_numpy(float),
+                            expected_intensity(meta))
+    if ratio < 1.0:
+        contour *= ratio
     return MoleculeInput(video, t - t0, col, row, traj["extension_um"].to_numpy(float),
-                         pixel_um, contour), traj
+                         pixel_um, contour, ratio), traj
+
+
+def expected_intensity(meta: dict[str, Any]) -> float:
+    """Total intensity of an intact molecule in one exposure (ADU) for a run's settings
+    (:func:`ekstretch.protocols.stretch.expected_intensity_adu`, the protocol's screen)."""
+    from ekstretch.config import Settings
+    from ekstretch.protocols.stretch import expected_intensity_adu
+
+    return float(expected_intensity_adu(Settings.model_validate(meta["settings"])))
+
+
+def intensity_ratio(t_s: np.ndarray, intensity_adu: np.ndarray, expected_adu: float,
+                    window_s: float = 1.0) -> float:
+    """Median tracked intensity over the first ``window_s`` after field-on (the first frames
+    if none is that early) over ``expected_adu``; NaN when unknown. (Bleaching over the
+    window is negligible: 0.2 % at the twin's 0.002 /s.)"""
+    t = np.asarray(t_s, float)
+    i = np.asarray(intensity_adu, float)
+    good = np.isfinite(i) & (i > 0)
+    if not good.any() or not expected_adu > 0:
+        return math.nan
+    early = good & (t <= t[good][0] + window_s)
+    return float(np.median(i[early])) / expected_adu
 
 
 def run_meta(run_dir: Path) -> dict[str, Any]:

@@ -182,6 +182,10 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, proba: np.ndarray | None = N
 
 
 # ------------------------------------------------------------------------------ fitting
+MODEL_RELEASE = 2
+"""Release of the shipped model (its card's ``release``): 1 the first (133 features, 14
+training runs), 2 with the asymmetry and intensity features, 18 runs and class weights."""
+
 FIT_PARAMS: dict[str, Any] = {
     "learning_rate": 0.08, "max_iter": 250, "max_leaf_nodes": 31, "min_samples_leaf": 20,
     "l2_regularization": 1.0, "early_stopping": False, "random_state": 0,
@@ -190,13 +194,17 @@ FIT_PARAMS: dict[str, Any] = {
 
 def fit_trees(train: LabelledSet, params: dict[str, Any] | None = None) -> Any:
     """A HistGradientBoostingClassifier fitted on the set (classes in :data:`CLASSES` order
-    as far as they occur); single-threaded."""
+    as far as they occur); single-threaded. ``class_weight`` (in :data:`FIT_PARAMS` or
+    ``params``): a weight per label (others 1), applied as sample weights."""
     from sklearn.ensemble import HistGradientBoostingClassifier
     from threadpoolctl import threadpool_limits
 
-    clf = HistGradientBoostingClassifier(**{**FIT_PARAMS, **(params or {})})
+    kw = {**FIT_PARAMS, **(params or {})}
+    weights = kw.pop("class_weight", None) or {}  # as sample weights: any subset of classes
+    clf = HistGradientBoostingClassifier(**kw)
+    w = np.array([float(weights.get(v, 1.0)) for v in train.y]) if weights else None
     with threadpool_limits(1):  # one core: OpenMP threads thrash on a shared machine
-        clf.fit(train.X, train.y)
+        clf.fit(train.X, train.y, sample_weight=w)
     return clf
 
 
@@ -290,6 +298,7 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
     ev = evaluate_model(model, test)
     counts = pd.Series(train.y).value_counts().to_dict()
     card = {
+        "release": MODEL_RELEASE,
         "trained_on": {"runs": [r.name for r in train_runs], "frames": int(len(train.y)),
                        "molecules": int(train.info.groupby(["run", "molecule_id"]).ngroups),
                        "presets": presets,
@@ -302,7 +311,10 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
                      "accuracy_coarse_frames": ev.get("frames", {}).get("accuracy_coarse"),
                      "accuracy_moments": ev.get("moments", {}).get("accuracy"),
                      "accuracy_coarse_moments": ev.get("moments", {}).get("accuracy_coarse"),
-                     "rules_accuracy_moments": ev.get("rules_moments", {}).get("accuracy")},
+                     "rules_accuracy_moments": ev.get("rules_moments", {}).get("accuracy"),
+                     "recall_frames": ev.get("frames", {}).get("recall"),
+                     "precision_frames": ev.get("frames", {}).get("precision"),
+                     "support_frames": ev.get("frames", {}).get("support")},
         "temperature": float(arrays["temperature"]),
         "held_out_brier_frames": ev.get("frames", {}).get("brier"),
         "held_out_ece_frames": ev.get("frames", {}).get("ece"),
