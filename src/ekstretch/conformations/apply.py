@@ -17,8 +17,8 @@ Written into the dataset::
                                                 dominant_conformation, frames_<class>…,
                                                 rule_conformation[, true_conformation]
 
-When the twin's truth is there (``truth_labels.parquet``, see
-:mod:`ekstretch.conformations.twin`) the accuracy against it is computed too.
+When the twin's truth is there (``truth_chain.parquet``, recorded by a twin run; labels by
+:mod:`ekstretch.conformations.truth`) the accuracy against it is computed too.
 """
 
 from __future__ import annotations
@@ -35,14 +35,15 @@ import pandas as pd
 
 from ekstretch.conformations.features import (
     feature_names,
+    field_on_times,
     load_molecule,
     molecule_features,
     run_meta,
 )
 from ekstretch.conformations.fit import full_proba, metrics
-from ekstretch.conformations.labels import CLASSES, COARSE
+from ekstretch.conformations.labels import CLASSES, COARSE, as_labels
 from ekstretch.conformations.model import TreeModel, load_model
-from ekstretch.conformations.twin import TRUTH_LABELS
+from ekstretch.conformations.truth import truth_labels
 from ekstretch.data.zarr_video import video_path
 
 PER_MOLECULE = "conformations.parquet"
@@ -106,10 +107,9 @@ def label_molecule(model: TreeModel, folder: Path, meta: dict[str, Any],
         df[f"p_{c}"] = proba[:, j]
     df["coarse"] = [COARSE[v] for v in lab]
     df["rule_label"] = rule
-    truth_path = folder / TRUTH_LABELS
-    if truth_path.exists():
-        tl = pd.read_parquet(truth_path)[["frame", "label"]].rename(
-            columns={"label": "true_label"})
+    truth = truth_labels(folder)
+    if truth is not None:
+        tl = truth[["frame", "label"]].rename(columns={"label": "true_label"})
         df = df.merge(tl, on="frame", how="left")
     k = conformation_moment(mol.t_s, mol.extension_um, fraction)
     counts = df["label"].value_counts()
@@ -148,8 +148,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
     if kind not in ("stretch", "sort"):
         raise ClassifyError(f"{run_dir}: a {kind!r} run; classify needs a stretch or sort run")
     model = model or load_model()
-    mp = run_dir / "molecules.parquet"
-    mols = pd.read_parquet(mp).set_index("molecule_id") if mp.exists() else pd.DataFrame()
+    t_on = field_on_times(run_dir)
     out = RunLabels(preset=str(meta.get("settings", {}).get("object", {}).get("name", "")))
     folders = [f for f in sorted((run_dir / "molecules").glob("mol_*"))
                if (f / "trajectory.parquet").exists() and video_path(f) is not None]
@@ -158,8 +157,7 @@ def classify_run(run_dir: str | Path, model: TreeModel | None = None, fraction: 
                             "trajectory and a video)")
     for folder in folders:
         mid = int(folder.name.split("_")[1])
-        t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
-        ml = label_molecule(model, folder, meta, t_on, fraction)
+        ml = label_molecule(model, folder, meta, t_on.get(mid), fraction)
         out.molecules.append(ml)
         if write:
             _atomic_parquet(ml.frames, folder / PER_MOLECULE)
@@ -178,8 +176,8 @@ def truth_metrics(labels: RunLabels) -> dict[str, Any] | None:
     df = pd.concat(frames, ignore_index=True)
     df = df[df["true_label"].notna()]
     proba = df[[f"p_{c}" for c in CLASSES]].to_numpy()
-    fr = metrics(df["true_label"].to_numpy(str), df["label"].to_numpy(str), proba)
-    rules = metrics(df["true_label"].to_numpy(str), df["rule_label"].to_numpy(str))
+    fr = metrics(as_labels(df["true_label"]), as_labels(df["label"]), proba)
+    rules = metrics(as_labels(df["true_label"]), as_labels(df["rule_label"]))
     rows = [m.row for m in labels.molecules if m.row.get("true_conformation")]
     mol_true = np.array([r["true_conformation"] for r in rows], str)
     mol_pred = np.array([r["conformation"] for r in rows], str)
@@ -215,7 +213,7 @@ def summary_dict(labels: RunLabels, model: TreeModel) -> dict[str, Any]:
                        "probability": r["conformation_probability"],
                        "dominant": r["dominant_conformation"]}
                       for r in table.to_dict("records")],
-        "model": {"version": model.card.get("version"),
+        "model": {"version": model.card.get("version"), "release": model.card.get("release"),
                   "sha256": str(model.card.get("sha256", ""))[:16],
                   "trained_frames": model.card.get("trained_on", {}).get("frames")},
         "truth": labels.truth is not None,

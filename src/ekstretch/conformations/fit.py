@@ -20,12 +20,13 @@ import pandas as pd
 
 from ekstretch.conformations.features import (
     feature_names,
+    field_on_times,
     load_molecule,
     molecule_features,
     run_meta,
 )
-from ekstretch.conformations.labels import CLASSES, COARSE, COARSE_CLASSES
-from ekstretch.conformations.twin import TRUTH_LABELS
+from ekstretch.conformations.labels import CLASSES, COARSE, COARSE_CLASSES, as_labels
+from ekstretch.conformations.truth import truth_labels
 
 MOMENT_FRACTIONS = (0.3, 0.5, 0.7)
 _CACHE = "conformation_features.npz"
@@ -73,18 +74,18 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
                 return LabelledSet(z["X"], z["y"].astype(str), info)
     meta = run_meta(run_dir)
     mols = pd.read_parquet(run_dir / "molecules.parquet").set_index("molecule_id")
+    t_on = field_on_times(run_dir)
     Xs, ys, infos = [], [], []
     for folder in sorted((run_dir / "molecules").glob("mol_*")):
-        tl = folder / TRUTH_LABELS
-        if not tl.exists() or not (folder / "trajectory.parquet").exists():
+        tl = truth_labels(folder)
+        if tl is None or not (folder / "trajectory.parquet").exists():
             continue
         mid = int(folder.name.split("_")[1])
-        t_on = float(mols.loc[mid, "t_start_s"]) if mid in mols.index else None
-        mol, traj = load_molecule(folder, meta, t_on)
+        mol, traj = load_molecule(folder, meta, t_on.get(mid))
         if len(traj) < 3:
             continue
         X = molecule_features(mol)
-        truth = traj[["frame"]].merge(pd.read_parquet(tl), on="frame", how="left")
+        truth = traj[["frame", "t_s"]].merge(tl, on="frame", how="left")
         ok = truth["label"].notna().to_numpy()
         names_idx = [names.index(f"rule_is_{c}") for c in CLASSES]
         oh = X[:, names_idx]
@@ -102,7 +103,7 @@ def run_set(run_dir: Path, use_cache: bool = True) -> LabelledSet:
             "flags": str(mols.loc[mid, "flags"] or "") if mid in mols.index else "",
         })
         Xs.append(X[ok])
-        ys.append(truth["label"].to_numpy(str)[ok])
+        ys.append(as_labels(truth["label"])[ok])
         infos.append(info)
     if Xs:
         out = LabelledSet(np.concatenate(Xs), np.concatenate(ys),
@@ -155,6 +156,8 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, proba: np.ndarray | None = N
     out["accuracy_coarse"] = float(np.mean(ct == cp))
     out["recall"] = {c: (float(np.mean(yp[yt == c] == c)) if np.any(yt == c) else None)
                      for c in classes}
+    out["precision"] = {c: (float(np.mean(yt[yp == c] == c)) if np.any(yp == c) else None)
+                        for c in classes}
     out["recall_coarse"] = {c: (float(np.mean(cp[ct == c] == c)) if np.any(ct == c) else None)
                             for c in COARSE_CLASSES}
     out["support"] = {c: int(np.sum(yt == c)) for c in classes}
@@ -179,6 +182,10 @@ def metrics(y_true: np.ndarray, y_pred: np.ndarray, proba: np.ndarray | None = N
 
 
 # ------------------------------------------------------------------------------ fitting
+MODEL_RELEASE = 2
+"""Release of the shipped model (its card's ``release``): 1 the first (133 features, 14
+training runs), 2 with the asymmetry and intensity features, 18 runs and class weights."""
+
 FIT_PARAMS: dict[str, Any] = {
     "learning_rate": 0.08, "max_iter": 250, "max_leaf_nodes": 31, "min_samples_leaf": 20,
     "l2_regularization": 1.0, "early_stopping": False, "random_state": 0,
@@ -187,21 +194,24 @@ FIT_PARAMS: dict[str, Any] = {
 
 def fit_trees(train: LabelledSet, params: dict[str, Any] | None = None) -> Any:
     """A HistGradientBoostingClassifier fitted on the set (classes in :data:`CLASSES` order
-    as far as they occur); single-threaded."""
+    as far as they occur); single-threaded. ``class_weight`` (in :data:`FIT_PARAMS` or
+    ``params``): a weight per label (others 1), applied as sample weights."""
     from sklearn.ensemble import HistGradientBoostingClassifier
     from threadpoolctl import threadpool_limits
 
-    clf = HistGradientBoostingClassifier(**{**FIT_PARAMS, **(params or {})})
+    kw = {**FIT_PARAMS, **(params or {})}
+    weights = kw.pop("class_weight", None) or {}  # as sample weights: any subset of classes
+    clf = HistGradientBoostingClassifier(**kw)
+    w = np.array([float(weights.get(v, 1.0)) for v in train.y]) if weights else None
     with threadpool_limits(1):  # one core: OpenMP threads thrash on a shared machine
-        clf.fit(train.X, train.y)
+        clf.fit(train.X, train.y, sample_weight=w)
     return clf
 
 
-def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
-    """Softmax temperature minimising the log loss of out-of-fold raw scores (folds by run, so
-    no run is scored by a model trained on it); 1 = the trees' own probabilities."""
-    from scipy.optimize import minimize_scalar
-
+def out_of_fold_scores(train: LabelledSet, n_folds: int = 3,
+                       params: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw scores (n, len(CLASSES); −50 for a class a fold never saw) of every training row
+    by a model fitted without its run (folds by run), and the rows' labels (same order)."""
     from ekstretch.conformations.model import _from_arrays, export_trees
 
     runs = np.array(sorted(set(train.info["run"])))
@@ -210,7 +220,7 @@ def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
     for k in range(n_folds):
         test_runs = set(runs[folds == k])
         te = train.info["run"].isin(test_runs).to_numpy()
-        clf = fit_trees(train.subset(~te))
+        clf = fit_trees(train.subset(~te), params)
         m = _from_arrays(export_trees(clf, feature_names()), {})
         z = np.full((int(te.sum()), len(CLASSES)), -50.0)
         raw = m.raw_scores(train.X[te])
@@ -218,8 +228,17 @@ def fit_temperature(train: LabelledSet, n_folds: int = 3) -> float:
             z[:, CLASSES.index(c)] = raw[:, j]
         scores.append(z)
         ys.append(train.y[te])
-    z = np.concatenate(scores)
-    idx = np.array([CLASSES.index(v) for v in np.concatenate(ys)])
+    return np.concatenate(scores), np.concatenate(ys)
+
+
+def fit_temperature(train: LabelledSet, n_folds: int = 3,
+                    params: dict[str, Any] | None = None) -> float:
+    """Softmax temperature minimising the log loss of out-of-fold raw scores (folds by run, so
+    no run is scored by a model trained on it); 1 = the trees' own probabilities."""
+    from scipy.optimize import minimize_scalar
+
+    z, y = out_of_fold_scores(train, n_folds, params)
+    idx = np.array([CLASSES.index(v) for v in y])
 
     def nll(log_t: float) -> float:
         zz = z / np.exp(log_t)
@@ -241,8 +260,8 @@ def evaluate_model(model: Any, s: LabelledSet) -> dict[str, Any]:
     return {
         "frames": metrics(s.y, pred, proba),
         "moments": metrics(s.y[mom], pred[mom], proba[mom]),
-        "rules_frames": metrics(s.y, s.info["rule"].to_numpy(str)),
-        "rules_moments": metrics(s.y[mom], s.info["rule"].to_numpy(str)[mom]),
+        "rules_frames": metrics(s.y, as_labels(s.info["rule"])),
+        "rules_moments": metrics(s.y[mom], as_labels(s.info["rule"])[mom]),
         "molecules": int(s.info.groupby(["run", "molecule_id"]).ngroups),
     }
 
@@ -267,7 +286,7 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
     clf = fit_trees(train)
     t_fit = time.perf_counter() - t0 - t_feat
     arrays = export_trees(clf, feature_names(), train.X[:2000])
-    arrays["temperature"] = np.array(fit_temperature(train))
+    arrays["temperature"] = np.array(fit_temperature(train, params=FIT_PARAMS))
     t_cal = time.perf_counter() - t0 - t_feat - t_fit
     out = out or package_model_path()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -279,6 +298,7 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
     ev = evaluate_model(model, test)
     counts = pd.Series(train.y).value_counts().to_dict()
     card = {
+        "release": MODEL_RELEASE,
         "trained_on": {"runs": [r.name for r in train_runs], "frames": int(len(train.y)),
                        "molecules": int(train.info.groupby(["run", "molecule_id"]).ngroups),
                        "presets": presets,
@@ -291,7 +311,10 @@ def fit_and_save(data: Path, out: Path | None = None) -> dict[str, Any]:
                      "accuracy_coarse_frames": ev.get("frames", {}).get("accuracy_coarse"),
                      "accuracy_moments": ev.get("moments", {}).get("accuracy"),
                      "accuracy_coarse_moments": ev.get("moments", {}).get("accuracy_coarse"),
-                     "rules_accuracy_moments": ev.get("rules_moments", {}).get("accuracy")},
+                     "rules_accuracy_moments": ev.get("rules_moments", {}).get("accuracy"),
+                     "recall_frames": ev.get("frames", {}).get("recall"),
+                     "precision_frames": ev.get("frames", {}).get("precision"),
+                     "support_frames": ev.get("frames", {}).get("support")},
         "temperature": float(arrays["temperature"]),
         "held_out_brier_frames": ev.get("frames", {}).get("brier"),
         "held_out_ece_frames": ev.get("frames", {}).get("ece"),
