@@ -16,6 +16,26 @@ from ekstretch.commands.experiment import (
 )
 
 
+class _Equilibrate(click.ParamType):
+    """A number of seconds ≥ 0, or 'auto' (returned as None)."""
+
+    name = "SECONDS|auto"
+
+    def convert(self, value, param, ctx):
+        if value is None or (isinstance(value, str) and value.strip().lower() == "auto"):
+            return None
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is neither a number of seconds nor 'auto'", param, ctx)
+        if not v >= 0:
+            self.fail(f"{value!r} must be ≥ 0 s", param, ctx)
+        return v
+
+
+EQUILIBRATE = _Equilibrate()
+
+
 @click.command()
 @settings_options
 @click.option("--duration", type=DURATION, default=None,
@@ -28,8 +48,11 @@ from ekstretch.commands.experiment import (
               show_default=True, help="Vs while stretching, V.")
 @click.option("--gain", type=click.FloatRange(min=0), default=None,
               help="Proportional gain, V/µm (default: preset).")
-@click.option("--equilibrate", "equilibrate_s", type=click.FloatRange(min=0), default=10.0,
-              show_default=True, help="Field-off equilibration before stretching, s.")
+@click.option("--equilibrate", "equilibrate_s", type=EQUILIBRATE, default="10",
+              show_default=True, help="Field-off equilibration before stretching, s; or 'auto': "
+              "until the molecule has relaxed (its measured extension and profile back in the "
+              "coil's equilibrium distribution), at least 2 s and at most 10 s "
+              "(docs/stretch.md).")
 @click.option("--relax", "relax_s", type=DURATION_OR_ZERO, default="0", show_default=True,
               help="After the full stretch, field off (feedback holding x at 0) and keep "
                    "recording the relaxation this long before the release: 3s, 10s, … (a bare "
@@ -73,6 +96,14 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
                 raise click.UsageError(f"{name} {v} V exceeds the amplifier limit "
                                        f"{s.device.electronics.v_max_V} V")
         contour = s.object.contour_length_um or 5.0
+        relaxed: dict = {}
+        if equilibrate_s is None:  # auto: the coil's equilibrium, measured on the twin
+            from ekstretch.protocols.relaxation import twin_coil_reference
+
+            ref = twin_coil_reference(s)
+            relaxed = {"relaxed_extension_um": ref.max_extension_um,
+                       "relaxed_sigma_um": ref.max_sigma_um}
+            equilibrate_s = 10.0
         p = StretchParams(
             search_V=search_voltage, stretch_V=stretch_voltage,
             gain_V_per_um=s.control.gain_V_per_um,
@@ -82,12 +113,12 @@ def stretch(preset, config_path, seed, duration, search_voltage, stretch_voltage
             equilibrate_s=equilibrate_s, relax_s=relax_s,
             exclude_band_um=s.tracking.exclude_band_um or None,
             search_px=s.tracking.search_px, roi_px=s.tracking.roi_px,
-            max_jump_um=s.tracking.jump_um,
+            max_jump_um=s.tracking.jump_um, **relaxed,
         )
         plan = {"params": p.__dict__, "duration_s": duration or 600.0,
                 "search_V": p.search_V, "stretch_V": p.stretch_V,
                 "gain_V_per_um": p.gain_V_per_um, "equilibrate_s": p.equilibrate_s,
-                "relax_s": p.relax_s}
+                "relax_s": p.relax_s, "equilibrate_auto": bool(relaxed)}
         run = start_run(out, s, backend, hardware, calibration_path, as_json, force, plan)
     s, cal = run.settings, run.calibration
     ctrl = make_controller(s.control.controller, p.gain_V_per_um, p.search_V,

@@ -17,7 +17,8 @@ The phases::
                  or release (screened out / timeout)
     Capture      feedback at capture V and gain until the running RMS is small → equilibrate,
                  or release (timeout)
-    Equilibrate  field off (Vs = 0), feedback at x = 0, equilibrate_s → stretch
+    Equilibrate  field off (Vs = 0), feedback at x = 0, equilibrate_s (auto: until relaxed)
+                 → stretch
     Stretch      recording, stretch V, feedback at x = 0; fully stretched or timeout → the
                  protocol's decision
     Relax        field off (Vs = 0), feedback holding x at 0, recording, relax_s → the
@@ -38,6 +39,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ekstretch.analysis.relaxation import CoilReference, RelaxedCriterion, is_relaxed
 from ekstretch.analysis.stretching import extension_time_s
 from ekstretch.engine import documents
 from ekstretch.engine.commands import Command, Feedback, Observation
@@ -74,7 +76,14 @@ class StretchParams:
         trapped_rms_um, trapped_rms_y_um, capture_history_s: trapped when the running RMS
             (about the stagnation point) of x (y) over the last capture_history_s is below these.
         history_s: the full-extension test's window, s.
-        equilibrate_s: field-off time before stretching.
+        equilibrate_s: field-off time before stretching (with the relaxed criterion: the
+            longest).
+        relaxed_extension_um, relaxed_sigma_um: ``--equilibrate auto`` (both set): the
+            equilibration ends as soon as the molecule has relaxed — the means over the last
+            relaxed_window_s of its measured extension and profile size at or below these (the
+            coil's equilibrium quantiles, :mod:`ekstretch.analysis.relaxation`), never before
+            equilibrate_floor_s — and at the latest after equilibrate_s.
+        relaxed_window_s, equilibrate_floor_s: the criterion's window and floor, s.
         stretched_range_um, min_extension_um: fully stretched when the range of extension over
             the last history_s is below stretched_range_um and the extension exceeds
             min_extension_um.
@@ -117,6 +126,10 @@ class StretchParams:
     capture_history_s: float = 0.5
     history_s: float = 1.0
     equilibrate_s: float = 10.0
+    relaxed_extension_um: float | None = None
+    relaxed_sigma_um: float | None = None
+    relaxed_window_s: float = 1.0
+    equilibrate_floor_s: float = 2.0
     stretched_range_um: float = 1.5
     min_extension_um: float = 20.0
     relax_s: float = 0.0
@@ -599,21 +612,56 @@ class Capture(Phase):
 
 
 class Equilibrate(Phase):
-    """Field off (Vs = 0), feedback at x = 0 for ``equilibrate_s`` → ``next``."""
+    """Field off (Vs = 0), feedback at x = 0 for ``equilibrate_s`` → ``next``; with the relaxed
+    criterion (``--equilibrate auto``, :func:`relaxed_criterion`) as soon as the molecule has
+    relaxed, at the latest after ``equilibrate_s``."""
 
     name = EQUILIBRATE
 
     def __init__(self, c: MoleculeContext, next: str = STRETCH) -> None:
         super().__init__(c)
         self.next = next
+        self.relaxed: RelaxedCriterion | None = None
+        self._hist: deque[tuple[float, float]] = deque(maxlen=1)
+
+    def enter(self, t_s: float) -> None:
+        self.relaxed = relaxed_criterion(self.c.params)
+        n = self.relaxed.window_frames(self.c.frame_s) if self.relaxed is not None else 1
+        self._hist = deque(maxlen=n)
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
         c, p = self.c, self.c.params
-        if dt_state_s >= p.equilibrate_s:
+        why = ""
+        if self.relaxed is not None:
+            self._hist.append(relax_features(obs))
+            if len(self._hist) == self._hist.maxlen:
+                e, sg = np.array(self._hist).T
+                if is_relaxed(dt_state_s, e, sg, self.relaxed):
+                    why = (f"relaxed after {dt_state_s:.2f} s (extension {np.nanmean(e):.1f} µm, "
+                           f"profile {np.nanmean(sg):.2f} µm over {p.relaxed_window_s:g} s)")
+        if not why and dt_state_s >= p.equilibrate_s:
+            why = f"equilibrated {p.equilibrate_s:g} s"
+        if why:
             return c.begin(self.next, frame, obs, frame.t_exposure_end_s,
-                           f"equilibrated {p.equilibrate_s:g} s; recording, stretching at "
-                           f"{p.stretch_V:g} V")
+                           f"{why}; recording, stretching at {p.stretch_V:g} V")
         return c.fb(0.0)
+
+
+def relaxed_criterion(p: StretchParams) -> RelaxedCriterion | None:
+    """The relaxed criterion of ``--equilibrate auto`` (None: a fixed equilibration)."""
+    if p.relaxed_extension_um is None or p.relaxed_sigma_um is None:
+        return None
+    ref = CoilReference(p.relaxed_extension_um, p.relaxed_sigma_um, math.nan, 0)
+    return RelaxedCriterion(ref, p.relaxed_window_s, p.equilibrate_floor_s)
+
+
+def relax_features(obs: Observation) -> tuple[float, float]:
+    """(measured extension along x, rms profile size along the long axis) of this frame, µm;
+    NaN when the molecule was not measured cleanly."""
+    m = getattr(obs.measurement, "measurement", None)
+    if obs.status != TrackStatus.OK.value or m is None or not m.found:
+        return math.nan, math.nan
+    return float(m.extension_x_um), float(m.sigma_major_um)
 
 
 StretchDone = Callable[[Frame, Observation, float, str, str], Command]

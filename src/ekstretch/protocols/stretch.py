@@ -16,7 +16,7 @@ timeout that recovers to SEARCH::
                                            ▲            │ running RMS < thr    │
                                            │            ▼                      │
                                            │      EQUILIBRATE  field off (Vs=0), feedback on
-                                           │            │ equilibrate_s        │
+                                           │            │ equilibrate_s (auto: relaxed)
                                            │            ▼                      │
                                            ├───── STRETCH  recording, stretch V, feedback on
                                            │   fully stretched (range of the last history_s
