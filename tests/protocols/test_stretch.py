@@ -150,6 +150,9 @@ def test_bad_duration_and_missing_out():
     assert r.exit_code != 0 and "5min" in r.output
     r = CliRunner().invoke(stretch, ["--duration", "1min"])
     assert r.exit_code != 0 and "--resume" in r.output
+    for bad in ("soon", "-1"):
+        r = CliRunner().invoke(stretch, ["--equilibrate", bad, "--out", "x"])
+        assert r.exit_code == 2 and "--equilibrate" in r.output and bad in r.output
 
 
 def _event_kinds(path) -> list[str]:
@@ -403,3 +406,48 @@ def test_a_second_resume_is_refused_and_the_first_completes_with_every_video_int
     for mid in run.molecules["molecule_id"]:
         folder = run.molecule_folder(int(mid))
         assert video_frame_count(video_path(folder)) == len(run.trajectory(int(mid)))
+
+
+def _equilibrate_until_stretch(m: StretchProtocol, half_um_at) -> tuple[float, str]:
+    """Frames every 50 ms in EQUILIBRATE (entered at t = 0) of a molecule at the stagnation
+    point whose half-length along x at time t is ``half_um_at(t)``; (time, reason) of the move
+    to STRETCH."""
+    from ekstretch.protocols.stretch import MoleculeState
+
+    m.ctx.molecule = MoleculeState(1, 0.0)
+    for st in (SCREEN, CAPTURE, EQUILIBRATE):
+        m.go(st, 0.0, "test")
+    f = m.ctx.follower
+    f.tracker.reset((0.0, 0.0))
+    roi = f.roi_policy.centred_on(STAG[0] - 0.5, STAG[1] - 0.5).as_tuple()
+    for k in range(1, 400):
+        t = 0.05 * k
+        frame = _frame(roi, [(0.0, 0.0, half_um_at(t))], t_s=t)
+        m.decide(frame, m.observe(frame))
+        if m.state == STRETCH:
+            reasons = [d["reason"] for d in m.take_documents() if d["doc"] == "transition"]
+            return t, reasons[-1]
+    raise AssertionError("never stretched")
+
+
+@pytest.mark.parametrize(("shrink_at_s", "expect_s", "why"),
+                         [(0.0, 2.0, "relaxed after 2.00 s"),  # coiled from the start: floor
+                          (3.0, 3.95, "relaxed after 3.95 s"),  # coiled at 3 s: a clean window
+                          (99.0, 10.0, "equilibrated 10 s")])  # never: the 10-s ceiling
+def test_auto_equilibration_ends_when_relaxed_never_before_the_floor_nor_after_the_ceiling(
+        shrink_at_s, expect_s, why):
+    """--equilibrate auto on synthetic frames: a 60-µm molecule that becomes a 2-µm coil at
+    ``shrink_at_s`` (limits 3 µm extension, 3 µm profile size — one 60-µm frame in the 1-s
+    window of 20 frames is enough to miss them; floor 2 s, ceiling 10 s)."""
+    m = _protocol(relaxed_extension_um=3.0, relaxed_sigma_um=3.0, relaxed_window_s=1.0,
+                  equilibrate_floor_s=2.0, equilibrate_s=10.0)
+    t, reason = _equilibrate_until_stretch(m, lambda t: 30.0 if t < shrink_at_s else 1.0)
+    assert t == pytest.approx(expect_s, abs=0.051)
+    assert reason.startswith(why) and "stretching at 50 V" in reason
+    assert m.ctx.recording  # the stretch phase started the recording
+
+
+def test_fixed_equilibration_ignores_the_relaxed_state():
+    m = _protocol(equilibrate_s=3.0)
+    t, reason = _equilibrate_until_stretch(m, lambda t: 1.0)
+    assert t == pytest.approx(3.0, abs=0.051) and reason.startswith("equilibrated 3 s")
