@@ -453,3 +453,23 @@ def test_garbage_is_collected_only_at_the_safe_point_and_gc_restored_after():
     assert len(run_events) >= 30  # the loop did collect (3000 allocations a frame)
     assert not any(during for during, _ in run_events)
     assert gc.isenabled() == was_enabled and gc.get_freeze_count() == 0
+
+
+def test_after_write_runs_once_per_frame_after_the_voltages_are_written():
+    """Work a machine defers from decide (e.g. the stretch protocol's check for another
+    molecule) runs after the frame's write: the output already holds that frame's voltages."""
+    eng, cam, out, mem, runner = _engine()
+    seen: list[tuple[int, int]] = []
+
+    class Deferring(Scripted):
+        def decide(self, frame, obs):
+            self.frame_n = frame.frame_number
+            return Command(voltages=(10.0 + frame.frame_number, 5.0))
+
+        def after_write(self):
+            seen.append((self.frame_n, len(out.log)))
+            assert out.last == (10.0 + self.frame_n, 5.0)
+
+    _run(eng, runner, Deferring(), max_frames=12)
+    assert [f for f, _ in seen] == list(range(12))
+    assert [n for _, n in seen] == list(range(1, 13))  # one write before each call

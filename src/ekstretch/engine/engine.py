@@ -391,6 +391,7 @@ class RunEngine:
                     cp[n] = path_us
                     n += 1
                     # ---------------- off the control path from here on
+                    machine.after_write()
                     ok = self._emit_frame(frame, obs, cmd, state, v1, v2, proc_s, path_us,
                                           machine, t_written)
                     if cmd.roi is not None and cmd.roi != frame.roi:

@@ -104,6 +104,10 @@ class Machine:
         """The command for this frame (exactly one call per frame)."""
         raise NotImplementedError
 
+    def after_write(self) -> None:
+        """Called once per frame after its voltages are written: work of :meth:`decide` that
+        does not change the frame's command goes here, off the control path."""
+
     def hold(self, frame: Frame, obs: Observation) -> Command:
         """While paused: keep holding what is held (no transitions, no recording)."""
         return Command(voltages=(0.0, 0.0))

@@ -229,6 +229,7 @@ class MoleculeContext:
         self.rows: list[dict[str, Any]] = []
         self.recording = False
         self.recorded_now = False
+        self.pending_check: tuple[Frame, Observation, MoleculeState] | None = None
         self.misses = 0
         self.frame_in_state = 0
         self.push_sign = 1.0
@@ -339,14 +340,26 @@ class MoleculeContext:
         m.t.append(frame.t_exposure_end_s)
         m.extension.append(obs.extension_um)
         m.intensity.append(obs.intensity_adu)
-        if (self.frame_in_state % self.params.perturb_check_every == 0
-                and obs.found and self._another_molecule_in_roi(frame, obs)):
-            m.others_seen += 1
+        if self.frame_in_state % self.params.perturb_check_every == 0 and obs.found:
+            # a full search of the ROI (≈ 1 ms on the DNA ROI) that doesn't change this
+            # frame's command: run after the voltage write (:meth:`run_deferred`)
+            self.pending_check = (frame, obs, m)
         if frame.truth is not None:
             self._truth(frame, obs, m)
 
+    def run_deferred(self) -> None:
+        """The work of :meth:`record` that waits until the frame's voltages are written: the
+        check for another molecule near the recorded one."""
+        if self.pending_check is None:
+            return
+        frame, obs, m = self.pending_check
+        self.pending_check = None
+        if self._another_molecule_in_roi(frame, obs):
+            m.others_seen += 1
+
     def end_recording(self, outcome: str, t_s: float) -> None:
         """The recording ends with ``outcome``: its row, a ``molecule_end``."""
+        self.run_deferred()  # this frame's check counts in the row
         m = self.molecule
         if m is None or math.isnan(m.t_stretch_s) or not self.recording:
             return
@@ -821,6 +834,10 @@ class PhaseMachine(FollowingMachine):
     def observe(self, frame: Frame) -> Observation:
         """Search in the searching phase, follow the molecule otherwise."""
         return self.follower.observe(frame, self.phases[str(self.state)].searching)
+
+    def after_write(self) -> None:
+        """This frame's deferred recording work (:meth:`MoleculeContext.run_deferred`)."""
+        self.ctx.run_deferred()
 
     def hold(self, frame: Frame, obs: Observation) -> Command:
         """Paused: the phase keeps holding the molecule (no recording, no transitions)."""
