@@ -330,7 +330,17 @@ def test_lookahead_screens_the_next_candidate_instead_of_releasing():
     cmd = _fully_stretched(m, frame)
     assert m.state == SCREEN
     assert cmd.feedback is not None and cmd.feedback.vs_V == m.ctx.capture_V
-    assert m.ctx.rows[-1]["outcome"] == "stretched" and not m.ctx.recording
+    assert not m.ctx.recording
+    # the molecule's row and molecule_end follow after the frame's voltage write
+    assert m.ctx.rows == [] and m.ctx.pending_end is not None
+    m.after_write()
+    assert m.ctx.rows[-1]["outcome"] == "stretched"
+    taken = m.take_documents()
+    docs = [d["doc"] for d in taken]
+    # in the frame's order: the molecule ends, then the look-ahead's transition
+    assert docs.index("molecule_end") < len(docs) - 1 and docs[-1] == "transition"
+    reason = taken[-1]["reason"]
+    assert "look-ahead candidate at x=2" in reason and reason.startswith("fully")
     # this frame still belongs to the finished molecule; the next one to no molecule
     assert m.molecule_id == 1
     x0, y0, w, h = cmd.roi  # the tracking ROI moves onto the candidate
@@ -339,8 +349,8 @@ def test_lookahead_screens_the_next_candidate_instead_of_releasing():
     nxt = _frame(cmd.roi, [(25.0, 19.5, 1.0)], t_s=1.05)
     m.decide(nxt, m.observe(nxt))
     assert m.molecule_id == -1 and m.state == SCREEN
-    reasons = [d["reason"] for d in m.take_documents() if d["doc"] == "transition"]
-    assert "look-ahead candidate at x=2" in reasons[-1] and reasons[-1].startswith("fully")
+    m.after_write()
+    assert len(m.ctx.rows) == 1
 
 
 @pytest.mark.parametrize("others", [[], [(5.0, 20.0, 1.0)], [(25.0, 3.0, 1.0)]],

@@ -296,6 +296,7 @@ class RunEngine:
         ctrl = self.controller
         started = False
         closed_loop = False
+        deferred = False  # a decide whose after_write has not run
         switch = sys.getswitchinterval()
         try:
             # a sink thread holding the GIL delays the loop by at most this much
@@ -352,6 +353,7 @@ class RunEngine:
                         state = str(machine.state)  # the state the frame was taken in
                         obs = machine.observe(frame)
                         cmd = machine.decide(frame, obs)
+                        deferred = True
                     if cmd.feedback is not None:
                         fb = cmd.feedback
                         if not closed_loop:  # voltages it did not choose were applied
@@ -391,6 +393,7 @@ class RunEngine:
                     cp[n] = path_us
                     n += 1
                     # ---------------- off the control path from here on
+                    deferred = False
                     machine.after_write()
                     ok = self._emit_frame(frame, obs, cmd, state, v1, v2, proc_s, path_us,
                                           machine, t_written)
@@ -434,6 +437,11 @@ class RunEngine:
         res.control_path_us = cp[:n].copy()
         res.dropped_frames = int(getattr(self.camera, "dropped_frames", 0))
         res.paused_s = self._paused_s
+        if deferred:  # the work a last frame deferred, its write not done (a fault)
+            try:
+                machine.after_write()
+            except Exception as exc:  # noqa: BLE001 - the run is over; say what was lost
+                res.error = res.error or f"after the last frame: {type(exc).__name__}: {exc}"
         for doc in machine.take_documents():  # transitions of the last frame, if any
             self.emit(doc, final=True)
         return res

@@ -76,6 +76,15 @@ class Machine:
         """Queue a document (molecule_start/end, event, …) to go out after this frame."""
         self._pending.append(doc)
 
+    def document_slot(self) -> int:
+        """Where the next queued document goes: keep it to :meth:`insert_document` a document
+        built later (in :meth:`after_write`) in this frame's order."""
+        return len(self._pending)
+
+    def insert_document(self, slot: int, doc: dict[str, Any]) -> None:
+        """Queue ``doc`` at ``slot`` (from :meth:`document_slot` in the same frame)."""
+        self._pending.insert(slot, doc)
+
     def take_documents(self) -> list[dict[str, Any]]:
         """The documents queued since the last call (the engine emits them)."""
         out, self._pending = self._pending, []
@@ -105,8 +114,10 @@ class Machine:
         raise NotImplementedError
 
     def after_write(self) -> None:
-        """Called once per frame after its voltages are written: work of :meth:`decide` that
-        does not change the frame's command goes here, off the control path."""
+        """Called once per frame after its voltages are written (or, for a last frame whose
+        write did not happen — a fault —, when the loop ends): work of :meth:`decide` that does not
+        change the frame's command goes here, off the control path; it may queue documents
+        (they go out with the frame's)."""
 
     def hold(self, frame: Frame, obs: Observation) -> Command:
         """While paused: keep holding what is held (no transitions, no recording)."""

@@ -230,6 +230,7 @@ class MoleculeContext:
         self.recording = False
         self.recorded_now = False
         self.pending_check: tuple[Frame, Observation, MoleculeState] | None = None
+        self.pending_end: tuple[MoleculeState, str, float, int] | None = None
         self.misses = 0
         self.frame_in_state = 0
         self.push_sign = 1.0
@@ -348,26 +349,33 @@ class MoleculeContext:
             self._truth(frame, obs, m)
 
     def run_deferred(self) -> None:
-        """The work of :meth:`record` that waits until the frame's voltages are written: the
-        check for another molecule near the recorded one."""
-        if self.pending_check is None:
-            return
-        frame, obs, m = self.pending_check
-        self.pending_check = None
-        if self._another_molecule_in_roi(frame, obs):
-            m.others_seen += 1
+        """The work of the frame that waits until its voltages are written (it never changes
+        the frame's command): the check for another molecule near the recorded one (from
+        :meth:`record`), then the finished molecule's row and ``molecule_end`` (from
+        :meth:`end_recording`; the check counts in the row)."""
+        if self.pending_check is not None:
+            frame, obs, m = self.pending_check
+            self.pending_check = None
+            if self._another_molecule_in_roi(frame, obs):
+                m.others_seen += 1
+        if self.pending_end is not None:
+            m, outcome, t_s, slot = self.pending_end
+            self.pending_end = None
+            row = self.row(m, outcome, t_s + self.t_offset_s)
+            self.rows.append(row)
+            # in the frame's document order, where end_recording was called
+            self.machine.insert_document(slot, documents.make(
+                "molecule_end", t_s + self.t_offset_s, molecule_id=m.molecule_id, row=row))
 
     def end_recording(self, outcome: str, t_s: float) -> None:
-        """The recording ends with ``outcome``: its row, a ``molecule_end``."""
-        self.run_deferred()  # this frame's check counts in the row
+        """The recording ends with ``outcome``: its row (the extension-time fit, the flags)
+        and its ``molecule_end`` follow after this frame's voltage write
+        (:meth:`run_deferred`)."""
         m = self.molecule
         if m is None or math.isnan(m.t_stretch_s) or not self.recording:
             return
         self.recording = False
-        row = self.row(m, outcome, t_s + self.t_offset_s)
-        self.rows.append(row)
-        self.machine.emit(documents.make("molecule_end", t_s + self.t_offset_s,
-                                         molecule_id=m.molecule_id, row=row))
+        self.pending_end = (m, outcome, t_s, self.machine.document_slot())
 
     def _another_molecule_in_roi(self, frame: Frame, obs: Observation) -> bool:
         """Another bright region (≥ 15 % of the molecule's intensity) whose bounding box comes
@@ -836,7 +844,8 @@ class PhaseMachine(FollowingMachine):
         return self.follower.observe(frame, self.phases[str(self.state)].searching)
 
     def after_write(self) -> None:
-        """This frame's deferred recording work (:meth:`MoleculeContext.run_deferred`)."""
+        """This frame's deferred recording work (:meth:`MoleculeContext.run_deferred`): the
+        perturbation check, a finished molecule's row."""
         self.ctx.run_deferred()
 
     def hold(self, frame: Frame, obs: Observation) -> Command:
