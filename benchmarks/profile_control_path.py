@@ -64,6 +64,10 @@ def main(argv: list[str] | None = None) -> dict:
     for modname in ("ekstretch.protocols.follow", "ekstretch.protocols.stretch"):
         mod = __import__(modname, fromlist=["x"])
         mod.find_candidates = fc
+    # the molecule-end work inside a stretch frame's decide: its row, the look-ahead search
+    from ekstretch.protocols.phases import MoleculeContext
+    MoleculeContext.end_recording = timed("end_recording", MoleculeContext.end_recording)
+    MoleculeContext.lookahead = timed("lookahead", MoleculeContext.lookahead)
     # the protocol's decide and the engine's write: wrap the engine's helpers
     real_run = eng.RunEngine.run
 
@@ -76,8 +80,11 @@ def main(argv: list[str] | None = None) -> dict:
         ctrl.update = timed("controller", ctrl.update)
         out = self.output
         out.write = timed("write", out.write)
-        return real_run(self, machine, *a, **k)
+        r = real_run(self, machine, *a, **k)
+        results.append(r)
+        return r
 
+    results: list = []
     eng.RunEngine.run = run
     gcs: list[tuple[float, float, int]] = []
     gc_t0 = {}
@@ -105,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
             def close(self):
                 pass
 
-        erun.DatasetWriter = Null
+        erun.ProcessSink = lambda factory, *a, name, critical=True, **k: Null()
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -122,6 +129,10 @@ def main(argv: list[str] | None = None) -> dict:
                   "--out", str(d), "--force", "--json"], standalone_mode=False)
     except SystemExit:
         pass
+    except Exception as exc:  # noqa: BLE001 - without the writer the folder has no run.json
+        if not args.no_writer:
+            raise
+        print(f"(no dataset: {type(exc).__name__})")
     t_wall = time.perf_counter() - t_wall
     gc.callbacks.remove(on_gc)
     res: dict = {"kind": args.kind, "duration": args.duration, "wall_s": round(t_wall, 1),
@@ -140,7 +151,12 @@ def main(argv: list[str] | None = None) -> dict:
     res["gc"] = {f"gen{k}": {"n": int((gens == k).sum()),
                              "max_ms": round(float(g[gens == k].max()), 3) if (gens == k).any()
                              else 0.0} for k in range(3)}
-    if not args.no_writer:
+    if args.no_writer:
+        cp = np.concatenate([r.control_path_us for r in results]) / 1e3
+        res["control_path"] = {"frames": len(cp), "median_ms": round(float(np.median(cp)), 4),
+                               "p999_ms": round(float(np.percentile(cp, 99.9)), 3),
+                               "max_ms": round(float(cp.max()), 3)}
+    else:
         fr = open_run(d).frames
         cp = fr["control_path_us"].to_numpy() / 1e3
         res["control_path"] = {"frames": len(cp), "median_ms": round(float(np.median(cp)), 4),

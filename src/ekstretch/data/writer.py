@@ -18,8 +18,9 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
 
 A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
 and tabled second (molecules.parquet rewritten atomically), so a kill between the two loses
-nothing: the reader rebuilds the table from the journal. It runs on its own thread
-(:class:`~ekstretch.engine.sinks.SinkRunner`), never on the control path.
+nothing: the reader rebuilds the table from the journal. Every run writes it in a process of its own
+(:class:`~ekstretch.engine.sinks.ProcessSink`), never on the control path and never holding the
+run's GIL.
 """
 
 from __future__ import annotations
