@@ -150,11 +150,17 @@ def _label_regions(  # pragma: no cover - numba
     m = 0
     n = 0
     for r in range(ny):
+        # most rows hold no bright pixel: their maximum (a loop the compiler vectorises)
+        # rules them out before the per-pixel test (a NaN pixel never raises it)
+        top_v = -np.inf
         for c in range(nx):
-            if seen[r, c]:
-                continue
             v = np.float64(frame[r, c])
-            if not (math.isfinite(v) and v > thr):
+            top_v = v if v > top_v else top_v
+        if not top_v > thr:
+            continue
+        for c in range(nx):
+            v = np.float64(frame[r, c])
+            if not (math.isfinite(v) and v > thr) or seen[r, c]:
                 continue
             # a new region: flood-fill it (all its pixels come later in raster order)
             n += 1
