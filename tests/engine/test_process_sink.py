@@ -112,3 +112,44 @@ def test_a_child_that_dies_is_reported_not_waited_for(tmp_path):
     with pytest.raises(SinkProcessError, match="ended|gone"):
         p.close()
     assert time.monotonic() - t0 < 10
+
+
+def test_ctrl_c_to_the_process_group_keeps_the_writer_until_the_run_has_stopped(tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the whole process group, the writer's process too): the
+    run stops as interrupted and its folder is complete (summary, stop document, frames),
+    and no writer process is left behind."""
+    import json
+    import subprocess
+    import sys
+
+    from ekstretch.protocols.calibrate import write_truth_calibration
+
+    cal = write_truth_calibration(tmp_path / "cal.json", "bead190", seed=3)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ekstretch", "trap", "--object", "bead190", "--duration", "30min",
+         "--seed", "3", "--calibration", str(cal), "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list((out / "frames").glob("part-*")):
+            time.sleep(0.1)
+        assert list((out / "frames").glob("part-*")), "the run never wrote a frame chunk"
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err[-2000:]
+    sm = json.loads((out / "summary.json").read_text())
+    assert sm["stop_reason"] == "interrupted" and sm["frames"] > 0
+    run = open_run(out)
+    assert run.stop is not None and len(run.frames) == sm["frames"]
+    # the writer, and multiprocessing's fork server, end with the run's process
+    deadline = time.monotonic() + 10
+    while True:
+        left = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+        if not left.stdout.strip() or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert left.stdout.strip() == "", f"processes left in the group: {left.stdout}"

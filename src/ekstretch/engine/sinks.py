@@ -23,6 +23,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
+import signal
 import struct
 import threading
 import time
@@ -76,7 +77,12 @@ def _serve(conn: Any, factory: Callable[..., Any], args: tuple[Any, ...],
            kwargs: dict[str, Any]) -> None:
     """The child of a :class:`ProcessSink`: build the sink, consume documents until ``close``.
     The first error ends it (reported, like a sink thread's). EOF without ``close`` means the
-    run's process died: exit at once, leaving what is written (as a killed thread would)."""
+    run's process died: exit at once, leaving what is written (as a killed thread would).
+    Terminal and termination signals are ignored: a Ctrl-C reaches the whole process group,
+    and the run's process, which handles it (0 V, the stop document), still needs this one
+    to write its data; it ends when told to, or at EOF."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
+        signal.signal(sig, signal.SIG_IGN)
     try:
         sink = factory(*args, **kwargs)
     except Exception as exc:  # noqa: BLE001 - reported to the parent
