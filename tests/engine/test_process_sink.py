@@ -56,7 +56,7 @@ def test_a_dataset_written_in_a_child_process_equals_the_one_written_here(tmp_pa
     here.mkdir()
     there.mkdir()
     w = DatasetWriter(here, 0.2, 0.1)
-    p = ProcessSink(DatasetWriter, there, 0.2, 0.1, name="dataset")
+    p = ProcessSink(DatasetWriter, there, 0.2, 0.1, name="dataset", wire=DatasetWriter.wire)
     assert p._proc.pid != os.getpid() and p._proc.is_alive()
     for d in _docs():
         w(d)

@@ -340,6 +340,17 @@ class DatasetWriter:
         self._last_sync = time.monotonic()
         self.frames_written = 0
 
+    @staticmethod
+    def wire(doc: dict[str, Any]) -> dict[str, Any]:
+        """What the writer reads of a document: a frame's image and truth only when the frame
+        is recorded (a molecule's video), never its measurement (what a
+        :class:`~ekstretch.engine.sinks.ProcessSink` sends it)."""
+        if doc.get("doc") != "frame":
+            return doc
+        keep = bool(doc.get("recording"))
+        return {k: v for k, v in doc.items()
+                if k != "measurement" and (keep or k not in ("image", "truth"))}
+
     # ------------------------------------------------------------------ documents
     def __call__(self, doc: dict[str, Any]) -> None:
         """Consume one document."""

@@ -61,6 +61,7 @@ class ExperimentRun:
         # in a process of its own: its encoding and Parquet work never holds this one's GIL
         self.writer = ProcessSink(DatasetWriter, root, instrument.camera.pixel_um,
                                   settings.timing.frame_s, molecules, name=DatasetWriter.name,
+                                  wire=DatasetWriter.wire,
                                   realtime=not isinstance(instrument.clock, VirtualClock))
         self.sinks = SinkRunner([self.writer, *sinks])
         self.engine = RunEngine(instrument.camera, instrument.output, instrument.clock,

@@ -137,11 +137,16 @@ class ProcessSink:
     Args:
         factory: a picklable callable (a class) that builds the sink in the child.
         name: the sink's name; critical: whether it is critical.
+        wire: what of a document the child needs, applied here before pickling (e.g. the
+            dataset writer drops the image of a frame it does not record); None: all of it.
     """
 
     def __init__(self, factory: Callable[..., Any], *args: Any, name: str,
-                 critical: bool = True, **kwargs: Any) -> None:
+                 critical: bool = True,
+                 wire: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+                 **kwargs: Any) -> None:
         self.name, self.critical = name, critical
+        self._wire = wire
         ctx = _context()
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, args=(child, factory, args, kwargs),
@@ -176,6 +181,8 @@ class ProcessSink:
     def __call__(self, doc: dict[str, Any]) -> None:
         """Send one document to the child."""
         self._check()
+        if self._wire is not None:
+            doc = self._wire(doc)
         bufs: list[pickle.PickleBuffer] = []
         head = pickle.dumps(doc, protocol=5, buffer_callback=bufs.append)
         try:
