@@ -25,7 +25,6 @@ import os
 import pickle
 import signal
 import struct
-import sys
 import threading
 import time
 from collections import deque
@@ -74,21 +73,6 @@ _STARTUP_S = 60.0
 _HEAD = struct.Struct("<I")
 
 
-SINK_NICE = 10
-"""How much lower the CPU priority of the sinks' threads and processes is than the loop's: on
-a busy machine the scheduler then runs the loop first (as the dashboard's server process)."""
-
-
-def _lower_priority() -> None:
-    """Lower this thread's CPU priority by :data:`SINK_NICE` (Linux, where a thread has its
-    own nice value; without permission, nothing)."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + SINK_NICE)
-    except (AttributeError, OSError):
-        pass
-
-
 def _serve(conn: Any, factory: Callable[..., Any], args: tuple[Any, ...],
            kwargs: dict[str, Any]) -> None:
     """The child of a :class:`ProcessSink`: build the sink, consume documents until ``close``.
@@ -99,10 +83,6 @@ def _serve(conn: Any, factory: Callable[..., Any], args: tuple[Any, ...],
     to write its data; it ends when told to, or at EOF."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
         signal.signal(sig, signal.SIG_IGN)
-    try:
-        os.nice(SINK_NICE)
-    except OSError:
-        pass
     try:
         sink = factory(*args, **kwargs)
     except Exception as exc:  # noqa: BLE001 - reported to the parent
@@ -273,8 +253,6 @@ class _Worker:
         return True
 
     def _run(self) -> None:
-        if sys.platform.startswith("linux"):  # elsewhere the priority is the process's
-            _lower_priority()
         while True:
             with self.cv:
                 while not self.q:
