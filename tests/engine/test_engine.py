@@ -338,13 +338,14 @@ def test_undeclared_transition_raises_and_stops_safely():
 
 
 def test_a_sink_that_falls_behind_stops_the_run_without_touching_frame_timing():
-    """A critical sink sleeping 200 ms per document: the frame timing and the dropped frames are
-    those of a run without it, and the run stops with writer_behind once its queue is full."""
+    """A critical sink sleeping 200 ms per document, on a wall clock (an instrument): the frame
+    timing and the dropped frames are those of a run without it, and the run stops with
+    writer_behind once its queue is full."""
     slow = CallableSink(lambda d: time.sleep(0.2), name="slow")
-    eng, cam, out, mem, runner = _engine(sinks=[])
+    eng, cam, out, mem, runner = _engine(sinks=[], clock=WallClock())
     ref = _run(eng, runner, Scripted(), max_frames=300)
     ref_t = mem.columns()["t_s"]
-    clock = VirtualClock()
+    clock = WallClock()
     cam = FakeCamera(clock)
     out = FakeOutput(clock)
     mem = MemorySink()
@@ -361,8 +362,37 @@ def test_a_sink_that_falls_behind_stops_the_run_without_touching_frame_timing():
     deadline = time.monotonic() + 5
     while len(mem._rows) < n and time.monotonic() < deadline:
         time.sleep(0.01)  # the memory sink runs on its own thread
-    np.testing.assert_array_equal(mem.columns()["t_s"][:n], ref_t[:n])
-    assert wall < 2.0  # the loop never waited on the sink
+    # every frame came on its 10-ms tick, as without the slow sink
+    t = mem.columns()["t_s"][:n]
+    np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-9)
+    np.testing.assert_allclose(np.diff(ref_t[:n]), 0.01, atol=1e-9)
+    assert wall < 0.01 * n + 1.0  # the loop never waited on the sink (n ≈ 100 of 300)
+    assert n < 200
+
+
+def test_on_virtual_time_a_full_sink_is_waited_for_and_the_run_is_unchanged():
+    """The twin's clock: a critical sink that is slower than the simulation throttles the run
+    (the loop waits for room) instead of stopping it; every document arrives and the records
+    are those of a run without the slow sink."""
+    eng, cam, out, mem, runner = _engine(sinks=[])
+    _run(eng, runner, Scripted(), max_frames=120)
+    ref = mem.columns()
+    seen: list[int] = []
+    slow = CallableSink(lambda d: (time.sleep(0.002), seen.append(d["seq"])), name="slow")
+    slow.max_docs = 10
+    clock = VirtualClock()
+    mem2 = MemorySink()
+    runner2 = SinkRunner([mem2, slow])
+    eng2 = RunEngine(FakeCamera(clock), FakeOutput(clock), clock,
+                     EngineSettings(frame_s=0.01, processing_s=1e-4), CountingController(),
+                     runner2)
+    res = eng2.run(Scripted(), max_frames=120)
+    runner2.close(10.0)
+    assert res.stop_reason == "completed" and res.frames == 120
+    assert seen == sorted(seen) and len(seen) >= 120
+    got = mem2.columns()
+    for k in ("t_s", "frame", "V1_V", "V2_V", "state"):
+        np.testing.assert_array_equal(got[k], ref[k])
     assert out.last == (0.0, 0.0)
     threading.Thread(target=runner.close, daemon=True).start()
 

@@ -49,6 +49,10 @@ FAILURE_REASONS = frozenset({"error", "camera_timeout", "voltage_limit", "proces
 INTERRUPT_REASONS = frozenset({"interrupted", "terminated"})
 """Stop reasons of a signal (exit code 130 / 143)."""
 
+VIRTUAL_SINK_WAIT_S = 60.0
+"""On the twin's virtual clock, how long the loop waits for room in a full critical sink
+before it stops the run with ``writer_behind`` (on a wall clock it never waits)."""
+
 SWITCH_INTERVAL_S = 2e-4
 """The interpreter's thread switch interval during a run (default 5 ms): the longest a sink
 thread running Python code can keep the loop waiting for the GIL."""
@@ -232,7 +236,8 @@ class RunEngine:
         if final:
             self.sinks.put_final(doc)
             return True
-        return self.sinks.put(doc)
+        # on virtual time a full critical sink is waited for (the twin's clock stands still)
+        return self.sinks.put(doc, VIRTUAL_SINK_WAIT_S if self.virtual else 0.0)
 
     # ------------------------------------------------------------------ live control
     def request(self, action: str, value: Any = None, source: str = "request") -> Future:

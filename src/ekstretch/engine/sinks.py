@@ -6,7 +6,10 @@ one, else the runner's) and in bytes (frame images):
 
 * a **critical** sink (the dataset writer, a user callable) that falls behind — its queue full —
   makes :meth:`SinkRunner.put` answer False: the engine then stops the run safely with reason
-  ``writer_behind`` (outputs at 0 V; the backlog is still written before the run returns);
+  ``writer_behind`` (outputs at 0 V; the backlog is still written before the run returns). On
+  the twin's virtual clock the engine first waits up to a minute for room (the twin's time
+  stands still meanwhile: the run is the same, only slower), so a twin run outpacing its
+  writer is throttled, not stopped; on a wall clock it never waits;
 * a **lossy** sink (the dashboard, a progress bar) gets frame documents only while it keeps up;
   the frames it missed are counted (``dropped`` per sink, in the stop document and the summary);
   every other document is always delivered.
@@ -235,10 +238,15 @@ class _Worker:
         self.thread = threading.Thread(target=self._run, name=f"sink-{sink.name}", daemon=True)
         self.thread.start()
 
-    def put(self, doc: dict[str, Any]) -> bool:
+    def put(self, doc: dict[str, Any], wait_s: float = 0.0) -> bool:
         cost = _cost(doc)
         with self.cv:
             full = len(self.q) >= self.max_docs or self.bytes + cost > self.max_bytes
+            if full and self.critical and wait_s > 0:
+                deadline = time.monotonic() + wait_s
+                while full and (left := deadline - time.monotonic()) > 0:
+                    self.cv.wait(left)
+                    full = len(self.q) >= self.max_docs or self.bytes + cost > self.max_bytes
             if full:
                 if self.critical:
                     return False
@@ -267,6 +275,7 @@ class _Worker:
             finally:
                 with self.cv:
                     self.bytes -= _cost(doc)
+                    self.cv.notify_all()  # a put waiting for room
         try:
             self.sink.close()
         except Exception as exc:  # noqa: BLE001 - reported
@@ -294,11 +303,12 @@ class SinkRunner:
         """The sinks' names."""
         return [w.sink.name for w in self._workers]
 
-    def put(self, doc: dict[str, Any]) -> bool:
-        """Hand one document to every sink; False when a critical sink is full."""
+    def put(self, doc: dict[str, Any], wait_s: float = 0.0) -> bool:
+        """Hand one document to every sink; False when a critical sink is full (after waiting
+        up to ``wait_s`` for room: the engine waits only on the twin's virtual clock)."""
         ok = True
         for w in self._workers:
-            if not w.put(doc):
+            if not w.put(doc, wait_s):
                 ok = False
                 self.behind = self.behind or w.sink.name
         return ok
