@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
             def close(self):
                 pass
 
-        erun.ProcessSink = lambda factory, *a, name, critical=True, **k: Null()
+        erun.DatasetWriter = Null
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

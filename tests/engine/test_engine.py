@@ -503,22 +503,3 @@ def test_after_write_runs_once_per_frame_after_the_voltages_are_written():
     _run(eng, runner, Deferring(), max_frames=12)
     assert [f for f, _ in seen] == list(range(12))
     assert [n for _, n in seen] == list(range(1, 13))  # one write before each call
-
-
-def test_a_writer_process_that_fails_stops_the_run_with_writer_error(tmp_path):
-    """The dataset writer in its own process (as every experiment runs it): an error there
-    stops the run with writer_error, outputs at 0 V, long before the frames run out."""
-    from ekstretch.data.writer import DatasetWriter
-    from ekstretch.engine.sinks import ProcessSink
-
-    clock = VirtualClock()
-    out = FakeOutput(clock)
-    runner = SinkRunner([ProcessSink(DatasetWriter, tmp_path, 0.2, 0.01, name="dataset")])
-    eng = RunEngine(FakeCamera(clock), out, clock,
-                    EngineSettings(frame_s=0.01, processing_s=1e-4), CountingController(),
-                    runner)
-    eng.emit({"doc": "frame"})  # a frame document without its columns: the writer raises
-    res = eng.run(Scripted(), max_frames=20000)
-    runner.close(10.0)
-    assert res.stop_reason == "writer_error" and res.error.startswith("dataset: ")
-    assert res.frames < 20000 and out.last == (0.0, 0.0)

@@ -18,9 +18,8 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
 
 A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
 and tabled second (molecules.parquet rewritten atomically), so a kill between the two loses
-nothing: the reader rebuilds the table from the journal. Every run writes it in a process of its own
-(:class:`~ekstretch.engine.sinks.ProcessSink`), never on the control path and never holding the
-run's GIL.
+nothing: the reader rebuilds the table from the journal. It runs on its own thread
+(:class:`~ekstretch.engine.sinks.SinkRunner`), never on the control path.
 """
 
 from __future__ import annotations
@@ -339,17 +338,6 @@ class DatasetWriter:
         self._rec: MoleculeRecording | None = None
         self._last_sync = time.monotonic()
         self.frames_written = 0
-
-    @staticmethod
-    def wire(doc: dict[str, Any]) -> dict[str, Any]:
-        """What the writer reads of a document: a frame's image and truth only when the frame
-        is recorded (a molecule's video), never its measurement (what a
-        :class:`~ekstretch.engine.sinks.ProcessSink` sends it)."""
-        if doc.get("doc") != "frame":
-            return doc
-        keep = bool(doc.get("recording"))
-        return {k: v for k, v in doc.items()
-                if k != "measurement" and (keep or k not in ("image", "truth"))}
 
     # ------------------------------------------------------------------ documents
     def __call__(self, doc: dict[str, Any]) -> None:

@@ -5,9 +5,8 @@ declared transitions and one ``decide()`` per frame) run by a
 :class:`~ekstretch.engine.engine.RunEngine` on an instrument (camera, outputs, clock). The engine
 owns the loop, the signals, pause/resume/stop, the watchdog and the safe zero; it emits versioned
 documents (:mod:`ekstretch.engine.documents`) to sinks (:mod:`ekstretch.engine.sinks`) — the
-dataset writer (its work in a child process: :class:`~ekstretch.engine.sinks.ProcessSink`), the
-dashboard, progress bars, user callables — each on its own thread behind a bounded queue, so
-nothing slow runs between a frame's arrival and its voltage write.
+dataset writer, the dashboard, progress bars, user callables — each on its own thread behind a
+bounded queue, so nothing slow runs between a frame's arrival and its voltage write.
 """
 
 from ekstretch.engine.commands import Command, Feedback, Observation

@@ -37,7 +37,7 @@ from ekstretch.engine.engine import (
     parse_timing,
 )
 from ekstretch.engine.machine import Machine
-from ekstretch.engine.sinks import ProcessSink, Sink, SinkRunner
+from ekstretch.engine.sinks import Sink, SinkRunner
 
 
 def engine_settings(settings: Any, timing: str | None = None) -> EngineSettings:
@@ -58,11 +58,9 @@ class ExperimentRun:
         self.start_doc = start_doc
         self.instrument = instrument
         self.settings = settings
-        # in a process of its own: its encoding and Parquet work never holds this one's GIL
-        self.writer = ProcessSink(DatasetWriter, root, instrument.camera.pixel_um,
-                                  settings.timing.frame_s, molecules, name=DatasetWriter.name,
-                                  wire=DatasetWriter.wire,
-                                  realtime=not isinstance(instrument.clock, VirtualClock))
+        self.writer = DatasetWriter(root, instrument.camera.pixel_um, settings.timing.frame_s,
+                                    molecules,
+                                    realtime=not isinstance(instrument.clock, VirtualClock))
         self.sinks = SinkRunner([self.writer, *sinks])
         self.engine = RunEngine(instrument.camera, instrument.output, instrument.clock,
                                 engine_settings(settings, timing), controller, self.sinks)

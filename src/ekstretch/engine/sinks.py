@@ -16,18 +16,10 @@ one, else the runner's) and in bytes (frame images):
 
 A sink that raises is reported (``errors``); a failing critical sink stops the run with reason
 ``writer_error``.
-
-:class:`ProcessSink` runs a sink in a child process (the dataset writer does): its encoding,
-file and Parquet work then never holds the run's GIL, so it cannot delay a frame's voltages.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-import os
-import pickle
-import signal
-import struct
 import threading
 import time
 from collections import deque
@@ -66,157 +58,6 @@ class CallableSink:
 
     def close(self) -> None:
         """Nothing to release."""
-
-
-class SinkProcessError(RuntimeError):
-    """The child process of a :class:`ProcessSink` failed (or could not start)."""
-
-
-_STARTUP_S = 60.0
-_HEAD = struct.Struct("<I")
-
-
-def _serve(conn: Any, factory: Callable[..., Any], args: tuple[Any, ...],
-           kwargs: dict[str, Any]) -> None:
-    """The child of a :class:`ProcessSink`: build the sink, consume documents until ``close``.
-    The first error ends it (reported, like a sink thread's). EOF without ``close`` means the
-    run's process died: exit at once, leaving what is written (as a killed thread would).
-    Terminal and termination signals are ignored: a Ctrl-C reaches the whole process group,
-    and the run's process, which handles it (0 V, the stop document), still needs this one
-    to write its data; it ends when told to, or at EOF."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
-        signal.signal(sig, signal.SIG_IGN)
-    try:
-        sink = factory(*args, **kwargs)
-    except Exception as exc:  # noqa: BLE001 - reported to the parent
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
-    conn.send(("ready",))
-    failed = False
-    while True:
-        try:
-            head = conn.recv_bytes()
-        except (EOFError, OSError):
-            os._exit(1)
-        n = _HEAD.unpack_from(head)[0]
-        if n == 0xFFFFFFFF:  # close
-            break
-        try:
-            bufs = [conn.recv_bytes() for _ in range(n)]
-        except (EOFError, OSError):
-            os._exit(1)
-        if failed:
-            continue
-        try:
-            sink(pickle.loads(head[_HEAD.size:], buffers=bufs))
-        except Exception as exc:  # noqa: BLE001 - reported; later documents are skipped
-            failed = True
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    try:
-        sink.close()
-        conn.send(("closed", None))
-    except Exception as exc:  # noqa: BLE001 - reported
-        conn.send(("closed", f"{type(exc).__name__}: {exc}"))
-
-
-def _context() -> Any:
-    """forkserver where there is one (a fork of a clean, preloaded server: fast, and no
-    threads of the run's process copied), else spawn."""
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["ekstretch.data.writer"])
-        return ctx
-    return multiprocessing.get_context("spawn")
-
-
-class ProcessSink:
-    """A sink run in a child process: ``factory(*args, **kwargs)`` builds it there.
-
-    Each document is pickled with its arrays out of band and sent through a pipe; the send
-    waits while the child's pipe is full, so a child that falls behind fills this sink's
-    queue (:class:`SinkRunner`: ``writer_behind`` for a critical sink). An error in the child
-    is raised by the next call (or by :meth:`close`), where the runner records it.
-
-    Args:
-        factory: a picklable callable (a class) that builds the sink in the child.
-        name: the sink's name; critical: whether it is critical.
-        wire: what of a document the child needs, applied here before pickling (e.g. the
-            dataset writer drops the image of a frame it does not record); None: all of it.
-    """
-
-    def __init__(self, factory: Callable[..., Any], *args: Any, name: str,
-                 critical: bool = True,
-                 wire: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
-                 **kwargs: Any) -> None:
-        self.name, self.critical = name, critical
-        self._wire = wire
-        ctx = _context()
-        self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_serve, args=(child, factory, args, kwargs),
-                                 name=f"sink-{name}", daemon=True)
-        self._proc.start()
-        child.close()
-        self._error: str | None = None
-        msg = self._reply(_STARTUP_S)
-        if msg[0] != "ready":
-            self._proc.join(5.0)
-            raise SinkProcessError(f"sink {name!r} did not start: {msg[1]}")
-
-    def _reply(self, timeout_s: float) -> tuple[str, Any]:
-        """The child's next message, or ``("gone", why)``."""
-        try:
-            if self._conn.poll(timeout_s):
-                return self._conn.recv()
-        except (EOFError, OSError):
-            pass
-        code = self._proc.exitcode
-        return ("gone", f"its process ended (exit code {code})" if code is not None
-                else f"no answer within {timeout_s:g} s")
-
-    def _check(self) -> None:
-        while self._error is None and self._conn.poll():
-            msg = self._reply(0.0)
-            if msg[0] in ("error", "gone"):
-                self._error = msg[1]
-        if self._error is not None:
-            raise SinkProcessError(self._error)
-
-    def __call__(self, doc: dict[str, Any]) -> None:
-        """Send one document to the child."""
-        self._check()
-        if self._wire is not None:
-            doc = self._wire(doc)
-        bufs: list[pickle.PickleBuffer] = []
-        head = pickle.dumps(doc, protocol=5, buffer_callback=bufs.append)
-        try:
-            self._conn.send_bytes(_HEAD.pack(len(bufs)) + head)
-            for b in bufs:
-                self._conn.send_bytes(b.raw())
-        except OSError as exc:
-            raise SinkProcessError(f"its process is gone ({exc}; exit code "
-                                   f"{self._proc.exitcode})") from None
-
-    def close(self) -> None:
-        """Let the child consume what was sent, close its sink and exit."""
-        try:
-            self._conn.send_bytes(_HEAD.pack(0xFFFFFFFF))
-        except OSError:
-            pass
-        while True:
-            msg = self._reply(_STARTUP_S)
-            if msg[0] == "closed":
-                self._error = self._error or msg[1]
-                break
-            self._error = self._error or msg[1]
-            if msg[0] == "gone":
-                break
-        self._conn.close()
-        self._proc.join(10.0)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join()
-        if self._error is not None:
-            raise SinkProcessError(self._error)
 
 
 def _cost(doc: dict[str, Any]) -> int:
