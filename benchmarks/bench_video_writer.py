@@ -40,6 +40,7 @@ import pandas as pd
 
 from ekstretch.data.video import write_ome_tiff
 from ekstretch.data.zarr_video import (
+    FRAMES_PER_SHARD,
     ZarrVideoWriter,
     open_video,
     read_video_frames,
@@ -64,10 +65,10 @@ def _tiff_writer(folder: Path, frames: np.ndarray, pixel_um: float, frame_s: flo
 
 
 def _zarr_writer(folder: Path, frames: np.ndarray, pixel_um: float, frame_s: float,
-                 codec: dict | None = None) -> None:
+                 codec: dict | None = None, frames_per_shard: int = FRAMES_PER_SHARD) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     w = ZarrVideoWriter(folder / "video.ome.zarr", frames.shape[1:], pixel_um, frame_s,
-                        codec=codec)
+                        frames_per_shard=frames_per_shard, codec=codec)
     for f in frames:
         w.add(f)
     w.close()
@@ -78,15 +79,25 @@ def _disk_bytes(path: Path) -> int:
         else path.stat().st_size
 
 
+_BLOSC_ZSTD1 = {"cname": "zstd", "clevel": 1, "shuffle": "shuffle", "blocksize": "frame",
+                "encoder": "blosc"}
+_BITSHUFFLE = {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle", "blocksize": 1 << 18,
+               "encoder": "blosc"}
+_LZ4_BITSHUFFLE = {"cname": "lz4", "clevel": 5, "shuffle": "bitshuffle", "blocksize": 1 << 18,
+                   "encoder": "blosc"}
 WRITERS = {
     "tiff": _tiff_writer,
     "zarr": _zarr_writer,
+    "zarr_file_per_frame": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, frames_per_shard=1),
+    "zarr_blosc_zstd1": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, _BLOSC_ZSTD1),
+    "zarr_blosc_zstd1_file_per_frame": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, _BLOSC_ZSTD1, frames_per_shard=1),
     "zarr_bitshuffle": lambda folder, frames, px, dt: _zarr_writer(
-        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "bitshuffle",
-                                 "blocksize": 1 << 18}),
-    "zarr_shuffle_autoblock": lambda folder, frames, px, dt: _zarr_writer(
-        folder, frames, px, dt, {"cname": "zstd", "clevel": 1, "shuffle": "shuffle",
-                                 "blocksize": 0}),
+        folder, frames, px, dt, _BITSHUFFLE),
+    "zarr_lz4_bitshuffle": lambda folder, frames, px, dt: _zarr_writer(
+        folder, frames, px, dt, _LZ4_BITSHUFFLE),
 }
 
 
@@ -157,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{res['molecules']} molecules ({res['stretched']} stretched), {n_frames} frames "
               f"of {res['frame_shape']}, {args.repeats} repeats, bit-identical: {identical}")
         for name, r in res["writers"].items():
-            print(f"  {name:16s} CPU {r['cpu_us_per_frame']:7.0f} µs/frame "
+            print(f"  {name:31s} CPU {r['cpu_us_per_frame']:7.0f} µs/frame "
                   f"(×{r['cpu_ratio_vs_tiff']:.2f})  wall {r['wall_us_per_frame']:7.0f} µs/frame"
                   f"  {r['mb_per_stretched_molecule']:6.2f} MB/stretched molecule "
                   f"(×{r['disk_ratio_vs_tiff']:.3f})")

@@ -6,16 +6,21 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
 
 import dask.array as da
 import numpy as np
+import pytest
 import zarr
+from numcodecs import Blosc
 
 from ekstretch.data.writer import DatasetWriter
 from ekstretch.data.zarr_video import (
+    CODEC,
+    FrameEncoder,
     ZarrVideoWriter,
     read_video,
     read_video_frames,
@@ -53,7 +58,10 @@ def test_video_reads_back_bit_identical_with_zarr_and_dask_and_has_the_ome_scale
     assert [(a["name"], a["type"], a["unit"]) for a in ms["axes"]] == [
         ("t", "time", "second"), ("y", "space", "micrometer"), ("x", "space", "micrometer")]
     assert video_scale(path) == {"t_s": 0.02, "y_um": 0.16, "x_um": 0.16}
-    codecs = json.loads((path / "0" / "zarr.json").read_text())["codecs"]
+    assert arr.shards == (32, 40, 56)  # one file per 32 frames
+    sharding = json.loads((path / "0" / "zarr.json").read_text())["codecs"]
+    assert [c["name"] for c in sharding] == ["sharding_indexed"]
+    codecs = sharding[0]["configuration"]["codecs"]
     assert codecs[1]["name"] == "blosc" and codecs[1]["configuration"]["cname"] == "zstd"
     assert codecs[1]["configuration"]["shuffle"] == "shuffle"
     assert codecs[1]["configuration"]["blocksize"] == 40 * 56 * 2  # one block per frame
@@ -70,31 +78,83 @@ def test_video_reads_back_bit_identical_with_zarr_and_dask_and_has_the_ome_scale
     np.testing.assert_array_equal(read_video(other), v)
 
 
-def test_the_shape_lags_the_chunks_and_repair_recovers_every_complete_chunk(tmp_path):
+def _blosc_chunks(data):
+    """The blosc chunks written one after another in ``data`` (each chunk's length is in its
+    header), decoded by c-blosc (numcodecs): the check of what the writer put on disk."""
+    out, pos = [], 0
+    while pos + 16 <= len(data):
+        size = struct.unpack_from("<i", data, pos + 12)[0]
+        out.append(np.frombuffer(Blosc().decode(data[pos:pos + size]), "<u2"))
+        pos += size
+    assert pos == len(data)
+    return out
+
+
+def test_the_frame_encoder_writes_blosc_chunks_that_c_blosc_decodes_bit_identically():
+    """The zstd-fast encoder assembles blosc chunks itself: c-blosc must read every one back
+    exactly — camera-like frames, constant ones, the 16-bit extremes, and noise zstd cannot
+    shrink (stored as it is) — and the chunks are no larger than c-blosc's own zstd level 1
+    with the same shuffle and block."""
+    rng = np.random.default_rng(11)
+    shape = (40, 56)
+    enc = FrameEncoder(shape, CODEC)
+    frames = [*_stack(n=3), np.zeros(shape, np.uint16), np.full(shape, 65535, np.uint16),
+              rng.integers(0, 65536, shape, dtype=np.uint16),
+              rng.integers(0, 256, shape, dtype=np.uint16)]
+    sizes = []
+    for f in frames:
+        chunk = b"".join(enc.encode(f))
+        np.testing.assert_array_equal(np.frombuffer(Blosc().decode(chunk), "<u2"), f.ravel())
+        assert struct.unpack_from("<i", chunk, 12)[0] == len(chunk)  # its length in its header
+        sizes.append(len(chunk))
+    assert sizes[5] <= 2 * 40 * 56 + 16  # incompressible noise: stored, not grown
+    # camera frames at the recording's size: no larger than c-blosc's zstd level 1
+    big = _stack(n=3, h=448, w=448)
+    enc, own = (FrameEncoder((448, 448), CODEC),
+                Blosc(cname="zstd", clevel=1, shuffle=Blosc.SHUFFLE, blocksize=2 * 448 * 448))
+    ours = sum(len(b"".join(enc.encode(f))) for f in big)
+    assert ours <= 1.005 * sum(len(own.encode(f)) for f in big)
+    with pytest.raises(ValueError, match="zstd-fast"):
+        FrameEncoder(shape, {**CODEC, "shuffle": "bitshuffle"})
+
+
+def test_the_shape_lags_the_shards_and_repair_recovers_every_complete_chunk(tmp_path):
     v = _stack(n=11)
     path = tmp_path / "v.ome.zarr"
-    w = ZarrVideoWriter(path, v.shape[1:], 0.1, 0.05, shape_every=4)
+    w = ZarrVideoWriter(path, v.shape[1:], 0.1, 0.05, frames_per_shard=4)
     for f in v:
         w.add(f)
-    # no close(): as after a kill, the shape covers the frames up to the last advance (8)
+    # no close(): as after a kill, the shape covers the completed shards (frames 0..7) and
+    # frames 8..10 are in the shard being written
     assert video_frame_count(path) == 8
     np.testing.assert_array_equal(zarr.open_array(path / "0", mode="r")[:], v[:8])
-    (path / "0" / "c" / "11" / "0").mkdir(parents=True)
-    (path / "0" / "c" / "11" / "0" / "0.tmp").write_bytes(b"half a chu")  # a torn write
+    partial = path / "0" / "c" / "2" / "0" / "0.partial"
+    with open(partial, "ab") as fh:  # a torn write: half of a 12th chunk
+        chunk = b"".join(FrameEncoder(v.shape[1:], CODEC).encode(v[0]))
+        fh.write(chunk[:len(chunk) // 2])
+    (path / "0" / "zarr.json.tmp").write_text("{")  # a torn metadata write
     assert repair_video(path) == 11
     np.testing.assert_array_equal(zarr.open_array(path / "0", mode="r")[:], v)
-    assert not list(path.rglob("*.tmp"))
-    # a damaged chunk ends the recovered video before it
-    (path / "0" / "c" / "9" / "0" / "0").write_bytes(b"garbage")
-    meta = json.loads((path / "0" / "zarr.json").read_text())
-    meta["shape"][0] = 8
-    (path / "0" / "zarr.json").write_text(json.dumps(meta))
-    assert repair_video(path) == 9
+    np.testing.assert_array_equal(read_video(path), v)
+    assert not list(path.rglob("*.tmp")) and not list(path.rglob("*.partial"))
+    assert repair_video(path) == 11  # a repaired video stays as it is
+    # a damaged chunk header ends the recovered video before it
+    w = ZarrVideoWriter(path, v.shape[1:], 0.1, 0.05, frames_per_shard=4)
+    for f in v[:7]:
+        w.add(f)
+    partial = path / "0" / "c" / "1" / "0" / "0.partial"
+    data = bytearray(partial.read_bytes())
+    second = struct.unpack_from("<i", data, 12)[0]
+    data[second:second + 16] = b"garbage garbage!"
+    partial.write_bytes(bytes(data))
+    assert repair_video(path) == 5
+    np.testing.assert_array_equal(zarr.open_array(path / "0", mode="r")[:], v[:5])
 
 
 def test_a_sigkill_while_recording_leaves_every_completed_chunk_readable(tmp_path):
-    """A writer process is killed (SIGKILL) mid-molecule; a resuming writer repairs the video
-    and every frame it had written reads back bit-identical."""
+    """A writer process is killed (SIGKILL) mid-molecule, in its second shard; a resuming
+    writer repairs the video and every frame it had written reads back bit-identical (noise
+    frames zstd shrinks alternate with ones it cannot, stored as they are)."""
     root = tmp_path / "run"
     root.mkdir()
     script = textwrap.dedent(f"""
@@ -107,7 +167,8 @@ def test_a_sigkill_while_recording_leaves_every_completed_chunk_readable(tmp_pat
                          plan={{}}, session=1, wall_time_iso="now"))
         rng = np.random.default_rng(5)
         for n in range(100000):
-            img = rng.integers(0, 60000, (24, 32), dtype=np.uint16)
+            img = (rng.integers(0, 60000, (24, 32), dtype=np.uint16) if n % 2 else
+                   rng.poisson(100.0, (24, 32)).astype(np.uint16))
             w({{"doc": "frame", "seq": n, "t_s": 0.1 * n, "frame": n, "molecule_id": 1,
                "recording": True, "image": img}})
             print(n, flush=True)
@@ -132,7 +193,8 @@ def test_a_sigkill_while_recording_leaves_every_completed_chunk_readable(tmp_pat
     n = video_frame_count(video)
     assert n >= done + 1
     rng = np.random.default_rng(5)
-    expected = np.stack([rng.integers(0, 60000, (24, 32), dtype=np.uint16) for _ in range(n)])
+    expected = np.stack([rng.integers(0, 60000, (24, 32), dtype=np.uint16) if k % 2 else
+                         rng.poisson(100.0, (24, 32)).astype(np.uint16) for k in range(n)])
     np.testing.assert_array_equal(zarr.open_array(video / "0", mode="r")[:], expected)
 
 
@@ -148,8 +210,10 @@ def test_the_dataset_writer_streams_the_molecule_video_frame_by_frame(tmp_path):
     for n, img in enumerate(v):
         w({"doc": "frame", "seq": n, "t_s": 0.1 * n, "frame": n, "molecule_id": 2,
            "recording": True, "image": img})
-        # the chunk of each frame is on disk as soon as the writer returns
-        assert (video / "0" / "c" / str(n) / "0" / "0").is_file()
+        # the chunk of each frame is on disk as soon as the writer returns: appended to the
+        # shard being written, each one a blosc chunk c-blosc reads back
+        chunks = _blosc_chunks((video / "0" / "c" / "0" / "0" / "0.partial").read_bytes())
+        np.testing.assert_array_equal(np.stack(chunks), v[:n + 1].reshape(n + 1, -1))
     row = {"molecule_id": 2, "t_start_s": 0.0, "t_end_s": 0.4, "max_extension_um": 8.0,
            "extension_time_s": 0.4, "intensity_adu": 1003.0, "outcome": "stretched",
            "flags": "", "n_frames": 5}

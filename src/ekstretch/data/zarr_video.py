@@ -3,21 +3,34 @@
 Layout of ``mol_NNNNN/video.ome.zarr``::
 
     zarr.json        the group: OME-NGFF ``multiscales`` (axes t [s], y, x [µm], the scale)
-    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, blosc-zstd + shuffle
-    0/c/T/0/0        one compressed chunk per frame
+    0/zarr.json      the array: uint16 (T, Y, X), one frame per chunk, sharded: a shard of
+                     ``frames_per_shard`` frames per file, each chunk blosc (zstd + shuffle)
+    0/c/K/0/0        shard K: its chunks one after another, then the shard index (offset and
+                     size of each chunk, crc32c), as Zarr v3's ``sharding_indexed`` codec reads
 
-The writer encodes each chunk with the same Blosc library zarr-python uses and writes it under
-a temporary name, then renames it, so a chunk file is either complete or absent; the array's
-``shape`` (its frame count) is advanced after the chunks it covers, every
-``shape_every`` frames and at the end. A kill therefore leaves every completed chunk on disk and
-readable, and the shape never covers a chunk that is not there; :func:`repair_video` extends
-the shape over the chunks written after the last advance (the run's resume does that).
-Writing the chunks directly costs half the CPU of zarr-python's ``array[i] = frame`` (its
-asynchronous store path, ≈ 1.4 ms of a 448×448 frame's 2.8 ms); the files are the same Zarr.
+Each frame is encoded as it arrives (:func:`encode_frame`: its bytes split into the low-byte and
+the high-byte plane — blosc's byte shuffle —, the planes compressed as one zstd frame with
+zstd's fast strategy and a 256-entry hash table, wrapped in a blosc chunk header) and appended
+to its shard's ``….partial`` file with one write. When a shard is full (and at the end) its
+index is appended and the file renamed to its final name; only then is the array's ``shape``
+advanced over it. A kill therefore leaves every completed shard readable, the shape never
+covers a chunk that is not there, and the chunks of the shard being written stay in its
+``.partial`` file: :func:`repair_video` finishes it (a blosc chunk header gives the chunk's
+length, so the complete chunks are found by reading the file from the start) and extends the
+shape over them (the run's resume does that).
+
+Why this encoder: a 448×448 frame of the twin (background ≈ 104 ADU with a few ADU of noise)
+holds ≈ 3.25 bits per pixel of entropy, all in the low bytes. zstd at level 1 codes the shuffled
+frame to 0.209 of its size (Huffman-coded low bytes, the high bytes matched away), but its
+16 k-entry hash table mostly finds spurious matches in the noise; with 256 entries the same
+zstd frame costs ≈ half the CPU (0.209 of the size too), and one write into an open shard
+replaces a file created and renamed per frame (docs/benchmarks.md). The chunks are ordinary
+blosc chunks: zarr-python, dask and napari decode them with the blosc codec every Zarr reader
+has, as :func:`read_video` does.
 
 Read it with :func:`open_video` (a ``zarr.Array``), :func:`read_video_frames`, or lazily with
-``dask.array.from_zarr(path, component="0")``. Old run folders (``video.ome.tif``) are read by
-the same functions.
+``dask.array.from_zarr(path, component="0")``. Old run folders (``video.ome.tif``, or OME-Zarr
+with a file per frame) are read by the same functions.
 """
 
 from __future__ import annotations
@@ -25,11 +38,14 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import struct
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import google_crc32c
 import numpy as np
+import zstandard
 from numcodecs import Blosc
 
 VIDEO_NAME = "video.ome.zarr"
@@ -38,18 +54,28 @@ LEGACY_VIDEO_NAME = "video.ome.tif"
 """The video of run folders written before OME-Zarr."""
 ARRAY = "0"
 """The full-resolution array of the multiscales group."""
+FRAMES_PER_SHARD = 32
+"""Frames per shard file (and per advance of the array's shape)."""
 
 CODEC: dict[str, Any] = {"cname": "zstd", "clevel": 1, "shuffle": "shuffle",
-                         "blocksize": "frame"}
-"""The lossless codec (zarr's blosc codec configuration): zstd level 1 on byte-shuffled 16-bit
-pixels, one blosc block per frame (``"frame"``: the chunk's bytes; an int gives a fixed block
-size). On the twin's stretched-molecule frames (448×448, noise of a few ADU) byte shuffle lets
-zstd entropy-code the low bytes: ≈ 0.21 of the raw size, against ≈ 0.255 with bit shuffle
-(which splits each pixel's noise over independent bit planes). With the frame as one block it
-costs ≈ 1.5× bit shuffle's encode time instead of ≈ 3× with blosc's small automatic blocks
-(benchmarks/bench_video_writer.py, docs/benchmarks.md)."""
+                         "blocksize": "frame", "encoder": "zstd-fast"}
+"""The lossless codec: zarr's blosc codec configuration (zstd on byte-shuffled 16-bit pixels,
+one blosc block per frame: ``"frame"``; an int gives a fixed block size) and the encoder:
+``"zstd-fast"`` (:func:`encode_frame`: the shuffled frame as one zstd frame with
+:data:`ZSTD_PARAMETERS`, in a blosc chunk; for ``zstd`` + ``shuffle`` + ``"frame"`` only) or
+``"blosc"`` (c-blosc's own call of zstd at ``clevel``, for any configuration). Both give blosc
+chunks that any blosc decoder reads."""
+ZSTD_PARAMETERS: dict[str, int] = {"window_log": 17, "hash_log": 8, "chain_log": 12,
+                                   "search_log": 1, "min_match": 7, "target_length": 0}
+"""zstd's fast strategy (level 1's) with a 256-entry hash table and 7-byte minimum matches:
+on noisy frames the same size as level 1 at ≈ half its CPU (``target_length`` 0 keeps the
+literals Huffman-coded, which zstd's negative levels do not)."""
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE,
             "bitshuffle": Blosc.BITSHUFFLE}
+_NO_CHUNK = 2 ** 64 - 1
+"""A shard index entry of a chunk that is not there (Zarr v3 sharding)."""
+_BLOSC_ZSTD_SHUFFLE_NOSPLIT = 0x01 | 0x10 | (4 << 5)
+"""blosc chunk flags: byte shuffle, one stream per block, zstd (blosc's chunk format 2)."""
 
 
 def ome_attributes(pixel_um: float, frame_s: float, name: str = "video") -> dict[str, Any]:
@@ -80,26 +106,89 @@ def _blocksize(shape_yx: tuple[int, int], codec: dict[str, Any]) -> int:
     return 2 * int(shape_yx[0]) * int(shape_yx[1]) if size == "frame" else int(size)
 
 
-def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any]) -> dict[str, Any]:
-    """The array's zarr.json (Zarr v3), with zero frames."""
+def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any],
+                    frames_per_shard: int) -> dict[str, Any]:
+    """The array's zarr.json (Zarr v3, sharded), with zero frames."""
     h, w = (int(v) for v in shape_yx)
     return {
         "shape": [0, h, w],
         "data_type": "uint16",
-        "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, h, w]}},
+        "chunk_grid": {"name": "regular",
+                       "configuration": {"chunk_shape": [int(frames_per_shard), h, w]}},
         "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
         "fill_value": 0,
-        "codecs": [{"name": "bytes", "configuration": {"endian": "little"}},
-                   {"name": "blosc", "configuration": {
-                       "typesize": 2, "cname": codec["cname"], "clevel": int(codec["clevel"]),
-                       "shuffle": codec["shuffle"],
-                       "blocksize": _blocksize((h, w), codec)}}],
+        "codecs": [{"name": "sharding_indexed", "configuration": {
+            "chunk_shape": [1, h, w],
+            "codecs": [{"name": "bytes", "configuration": {"endian": "little"}},
+                       {"name": "blosc", "configuration": {
+                           "typesize": 2, "cname": codec["cname"],
+                           "clevel": int(codec["clevel"]), "shuffle": codec["shuffle"],
+                           "blocksize": _blocksize((h, w), codec)}}],
+            "index_codecs": [{"name": "bytes", "configuration": {"endian": "little"}},
+                             {"name": "crc32c"}],
+            "index_location": "end"}}],
         "attributes": {},
         "zarr_format": 3,
         "node_type": "array",
         "storage_transformers": [],
         "dimension_names": ["t", "y", "x"],
     }
+
+
+class FrameEncoder:
+    """Encodes 16-bit frames of one shape into blosc chunks (zstd, byte shuffle, one block).
+
+    ``encoder="zstd-fast"`` (:data:`CODEC`): the frame's low and high bytes are split into two
+    planes (blosc's byte shuffle of a 2-byte type), compressed as one zstd frame with
+    :data:`ZSTD_PARAMETERS` and wrapped in blosc's chunk header (format 2: one block, one
+    stream); a frame zstd cannot shrink is stored by c-blosc itself (uncompressed).
+    ``encoder="blosc"``: c-blosc encodes with the configuration's ``cname``/``clevel``/
+    ``shuffle``/``blocksize``."""
+
+    def __init__(self, shape_yx: tuple[int, int], codec: dict[str, Any]) -> None:
+        self.nbytes = 2 * int(shape_yx[0]) * int(shape_yx[1])
+        self._blosc = Blosc(cname=codec["cname"], clevel=int(codec["clevel"]),
+                            shuffle=_SHUFFLE[codec["shuffle"]],
+                            blocksize=_blocksize(shape_yx, codec))
+        self._zstd: zstandard.ZstdCompressor | None = None
+        if codec.get("encoder", "blosc") == "zstd-fast":
+            if (codec["cname"], codec["shuffle"], codec.get("blocksize", "frame")) != (
+                    "zstd", "shuffle", "frame"):
+                raise ValueError("the zstd-fast encoder writes zstd + shuffle, one block per "
+                                 f"frame; not {codec}")
+            params = zstandard.ZstdCompressionParameters(
+                strategy=zstandard.STRATEGY_FAST, write_checksum=False, **ZSTD_PARAMETERS)
+            self._zstd = zstandard.ZstdCompressor(compression_params=params)
+            self._planes = np.empty((2, self.nbytes // 2), np.uint8)
+            self._high = np.empty(self.nbytes // 2, np.uint16)
+
+    def encode(self, frame: np.ndarray) -> list[bytes]:
+        """The frame's blosc chunk, as pieces to write one after another."""
+        frame = np.ascontiguousarray(frame, dtype="<u2")
+        if self._zstd is None:
+            return [self._blosc.encode(frame)]
+        pixels = frame.reshape(-1)
+        np.copyto(self._planes[0], pixels, casting="unsafe")  # the low bytes
+        np.right_shift(pixels, 8, out=self._high)
+        np.copyto(self._planes[1], self._high, casting="unsafe")  # the high bytes
+        stream = self._zstd.compress(memoryview(self._planes).cast("B"))
+        if len(stream) >= self.nbytes:  # incompressible: blosc stores it as it is
+            return [self._blosc.encode(frame)]
+        # version 2, zstd format 1, flags, typesize 2, nbytes, blocksize, total bytes; the
+        # block's start; the stream's size
+        head = struct.pack("<4B5i", 2, 1, _BLOSC_ZSTD_SHUFFLE_NOSPLIT, 2, self.nbytes,
+                           self.nbytes, 24 + len(stream), 20, len(stream))
+        return [head, stream]
+
+
+def _shard_index(entries: Sequence[tuple[int, int]], frames_per_shard: int) -> bytes:
+    """A shard's index (Zarr v3 ``sharding_indexed``: offset and size per chunk, uint64
+    little-endian, absent chunks 2⁶⁴ − 1) followed by its crc32c."""
+    index = np.full((frames_per_shard, 2), _NO_CHUNK, "<u8")
+    if entries:
+        index[:len(entries)] = entries
+    raw = index.tobytes()
+    return raw + struct.pack("<I", google_crc32c.value(raw))
 
 
 class ZarrVideoWriter:
@@ -109,59 +198,81 @@ class ZarrVideoWriter:
         path: the ``….ome.zarr`` folder (created; an existing one is replaced).
         shape_yx: the frame shape.
         pixel_um, frame_s: the scale of y, x (µm) and t (s).
-        shape_every: the array's shape is advanced after this many new frames (and at
-            :meth:`close`); the chunks after the last advance are recovered by
-            :func:`repair_video`.
-        codec: zarr blosc configuration (``cname``, ``clevel``, ``shuffle``).
+        frames_per_shard: frames per shard file; the array's shape is advanced over each
+            completed shard (and at :meth:`close`); the chunks of a shard cut by a kill are
+            recovered by :func:`repair_video`.
+        codec: the blosc configuration and encoder (:data:`CODEC`).
     """
 
     def __init__(self, path: str | Path, shape_yx: tuple[int, int], pixel_um: float,
-                 frame_s: float, shape_every: int = 32,
+                 frame_s: float, frames_per_shard: int = FRAMES_PER_SHARD,
                  codec: dict[str, Any] | None = None) -> None:
         self.path = Path(path)
         self.shape_yx = (int(shape_yx[0]), int(shape_yx[1]))
         self.codec = dict(CODEC if codec is None else codec)
-        self.shape_every = max(1, int(shape_every))
+        self.frames_per_shard = max(1, int(frames_per_shard))
         if self.path.exists():
             shutil.rmtree(self.path)
         (self.path / ARRAY / "c").mkdir(parents=True)
         _json_atomic(self.path / "zarr.json",
                      {"zarr_format": 3, "node_type": "group",
                       "attributes": ome_attributes(pixel_um, frame_s)}, sync=False)
-        self._meta = _array_metadata(self.shape_yx, self.codec)
+        self._meta = _array_metadata(self.shape_yx, self.codec, self.frames_per_shard)
         self._write_shape(0, sync=False)
-        self._blosc = Blosc(cname=self.codec["cname"], clevel=int(self.codec["clevel"]),
-                            shuffle=_SHUFFLE[self.codec["shuffle"]],
-                            blocksize=_blocksize(self.shape_yx, self.codec))
+        self._encoder = FrameEncoder(self.shape_yx, self.codec)
         self.n_frames = 0
-        self._shape_frames = 0
         self.bytes_written = 0
+        self._fd = -1
+        self._entries: list[tuple[int, int]] = []
+        self._offset = 0
 
     def _write_shape(self, n: int, sync: bool) -> None:
         self._meta["shape"][0] = int(n)
         _json_atomic(self.path / ARRAY / "zarr.json", self._meta, sync=sync)
-        self._shape_frames = int(n)
+
+    def _shard(self, k: int) -> Path:
+        return self.path / ARRAY / "c" / str(k) / "0" / "0"
 
     def add(self, frame: np.ndarray) -> None:
-        """Encode and write one frame (uint16, ``shape_yx``) as the next chunk."""
+        """Encode one frame (uint16, ``shape_yx``) and append it to its shard as the next
+        chunk."""
         if frame.shape != self.shape_yx:
             raise ValueError(f"frame shape {frame.shape} differs from the video's "
                              f"{self.shape_yx}")
-        data = self._blosc.encode(np.ascontiguousarray(frame, dtype="<u2"))
-        folder = self.path / ARRAY / "c" / str(self.n_frames) / "0"
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / "0.tmp"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        tmp.replace(folder / "0")
-        self.bytes_written += len(data)
+        pieces = self._encoder.encode(frame)
+        if self._fd < 0:
+            shard = self._shard(self.n_frames // self.frames_per_shard)
+            shard.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(shard.with_name("0.partial"),
+                               os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            self._entries, self._offset = [], 0
+        size = sum(len(p) for p in pieces)
+        if os.writev(self._fd, pieces) != size:
+            raise OSError(f"{self.path}: short write of frame {self.n_frames}")
+        self._entries.append((self._offset, size))
+        self._offset += size
+        self.bytes_written += size
         self.n_frames += 1
-        if self.n_frames - self._shape_frames >= self.shape_every:
-            self._write_shape(self.n_frames, sync=False)
+        if len(self._entries) == self.frames_per_shard:
+            self._finish_shard(sync=False)
+
+    def _finish_shard(self, sync: bool) -> None:
+        """Append the open shard's index, give it its final name, advance the shape."""
+        os.write(self._fd, _shard_index(self._entries, self.frames_per_shard))
+        if sync:
+            os.fsync(self._fd)
+        os.close(self._fd)
+        self._fd = -1
+        shard = self._shard((self.n_frames - 1) // self.frames_per_shard)
+        shard.with_name("0.partial").replace(shard)
+        self._write_shape(self.n_frames, sync=sync)
 
     def close(self) -> None:
-        """Advance the shape over every written frame (fsync'd)."""
-        self._write_shape(self.n_frames, sync=True)
+        """Finish the last shard and advance the shape over every written frame (fsync'd)."""
+        if self._fd >= 0:
+            self._finish_shard(sync=True)
+        else:
+            self._write_shape(self.n_frames, sync=True)
 
 
 def write_zarr_video(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray,
@@ -175,29 +286,97 @@ def write_zarr_video(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray
     return w.n_frames
 
 
-def _chunk_ok(path: Path, blosc: Blosc, nbytes: int) -> bool:
+def _complete_chunks(data: bytes, nbytes: int) -> list[tuple[int, int]]:
+    """(offset, size) of the consecutive complete blosc chunks from the start of ``data`` (a
+    shard's chunks as written, without an index): each chunk's length is in its header, and a
+    chunk counts when it decodes to ``nbytes``."""
+    blosc, out, pos = Blosc(), [], 0
+    while pos + 16 <= len(data):
+        size = struct.unpack_from("<i", data, pos + 12)[0]
+        if size < 16 or pos + size > len(data):
+            break
+        try:
+            ok = len(blosc.decode(data[pos:pos + size])) == nbytes
+        except Exception:  # noqa: BLE001 - any damage means "not a complete chunk"
+            ok = False
+        if not ok:
+            break
+        out.append((pos, size))
+        pos += size
+    return out
+
+
+def _read_shard_index(path: Path, frames_per_shard: int) -> np.ndarray | None:
+    """A finished shard's index (frames_per_shard, 2) or None if the file or its crc is bad."""
+    n = 16 * frames_per_shard + 4
     try:
-        return len(blosc.decode(path.read_bytes())) == nbytes
-    except Exception:  # noqa: BLE001 - any damage means "not a complete chunk"
-        return False
+        with open(path, "rb") as fh:
+            fh.seek(-n, os.SEEK_END)
+            tail = fh.read(n)
+    except OSError:
+        return None
+    if len(tail) != n or struct.unpack("<I", tail[-4:])[0] != google_crc32c.value(tail[:-4]):
+        return None
+    return np.frombuffer(tail[:-4], "<u8").reshape(frames_per_shard, 2)
+
+
+def _sharded_layout(meta: dict[str, Any]) -> tuple[int, dict[str, Any]] | None:
+    """(frames per shard, blosc configuration) of an array in the layout
+    :class:`ZarrVideoWriter` writes, else None."""
+    h, w = (int(v) for v in meta["shape"][1:])
+    codecs = meta.get("codecs") or []
+    if (len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed"
+            or meta["data_type"] != "uint16"
+            or meta["chunk_key_encoding"]["configuration"].get("separator") != "/"):
+        return None
+    cfg = codecs[0]["configuration"]
+    inner = cfg["codecs"]
+    if (cfg["chunk_shape"] != [1, h, w] or cfg.get("index_location", "end") != "end"
+            or [c["name"] for c in inner] != ["bytes", "blosc"]
+            or inner[0]["configuration"].get("endian") != "little"
+            or [c["name"] for c in cfg["index_codecs"]] != ["bytes", "crc32c"]):
+        return None
+    return int(meta["chunk_grid"]["configuration"]["chunk_shape"][0]), inner[1]["configuration"]
 
 
 def repair_video(path: str | Path) -> int:
-    """Make the shape cover every complete chunk written (a video cut by a kill).
+    """Make the video cover every complete chunk written (a video cut by a kill).
 
-    Removes half-written ``*.tmp`` chunks, counts the consecutive decodable chunks from the
-    first and writes that frame count into the array's metadata (atomically). Returns it."""
+    Finishes a shard left as ``….partial`` (its consecutive complete chunks from the start get
+    an index; a torn last chunk is dropped), removes stray ``*.tmp`` files, counts the frames
+    present from the first and writes that frame count into the array's metadata
+    (atomically). Returns it. A video in another layout is left as it is."""
     arr = Path(path) / ARRAY
     meta = json.loads((arr / "zarr.json").read_text(encoding="utf-8"))
+    layout = _sharded_layout(meta)
+    if layout is None:
+        return int(meta["shape"][0])
+    per_shard = layout[0]
+    h, w = meta["shape"][1:]
     for tmp in (arr / "c").rglob("*.tmp"):
         tmp.unlink()
-    h, w = meta["shape"][1:]
-    cfg = next(c["configuration"] for c in meta["codecs"] if c["name"] == "blosc")
-    blosc = Blosc(cname=cfg["cname"], clevel=cfg["clevel"], shuffle=_SHUFFLE[cfg["shuffle"]])
-    n = int(meta["shape"][0])
-    while (arr / "c" / str(n) / "0" / "0").exists() and _chunk_ok(
-            arr / "c" / str(n) / "0" / "0", blosc, 2 * h * w):
-        n += 1
+    for partial in (arr / "c").rglob("0.partial"):
+        data = partial.read_bytes()
+        entries = _complete_chunks(data, 2 * h * w)[:per_shard]
+        end = entries[-1][0] + entries[-1][1] if entries else 0
+        tmp = partial.with_name("0.tmp")
+        with open(tmp, "wb") as fh:
+            fh.write(data[:end])
+            fh.write(_shard_index(entries, per_shard))
+            fh.flush()
+            os.fsync(fh.fileno())
+        tmp.replace(partial.with_name("0"))
+        partial.unlink()
+    n = 0
+    while True:
+        index = _read_shard_index(arr / "c" / str(n // per_shard) / "0" / "0", per_shard)
+        if index is None:
+            break
+        present = index[:, 0] != _NO_CHUNK
+        k = int(np.argmin(present)) if not present.all() else per_shard
+        n += k
+        if k < per_shard:
+            break
     if n != meta["shape"][0]:
         meta["shape"][0] = n
         _json_atomic(arr / "zarr.json", meta, sync=True)
@@ -229,27 +408,29 @@ def open_video(path: str | Path) -> Any:
 
 def read_video(path: str | Path) -> np.ndarray:
     """All frames of a video as one (T, Y, X) uint16 array. An OME-Zarr video in the layout
-    :class:`ZarrVideoWriter` writes (one blosc chunk per frame, little-endian) is decoded
-    chunk by chunk with Blosc directly — the same bytes zarr-python reads, in ≈ half its time
-    (no asynchronous store); any other Zarr array, or an OME-TIFF, through :func:`open_video`."""
+    :class:`ZarrVideoWriter` writes (sharded, one blosc chunk per frame, little-endian) is
+    decoded shard by shard with Blosc directly — the same bytes zarr-python reads, in ≈ half
+    its time (no asynchronous store); any other Zarr array, or an OME-TIFF, through
+    :func:`open_video`."""
     path = Path(path)
     if path.name.endswith(".zarr"):
         meta = json.loads((path / ARRAY / "zarr.json").read_text(encoding="utf-8"))
-        n, h, w = (int(v) for v in meta["shape"])
-        names = [c["name"] for c in meta["codecs"]]
-        if (meta["chunk_grid"]["configuration"]["chunk_shape"] == [1, h, w]
-                and names == ["bytes", "blosc"] and meta["data_type"] == "uint16"
-                and meta["codecs"][0]["configuration"].get("endian") == "little"
-                and meta["chunk_key_encoding"]["configuration"].get("separator") == "/"):
+        layout = _sharded_layout(meta)
+        if layout is not None:
+            per_shard = layout[0]
+            n, h, w = (int(v) for v in meta["shape"])
             blosc = Blosc()
-            out = np.empty((n, h, w), np.uint16)
-            for k in range(n):
-                chunk = path / ARRAY / "c" / str(k) / "0" / "0"
-                if chunk.exists():
-                    out[k] = np.frombuffer(blosc.decode(chunk.read_bytes()),
-                                           "<u2").reshape(h, w)
-                else:  # a missing chunk reads as the fill value, as in zarr
-                    out[k] = int(meta.get("fill_value", 0))
+            out = np.full((n, h, w), int(meta.get("fill_value", 0)), np.uint16)
+            for s in range(0, n, per_shard):  # a missing chunk reads as the fill value
+                shard = path / ARRAY / "c" / str(s // per_shard) / "0" / "0"
+                index = _read_shard_index(shard, per_shard)
+                if index is None:
+                    continue
+                data = shard.read_bytes()
+                for i, (off, size) in enumerate(index[:min(per_shard, n - s)].tolist()):
+                    if off != _NO_CHUNK:
+                        out[s + i] = np.frombuffer(blosc.decode(data[off:off + size]),
+                                                   "<u2").reshape(h, w)
             return out
     video = np.asarray(open_video(path)[:])
     return video[None] if video.ndim == 2 else video
