@@ -171,7 +171,7 @@ class FrameEncoder:
         np.copyto(self._planes[0], pixels, casting="unsafe")  # the low bytes
         np.right_shift(pixels, 8, out=self._high)
         np.copyto(self._planes[1], self._high, casting="unsafe")  # the high bytes
-        stream = self._zstd.compress(memoryview(self._planes).cast("B"))
+        stream = self._zstd.compress(self._planes.data)
         if len(stream) >= self.nbytes:  # incompressible: blosc stores it as it is
             return [self._blosc.encode(frame)]
         # version 2, zstd format 1, flags, typesize 2, nbytes, blocksize, total bytes; the
