@@ -46,6 +46,7 @@ from typing import Any
 import google_crc32c
 import numpy as np
 import zstandard
+from numba import njit
 from numcodecs import Blosc
 
 VIDEO_NAME = "video.ome.zarr"
@@ -135,6 +136,17 @@ def _array_metadata(shape_yx: tuple[int, int], codec: dict[str, Any],
     }
 
 
+@njit(cache=True, nogil=True)
+def _split_bytes(pixels: np.ndarray, planes: np.ndarray) -> None:
+    """blosc's byte shuffle of 2-byte pixels: the low bytes, then the high bytes (one pass;
+    numpy's cast + shift takes two, ≈ 2× the time)."""
+    n = pixels.size
+    for i in range(n):
+        v = pixels[i]
+        planes[i] = v & 0xFF
+        planes[n + i] = v >> 8
+
+
 class FrameEncoder:
     """Encodes 16-bit frames of one shape into blosc chunks (zstd, byte shuffle, one block).
 
@@ -159,18 +171,14 @@ class FrameEncoder:
             params = zstandard.ZstdCompressionParameters(
                 strategy=zstandard.STRATEGY_FAST, write_checksum=False, **ZSTD_PARAMETERS)
             self._zstd = zstandard.ZstdCompressor(compression_params=params)
-            self._planes = np.empty((2, self.nbytes // 2), np.uint8)
-            self._high = np.empty(self.nbytes // 2, np.uint16)
+            self._planes = np.empty(self.nbytes, np.uint8)
 
     def encode(self, frame: np.ndarray) -> list[bytes]:
         """The frame's blosc chunk, as pieces to write one after another."""
         frame = np.ascontiguousarray(frame, dtype="<u2")
         if self._zstd is None:
             return [self._blosc.encode(frame)]
-        pixels = frame.reshape(-1)
-        np.copyto(self._planes[0], pixels, casting="unsafe")  # the low bytes
-        np.right_shift(pixels, 8, out=self._high)
-        np.copyto(self._planes[1], self._high, casting="unsafe")  # the high bytes
+        _split_bytes(frame.reshape(-1), self._planes)
         stream = self._zstd.compress(self._planes.data)
         if len(stream) >= self.nbytes:  # incompressible: blosc stores it as it is
             return [self._blosc.encode(frame)]
@@ -257,10 +265,9 @@ class ZarrVideoWriter:
             self._finish_shard(sync=False)
 
     def _finish_shard(self, sync: bool) -> None:
-        """Append the open shard's index, give it its final name, advance the shape."""
+        """Append the open shard's index, give it its final name, advance the shape (its
+        metadata fsync'd if ``sync``)."""
         os.write(self._fd, _shard_index(self._entries, self.frames_per_shard))
-        if sync:
-            os.fsync(self._fd)
         os.close(self._fd)
         self._fd = -1
         shard = self._shard((self.n_frames - 1) // self.frames_per_shard)
