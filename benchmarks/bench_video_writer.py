@@ -31,9 +31,11 @@ image codecs that cost milliseconds per frame on the first 40 frames only.
 
 ``--molecules N`` takes the first N recorded molecules only (memory: all frames are held).
 
-Reported: CPU per frame (``time.process_time``: user + system of this process, so blosc's
+Every writer first writes 40 frames untimed (imports, numba's compiled-code cache). Reported:
+CPU per frame (``time.process_time``: user + system of this process, so blosc's
 threads and the kernel's write work count) and wall per frame, the median over repeats, the
-ratio zarr/tiff, the disk per molecule (bytes of its files) and per *stretched* molecule
+ratio zarr/tiff (of the medians, and the median of the per-repeat ratios: "paired"), the disk
+per molecule (bytes of its files) and per *stretched* molecule
 (outcome ``stretched`` in molecules.parquet), and the read-back check (bit-identical).
 Targets: disk per stretched molecule ≤ 8 MB, CPU per frame ≤ 1.05 × the TIFF writer's.
 """
@@ -180,6 +182,11 @@ def _encoders(shape_yx: tuple[int, int]) -> dict[str, tuple[Any, Any]]:
         h, w = shape_yx
         out["imagecodecs rcomp (FITS Rice)"] = (
             ic.rcomp_encode, lambda d: ic.rcomp_decode(d, shape=(h, w), dtype=np.uint16))
+        out["imagecodecs AEC (CCSDS Rice, preprocessed, 64-sample blocks)"] = (
+            lambda f: ic.aec_encode(f, bitspersample=16, flags=ic.AEC.FLAG.DATA_PREPROCESS,
+                                    blocksize=64, rsi=128),
+            lambda d: np.frombuffer(ic.aec_decode(d, bitspersample=16, blocksize=64, rsi=128,
+                                                  flags=ic.AEC.FLAG.DATA_PREPROCESS), "<u2"))
         out["imagecodecs lerc, 0 error"] = (lambda f: ic.lerc_encode(f, level=0.0),
                                             ic.lerc_decode)
         out["imagecodecs deflate-1 + shuffle"] = (
@@ -265,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     disk: dict[str, dict[int, int]] = {k: {} for k in WRITERS}
     identical = True
     with tempfile.TemporaryDirectory(prefix="bench_video_") as tmp:
+        first = next(iter(videos.values()))
+        for name, writer in WRITERS.items():  # warm-up, not timed (imports, numba's cache)
+            writer(Path(tmp) / f"warmup_{name}", first[:40], pixel_um, frame_s)
         for rep in range(args.repeats):
             for name, writer in WRITERS.items():
                 root = Path(tmp) / f"{name}_{rep}"
@@ -296,8 +306,12 @@ def main(argv: list[str] | None = None) -> int:
             "mb_per_stretched_molecule": statistics.mean(per_str) / 1e6,
         }
     base = res["writers"]["tiff"]
-    for r in res["writers"].values():
+    for name, r in res["writers"].items():
         r["cpu_ratio_vs_tiff"] = r["cpu_us_per_frame"] / base["cpu_us_per_frame"]
+        # the same repeat's TIFF writer as the reference (the machine's write-back state
+        # drifts between repeats): its median
+        r["cpu_ratio_vs_tiff_paired"] = statistics.median(
+            c / t for c, t in zip(cpu[name], cpu["tiff"], strict=True))
         r["disk_ratio_vs_tiff"] = r["mb_per_molecule"] / base["mb_per_molecule"]
     if args.encoders:
         sample = np.concatenate(list(videos.values()))[::4]
@@ -311,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
               f"molecule), {args.repeats} repeats, bit-identical: {identical}")
         for name, r in res["writers"].items():
             print(f"  {name:31s} CPU {r['cpu_us_per_frame']:7.0f} µs/frame "
-                  f"(×{r['cpu_ratio_vs_tiff']:.2f})  wall {r['wall_us_per_frame']:7.0f} µs/frame"
+                  f"(×{r['cpu_ratio_vs_tiff']:.2f}, paired ×{r['cpu_ratio_vs_tiff_paired']:.2f})"
+                  f"  wall {r['wall_us_per_frame']:7.0f} µs/frame"
                   f"  {r['mb_per_stretched_molecule']:6.2f} MB/stretched molecule "
                   f"(×{r['disk_ratio_vs_tiff']:.3f})")
         for name, r in res.get("encoders", {}).items():

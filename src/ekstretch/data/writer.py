@@ -12,8 +12,9 @@ Every run kind (trap, sweep, calibrate, tune, stretch, sort) writes::
                               session closes (zstd, strings dictionary-encoded); see
                               :func:`compact_frames` and :func:`frame_files`
     DIR/molecules.parquet     one row per finished molecule (stretch, sort)
-    DIR/molecules/mol_NNNNN/  video.ome.zarr (OME-Zarr, one compressed chunk per frame, written
-                              as the frames arrive) + trajectory.parquet of each recorded molecule
+    DIR/molecules/mol_NNNNN/  video.ome.zarr (OME-Zarr, one compressed chunk per frame, 32 per
+                              shard file, written as the frames arrive) + trajectory.parquet of
+                              each recorded molecule
                               (+ truth_chain.parquet on the twin: the true chain of each frame)
 
 A molecule is journalled first (its ``molecule_end`` line, fsync'd, after its files are complete)
