@@ -31,7 +31,8 @@ image codecs that cost milliseconds per frame on the first 40 frames only.
 
 ``--molecules N`` takes the first N recorded molecules only (memory: all frames are held).
 
-Every writer first writes 40 frames untimed (imports, numba's compiled-code cache). Reported:
+Every writer first writes 40 frames untimed (imports, numba's compiled-code cache), and each
+repeat's files are removed after they are measured (untimed). Reported:
 CPU per frame (``time.process_time``: user + system of this process, so blosc's
 threads and the kernel's write work count) and wall per frame, the median over repeats, the
 ratio zarr/tiff (of the medians, and the median of the per-repeat ratios: "paired"), the disk
@@ -45,6 +46,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import shutil
 import statistics
 import sys
 import tempfile
@@ -291,6 +293,10 @@ def main(argv: list[str] | None = None) -> int:
                         back = np.stack(read_video_frames(vp, range(len(videos[mid]))))
                         identical &= bool(np.array_equal(back, videos[mid]))
                         identical &= bool(np.array_equal(read_video(vp), videos[mid]))
+                # every repeat starts from the same page cache: a repeat's ≈ 0.5 GB of TIFFs
+                # left on disk pushes the next ones past the kernel's dirty-page threshold,
+                # where the TIFF writer's CPU triples
+                shutil.rmtree(root)
     res: dict = {"source": str(src), "molecules": len(videos), "stretched": len(stretched),
                  "frames": n_frames, "frame_shape": list(next(iter(videos.values())).shape[1:]),
                  "frames_per_stretched_molecule": (
