@@ -4,14 +4,21 @@ The capture stretches a molecule on its way in (the compressional approach along
 along x), and the protocol turns the field off to let it relax before it records the stretch.
 It has relaxed when what the camera sees of it — its measured extension along x and the rms
 size of its intensity profile along its long axis — is back in the distribution of a coil in
-equilibrium. The criterion here compares the mean of each over the last ``window_s`` with an
-upper quantile of that equilibrium distribution (:class:`CoilReference`), and never holds
-before ``floor_s``.
+equilibrium. The criterion here compares the mean of each over the last ``window_s`` with a
+quantile of that equilibrium distribution (:class:`CoilReference`), and never holds before
+``floor_s``.
 
-A molecule already in equilibrium passes with probability ≥ ``quantile`` per feature as soon
-as the window is full (the mean of a window is never more spread than one frame, so the
-single-frame quantile is at least that quantile of the window means): stopping on the
-criterion selects the relaxed state itself, not a lucky low fluctuation of it. The reference
+The quantile is the median (:data:`RELAXED_QUANTILE`). The criterion is a first passage: a
+relaxing molecule is stopped as soon as its window mean crosses the limit from above, so the
+stopped molecules sit at the limit, not spread over the equilibrium distribution as they would
+be had they been left to relax on (as the paper's fixed 10 s does with the molecules that relax
+early). With the limit at the equilibrium's 95 % quantile they started their stretch at its
+upper edge (measured on the twin: field-on extension and extension time distinguishable from
+the 10-s protocol, docs/benchmarks.md); with the limit at its median they start it at the
+centre of the equilibrium distribution — relaxed in the sense that matters for the stretch
+that follows: as extended, on average, as a coil in equilibrium. The price: a molecule already
+in equilibrium passes at a given check only with probability ≈ 1/2 per feature and otherwise
+waits for a fluctuation below the median (at most until the ceiling). The reference
 is measured, not assumed: :func:`coil_reference` takes measurements of coils known to be in
 equilibrium (on the twin: freshly placed equilibrium chains, imaged and tracked as in a run,
 see :func:`ekstretch.protocols.relaxation.twin_coil_reference`).
@@ -27,13 +34,17 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["CoilReference", "RelaxedCriterion", "coil_reference", "is_relaxed",
-           "relaxed_time_s"]
+__all__ = ["RELAXED_QUANTILE", "CoilReference", "RelaxedCriterion", "coil_reference",
+           "is_relaxed", "relaxed_time_s"]
+
+RELAXED_QUANTILE = 0.5
+"""The quantile of the coil's equilibrium distribution a relaxed molecule's window means must
+be at or below: the median (see the module's docstring)."""
 
 
 @dataclass(frozen=True)
 class CoilReference:
-    """Upper limits of a coil's equilibrium distribution, as measured.
+    """Limits on a coil's equilibrium distribution, as measured.
 
     Attributes:
         max_extension_um: the ``quantile`` of the measured extension along x, µm.
@@ -50,7 +61,7 @@ class CoilReference:
 
 
 def coil_reference(extension_um: npt.ArrayLike, sigma_um: npt.ArrayLike,
-                   quantile: float = 0.95) -> CoilReference:
+                   quantile: float = RELAXED_QUANTILE) -> CoilReference:
     """The reference from measurements of coils in equilibrium (one value per measurement;
     non-finite values are left out).
 

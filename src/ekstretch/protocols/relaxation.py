@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from ekstretch.analysis.relaxation import CoilReference, coil_reference
+from ekstretch.analysis.relaxation import RELAXED_QUANTILE, CoilReference, coil_reference
 
 __all__ = ["twin_coil_reference"]
 
 
 def twin_coil_reference(settings: Any, n_coils: int = 120, frames_per_coil: int = 3,
-                        quantile: float = 0.95, seed: int = 0) -> CoilReference:
+                        quantile: float = RELAXED_QUANTILE, seed: int = 0) -> CoilReference:
     """Measure ``n_coils`` fresh equilibrium coils (``frames_per_coil`` frames each, field
     off) with the stretch protocol's tracker; the reference at ``quantile``. Deterministic for
     a seed (its own generator: the run's twin is not touched)."""
