@@ -1,7 +1,7 @@
 """``--equilibrate auto`` against the paper's 10-s equilibration: the same science? (issue 15)
 
     python benchmarks/bench_equilibrate_auto.py --out DIR [--seeds 11 12] [--duration 35min]
-        [--search-voltage 80] [--calibration C.json] [--jobs 4] [--json]
+        [--search-voltage 80] [--calibration C.json] [--jobs 1] [--json]
     python benchmarks/bench_equilibrate_auto.py --fixed D1 D2 --auto A1 A2 [--json]
 
 For every seed, ``ekstretch stretch --preset t4 --equilibrate 10`` and ``--equilibrate auto``
@@ -49,7 +49,12 @@ def _compare_module():
 
 def run_stretch(out: Path, seed: int, mode: str, duration: str, search_V: float,
                 calibration: str | None) -> Path:
-    """One ``ekstretch stretch`` run (and its ``ekstretch classify``) in ``out``."""
+    """One ``ekstretch stretch`` run (and its ``ekstretch classify``) in ``out``; a folder
+    that already holds a finished run (summary.json) is kept (an interrupted benchmark goes on
+    where it stopped: same command, same seed, same run)."""
+    if (out / "summary.json").exists():
+        classify(out)
+        return out
     cmd = [sys.executable, "-m", "ekstretch", "stretch", "--preset", "t4", "--duration",
            duration, "--seed", str(seed), "--search-voltage", str(search_V), "--equilibrate",
            mode, "--out", str(out), "--json", "--force"]
@@ -151,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--duration", default="35min")
     ap.add_argument("--search-voltage", type=float, default=80.0)
     ap.add_argument("--calibration", default=None)
-    ap.add_argument("--jobs", type=int, default=4)
+    ap.add_argument("--jobs", type=int, default=1, help="runs at once (CPU-heavy: 1)")
     ap.add_argument("--fixed", type=Path, nargs="+", help="existing 10-s runs")
     ap.add_argument("--auto", type=Path, nargs="+", help="existing auto runs")
     ap.add_argument("--json", action="store_true")

@@ -6,8 +6,8 @@ features (extension, profile size) are two such processes with correlation ρ = 
 on the twin's equilibrium coils, 360 frames: P(both ≤ median) = 0.37 there, 1/4 + asin(ρ)/2π =
 0.36 here). So the
 equilibrium reference, the probability that an equilibrium trace passes at the floor, how the
-stopping time moves with A and where in the equilibrium distribution a first passage leaves the
-molecule are all known exactly.
+stopping time moves with A and where in the equilibrium distribution the stop leaves the
+molecule (with and without the hold) are all known exactly or simulated from the model alone.
 """
 
 from __future__ import annotations
@@ -74,12 +74,12 @@ def test_reference_is_the_quantile_of_equilibrium_samples():
         coil_reference(e, s, 1.0)
 
 
-@pytest.mark.parametrize("q", [RELAXED_QUANTILE, 0.95])
+@pytest.mark.parametrize("q", [RELAXED_QUANTILE, 0.5])
 def test_equilibrium_traces_pass_at_the_floor_as_often_as_theory_says(q):
     """Started in equilibrium, the trace passes at the floor iff both window means are below
     the limits: for an OU window mean of n frames, P = Φ(z·σ/σ_mean) per feature (z = Φ⁻¹(q));
-    at the median 1/2 per feature, whatever the window."""
-    crit = RelaxedCriterion(exact_reference(q), window_s=1.0, floor_s=2.0)
+    at the median 1/2 per feature, whatever the window (one check: no hold)."""
+    crit = RelaxedCriterion(exact_reference(q), window_s=1.0, floor_s=2.0, hold_s=0.0)
     n_win = crit.window_frames(FRAME_S)
     a = math.exp(-FRAME_S / TAU_S)
     i = np.arange(n_win)
@@ -97,6 +97,8 @@ def test_equilibrium_traces_pass_at_the_floor_as_often_as_theory_says(q):
     assert abs(at_floor / n_traces - p_both) < 3.5 * se
     if q == 0.5:  # at the median: whatever the window
         assert p_both == pytest.approx(0.25 + math.asin(RHO) / (2 * math.pi), abs=1e-3)
+    else:  # the criterion barely selects among equilibrium states
+        assert p_both > 0.9
 
 
 @pytest.mark.parametrize("floor_s", [2.0, 4.0])
@@ -108,16 +110,17 @@ def test_never_before_the_floor(floor_s):
                       for _ in range(50)])
     assert np.sum(np.isfinite(stops)) >= 40  # equilibrium traces do pass
     assert np.all(stops[np.isfinite(stops)] >= floor_s - 1e-9)
-    coil = np.full(20, MU - 0.1 * SIGMA), np.full(20, MU2 - 0.1 * SIGMA2)
-    assert not is_relaxed(floor_s - 0.01, *coil, crit)
-    assert is_relaxed(floor_s, *coil, crit)
+    h = crit.history_frames(FRAME_S)
+    coil = np.full(h, MU - 0.1 * SIGMA), np.full(h, MU2 - 0.1 * SIGMA2)
+    assert not is_relaxed(floor_s - 0.01, *coil, crit, FRAME_S)
+    assert is_relaxed(floor_s, *coil, crit, FRAME_S)
 
 
-def _stops(rng, amplitude_sigmas: float, q: float, n_traces: int = 300
+def _stops(rng, amplitude_sigmas: float, q: float, hold_s: float, n_traces: int = 300
            ) -> tuple[np.ndarray, np.ndarray]:
     """Stop times (s) of traces started ``amplitude_sigmas`` out, and the extension in the
     frame after each stop (the field-on frame of the stretch), in σ from μ."""
-    crit = RelaxedCriterion(exact_reference(q), window_s=1.0, floor_s=2.0)
+    crit = RelaxedCriterion(exact_reference(q), window_s=1.0, floor_s=2.0, hold_s=hold_s)
     n = round(80.0 / FRAME_S)
     t = np.arange(n) * FRAME_S
     stops, field_on = [], []
@@ -130,42 +133,54 @@ def _stops(rng, amplitude_sigmas: float, q: float, n_traces: int = 300
     return np.array(stops), np.array(field_on)
 
 
-def test_the_median_stops_a_relaxing_molecule_inside_the_equilibrium_not_at_its_edge():
+def test_held_within_the_limit_the_stopped_molecule_is_a_draw_from_the_equilibrium():
     """Started 8σ out, a molecule left to relax for long (the fixed protocol, for a molecule
-    that relaxes well before its end) starts its stretch at a draw from the equilibrium N(μ, σ²):
-    its median at μ. A first passage under the limit stops it at the limit instead: under the
-    95 % quantile the median stopped molecule is beyond the equilibrium's upper quartile
-    (μ + 0.674σ) — the failure measured on the twin — under the median it is inside the
-    interquartile range, and more compact than the limit (both window means must be below)."""
+    that relaxes well before its end) starts its stretch at a draw from the equilibrium N(μ, σ²).
+    A first passage under the 95 % limit (no hold) stops it at the limit instead: the median
+    stopped molecule is beyond the equilibrium's upper quartile (μ + 0.674σ) — the failure
+    measured on the twin. Under the median (no hold) it is inside the interquartile range but
+    below μ (both window means must dip) and narrower than the equilibrium. Held within the 95 %
+    limit for the correlation time τ, it has forgotten the crossing: median within 0.2σ of μ,
+    spread within 20 % of σ."""
     q3 = norm.ppf(0.75)
-    _, at_edge = _stops(np.random.default_rng(7), 8.0, 0.95)
-    stops, inside = _stops(np.random.default_rng(7), 8.0, RELAXED_QUANTILE)
-    assert np.all(np.isfinite(at_edge))
+    _, at_edge = _stops(np.random.default_rng(7), 8.0, 0.95, 0.0)
+    _, median_stop = _stops(np.random.default_rng(7), 8.0, 0.5, 0.0)
+    stops, held = _stops(np.random.default_rng(7), 8.0, RELAXED_QUANTILE, TAU_S)
+    assert np.all(np.isfinite(at_edge)) and np.all(np.isfinite(held))
     assert np.median(at_edge) > q3
-    assert np.mean(np.isfinite(inside)) > 0.98  # within 80 s = 13τ
-    assert -q3 < np.nanmedian(inside) < 0.0
-    assert np.nanmedian(stops) > 2 * TAU_S  # the price: ln(8/σ_m-ish) τ and a wait for a dip
+    assert -q3 < np.nanmedian(median_stop) < 0.0
+    assert np.nanstd(median_stop) < 0.6
+    assert abs(np.median(held)) < 0.2
+    assert 0.8 < np.std(held) < 1.2
 
 
 def test_the_stop_moves_by_tau_per_e_fold_of_the_initial_excess():
     """Starting e times further out delays the stop by τ (the trace started at A·e is, after τ,
-    a trace started at A up to a (1 − e^−2) variance deficit); the 95 % limit, where every
-    trace stops within the 80 s."""
-    t1, _ = _stops(np.random.default_rng(21), 6.0, 0.95)
-    t2, _ = _stops(np.random.default_rng(22), 6.0 * math.e, 0.95)
+    a trace started at A up to a (1 − e^−2) variance deficit)."""
+    t1, _ = _stops(np.random.default_rng(21), 6.0, 0.95, 0.0)
+    t2, _ = _stops(np.random.default_rng(22), 6.0 * math.e, 0.95, 0.0)
     assert np.all(np.isfinite(t1)) and np.all(np.isfinite(t2))
     shift = np.median(t2) - np.median(t1)
     assert shift == pytest.approx(TAU_S, rel=0.15)
 
 
 def test_window_needs_half_its_frames_measured_and_bad_settings_are_refused():
-    crit = RelaxedCriterion(exact_reference(), window_s=1.0, floor_s=2.0)
+    crit = RelaxedCriterion(exact_reference(), window_s=1.0, floor_s=2.0, hold_s=0.0)
     e = np.full(20, MU - 0.1 * SIGMA)
     s = np.full(20, MU2 - 0.1 * SIGMA2)
     e[:11] = np.nan
-    assert not is_relaxed(3.0, e, s, crit)
+    assert not is_relaxed(3.0, e, s, crit, FRAME_S)
     e[:10] = MU - 0.1 * SIGMA
-    assert is_relaxed(3.0, e, s, crit)
+    assert is_relaxed(3.0, e, s, crit, FRAME_S)
+    held = RelaxedCriterion(exact_reference(), window_s=1.0, floor_s=2.0, hold_s=1.0)
+    assert held.history_frames(FRAME_S) == 40
+    assert not is_relaxed(3.0, e, s, held, FRAME_S)  # 20 frames: no history yet
+    e40, s40 = np.full(40, MU - 0.1 * SIGMA), np.full(40, MU2 - 0.1 * SIGMA2)
+    assert is_relaxed(3.0, e40, s40, held, FRAME_S)
+    e40[0] = MU + 100 * SIGMA  # the oldest window of the hold was out of the limits
+    assert not is_relaxed(3.0, e40, s40, held, FRAME_S)
+    with pytest.raises(ValueError, match="hold_s"):
+        RelaxedCriterion(exact_reference(), hold_s=-1.0)
     with pytest.raises(ValueError, match="floor_s"):
         RelaxedCriterion(exact_reference(), window_s=2.0, floor_s=1.0)
     with pytest.raises(ValueError, match="window_s"):
@@ -177,14 +192,15 @@ def test_window_needs_half_its_frames_measured_and_bad_settings_are_refused():
 def test_the_trace_function_applies_the_per_frame_rule_to_every_window():
     """relaxed_time_s (running sums) = the first frame at which is_relaxed (what the protocol
     calls each frame) holds, with missing frames."""
-    crit = RelaxedCriterion(exact_reference(), window_s=0.5, floor_s=1.0)
+    crit = RelaxedCriterion(exact_reference(), window_s=0.5, floor_s=1.0, hold_s=0.5)
     rng = np.random.default_rng(2)
     t = np.arange(300) * FRAME_S
     for _ in range(30):
         e, s = pair(rng, t.size, 4.0)
         e[rng.random(t.size) < 0.3] = np.nan
-        n = crit.window_frames(FRAME_S)
-        first = next((t[k] for k in range(n - 1, t.size)
-                      if is_relaxed(t[k], e[k - n + 1:k + 1], s[k - n + 1:k + 1], crit)), math.nan)
+        h = crit.history_frames(FRAME_S)
+        first = next((t[k] for k in range(h - 1, t.size)
+                      if is_relaxed(t[k], e[k - h + 1:k + 1], s[k - h + 1:k + 1], crit,
+                                    FRAME_S)), math.nan)
         got = relaxed_time_s(t, e, s, crit, FRAME_S)
         assert got == pytest.approx(first, nan_ok=True)

@@ -440,17 +440,20 @@ def _equilibrate_until_stretch(m: StretchProtocol, half_um_at) -> tuple[float, s
     raise AssertionError("never stretched")
 
 
-@pytest.mark.parametrize(("shrink_at_s", "expect_s", "why"),
-                         [(0.0, 2.0, "relaxed after 2.00 s"),  # coiled from the start: floor
-                          (3.0, 3.95, "relaxed after 3.95 s"),  # coiled at 3 s: a clean window
-                          (99.0, 10.0, "equilibrated 10 s")])  # never: the 10-s ceiling
+@pytest.mark.parametrize(("shrink_at_s", "hold_s", "expect_s", "why"),
+                         [(0.0, 0.0, 2.0, "relaxed after 2.00 s"),  # coiled: the floor
+                          (3.0, 0.0, 3.95, "relaxed after 3.95 s"),  # coiled at 3 s: a window
+                          (0.0, 2.0, 3.0, "relaxed after 3.00 s"),  # 60 frames: window + hold
+                          (3.0, 2.0, 5.95, "relaxed after 5.95 s"),  # a window, then 2 s held
+                          (99.0, 2.0, 10.0, "equilibrated 10 s")])  # never: the 10-s ceiling
 def test_auto_equilibration_ends_when_relaxed_never_before_the_floor_nor_after_the_ceiling(
-        shrink_at_s, expect_s, why):
+        shrink_at_s, hold_s, expect_s, why):
     """--equilibrate auto on synthetic frames: a 60-µm molecule that becomes a 2-µm coil at
     ``shrink_at_s`` (limits 3 µm extension, 3 µm profile size — one 60-µm frame in the 1-s
-    window of 20 frames is enough to miss them; floor 2 s, ceiling 10 s)."""
+    window of 20 frames is enough to miss them; within them for ``hold_s``; floor 2 s,
+    ceiling 10 s)."""
     m = _protocol(relaxed_extension_um=3.0, relaxed_sigma_um=3.0, relaxed_window_s=1.0,
-                  equilibrate_floor_s=2.0, equilibrate_s=10.0)
+                  relaxed_hold_s=hold_s, equilibrate_floor_s=2.0, equilibrate_s=10.0)
     t, reason = _equilibrate_until_stretch(m, lambda t: 30.0 if t < shrink_at_s else 1.0)
     assert t == pytest.approx(expect_s, abs=0.051)
     assert reason.startswith(why) and "stretching at 50 V" in reason

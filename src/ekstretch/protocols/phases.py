@@ -79,11 +79,13 @@ class StretchParams:
         equilibrate_s: field-off time before stretching (with the relaxed criterion: the
             longest).
         relaxed_extension_um, relaxed_sigma_um: ``--equilibrate auto`` (both set): the
-            equilibration ends as soon as the molecule has relaxed — the means over the last
+            equilibration ends as soon as the molecule has relaxed — the means over a sliding
             relaxed_window_s of its measured extension and profile size at or below these (the
-            coil's equilibrium quantiles, :mod:`ekstretch.analysis.relaxation`), never before
-            equilibrate_floor_s — and at the latest after equilibrate_s.
-        relaxed_window_s, equilibrate_floor_s: the criterion's window and floor, s.
+            coil's equilibrium quantiles, :mod:`ekstretch.analysis.relaxation`) at every frame
+            of the last relaxed_hold_s, never before equilibrate_floor_s — and at the latest
+            after equilibrate_s.
+        relaxed_window_s, relaxed_hold_s, equilibrate_floor_s: the criterion's window, hold
+            and floor, s.
         stretched_range_um, min_extension_um: fully stretched when the range of extension over
             the last history_s is below stretched_range_um and the extension exceeds
             min_extension_um.
@@ -129,6 +131,7 @@ class StretchParams:
     relaxed_extension_um: float | None = None
     relaxed_sigma_um: float | None = None
     relaxed_window_s: float = 1.0
+    relaxed_hold_s: float = 2.0
     equilibrate_floor_s: float = 2.0
     stretched_range_um: float = 1.5
     min_extension_um: float = 20.0
@@ -647,7 +650,7 @@ class Equilibrate(Phase):
 
     def enter(self, t_s: float) -> None:
         self.relaxed = relaxed_criterion(self.c.params)
-        n = self.relaxed.window_frames(self.c.frame_s) if self.relaxed is not None else 1
+        n = self.relaxed.history_frames(self.c.frame_s) if self.relaxed is not None else 1
         self._hist = deque(maxlen=n)
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
@@ -657,9 +660,12 @@ class Equilibrate(Phase):
             self._hist.append(relax_features(obs))
             if len(self._hist) == self._hist.maxlen:
                 e, sg = np.array(self._hist).T
-                if is_relaxed(dt_state_s, e, sg, self.relaxed):
-                    why = (f"relaxed after {dt_state_s:.2f} s (extension {np.nanmean(e):.1f} µm, "
-                           f"profile {np.nanmean(sg):.2f} µm over {p.relaxed_window_s:g} s)")
+                if is_relaxed(dt_state_s, e, sg, self.relaxed, c.frame_s):
+                    w = self.relaxed.window_frames(c.frame_s)
+                    why = (f"relaxed after {dt_state_s:.2f} s (extension "
+                           f"{np.nanmean(e[-w:]):.1f} µm, profile {np.nanmean(sg[-w:]):.2f} µm "
+                           f"over {p.relaxed_window_s:g} s, within the coil's range for "
+                           f"{p.relaxed_hold_s:g} s)")
         if not why and dt_state_s >= p.equilibrate_s:
             why = f"equilibrated {p.equilibrate_s:g} s"
         if why:
@@ -673,7 +679,7 @@ def relaxed_criterion(p: StretchParams) -> RelaxedCriterion | None:
     if p.relaxed_extension_um is None or p.relaxed_sigma_um is None:
         return None
     ref = CoilReference(p.relaxed_extension_um, p.relaxed_sigma_um, math.nan, 0)
-    return RelaxedCriterion(ref, p.relaxed_window_s, p.equilibrate_floor_s)
+    return RelaxedCriterion(ref, p.relaxed_window_s, p.equilibrate_floor_s, p.relaxed_hold_s)
 
 
 def relax_features(obs: Observation) -> tuple[float, float]:
