@@ -20,6 +20,13 @@ two protocols are compared with
 Indistinguishable: p > 0.05 for all three. Also printed: molecules per hour, the time per
 molecule in each state, and how the auto equilibrations ended (relaxed, after how long, or at
 the 10-s ceiling).
+
+The two protocols' runs diverge after the first early end, so they compare different molecules
+(and how stretched the capture leaves them varies from run to run). The criterion alone is also
+replayed on the 10-s runs' own equilibrations (``replay``, the auto runs' settings, the frame
+records' measured extension; the records carry no profile size, so the extension alone): the
+extension at which each molecule would have started its stretch against the one it did start
+it at after 10 s — the same molecules — and the time that would have been saved.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -121,6 +129,64 @@ def equilibration_ends(roots: list[Path]) -> dict:
             "median_relaxed_after_s": float(np.median(relaxed)) if relaxed else None}
 
 
+def equilibrations(root: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(t_s from the field going off, measured extension_um; NaN where not found) of every
+    equilibration that led to a stretch, the first stretch frame (the frame at which the
+    field came on, still measured at 0 V) included."""
+    from ekstretch.data.reader import open_run
+
+    f = open_run(root).frames
+    f = f.sort_values("t_s")
+    st = f["state"].astype(str).to_numpy()
+    t = f["t_s"].to_numpy(float)
+    e = np.where(f["found"].to_numpy(bool), f["extension_um"].to_numpy(float), np.nan)
+    out, i, n = [], 0, len(st)
+    while i < n:
+        if st[i] != "equilibrate":
+            i += 1
+            continue
+        j = i
+        while j < n and st[j] == "equilibrate":
+            j += 1
+        if j < n and st[j] == "stretch":
+            out.append((t[i:j + 1] - t[i], e[i:j + 1]))
+        i = j
+    return out
+
+
+def replay(fixed: list[Path], auto_run: Path) -> dict:
+    """The auto runs' criterion (extension only) on the 10-s runs' equilibrations."""
+    from scipy.stats import ks_2samp
+
+    from ekstretch.analysis.relaxation import CoilReference, RelaxedCriterion, relaxed_time_s
+
+    p = json.loads((auto_run / "run.json").read_text())["plan"]["params"]
+    ref = CoilReference(p["relaxed_extension_um"], math.inf, math.nan, 0)
+    crit = RelaxedCriterion(ref, p["relaxed_window_s"], p["equilibrate_floor_s"],
+                            p.get("relaxed_hold_s", 0.0))
+    would, did, saved = [], [], []
+    for r in fixed:
+        frame_s = json.loads((r / "summary.json").read_text())["frame_time_s"]
+        for t, e in equilibrations(r):
+            tr = relaxed_time_s(t, e, np.zeros_like(e), crit, frame_s)
+            k = int(np.searchsorted(t, tr - 1e-9)) if np.isfinite(tr) else t.size - 1
+            if not np.isfinite(e[-1]) or not np.isfinite(e[k]):
+                continue
+            would.append(e[k])
+            did.append(e[-1])
+            saved.append(t[-1] - t[k])
+    w, d, sv = np.array(would), np.array(did), np.array(saved)
+    early = sv > 0
+    return {"equilibrations": int(w.size), "early": int(early.sum()),
+            "saved_per_molecule_s": float(sv.mean()) if sv.size else None,
+            "median_field_on_um": [float(np.median(d)), float(np.median(w))],
+            "field_on_ks_p": float(ks_2samp(w, d).pvalue) if w.size else None,
+            "early_median_field_on_um": ([float(np.median(d[early])), float(np.median(w[early]))]
+                                         if early.any() else None),
+            "early_field_on_ks_p": (float(ks_2samp(w[early], d[early]).pvalue)
+                                    if early.sum() > 3 else None)}
+
+
 def compare(fixed: list[Path], auto: list[Path]) -> dict:
     """All the numbers of the comparison."""
     from scipy.stats import ks_2samp
@@ -139,7 +205,8 @@ def compare(fixed: list[Path], auto: list[Path]) -> dict:
            "conformations": chi_square(conformation_counts(fixed, cmp),
                                        conformation_counts(auto, cmp)),
            "auto_equilibration_ends": equilibration_ends(auto),
-           "fixed_equilibration_ends": equilibration_ends(fixed)}
+           "fixed_equilibration_ends": equilibration_ends(fixed),
+           "replay_on_fixed": replay(fixed, auto[0])}
     for k in ("fixed", "auto"):
         rates = [r["molecules_per_hour"] for r in out[k] if r["molecules_per_hour"]]
         out[f"median_molecules_per_hour_{k}"] = float(np.median(rates)) if rates else None
@@ -193,6 +260,12 @@ def main(argv: list[str] | None = None) -> dict:
     c = out["conformations"]
     print(f"conformations {c['table']}: chi2 = {c['chi2']}, dof = {c['dof']}, p = {c['p']}")
     print(f"auto equilibrations: {out['auto_equilibration_ends']}")
+    rp = out["replay_on_fixed"]
+    print(f"replayed on the 10-s runs (extension only): {rp['early']} of {rp['equilibrations']} "
+          f"would have ended early, {rp['saved_per_molecule_s']:.2f} s saved per molecule; "
+          f"field-on median {rp['median_field_on_um'][0]:.2f} (10 s) vs "
+          f"{rp['median_field_on_um'][1]:.2f} µm, KS p = {rp['field_on_ks_p']:.3g}; the early ones "
+          f"{rp['early_median_field_on_um']}, KS p = {rp['early_field_on_ks_p']}")
     print("indistinguishable (all p > 0.05):", out["indistinguishable"])
     return out
 

@@ -51,7 +51,7 @@ EQUILIBRATE = _Equilibrate()
 @click.option("--equilibrate", "equilibrate_s", type=EQUILIBRATE, default="10",
               show_default=True, help="Field-off equilibration before stretching, s; or 'auto': "
               "until the molecule has relaxed (its measured extension and profile back in the "
-              "coil's equilibrium distribution), at least 2 s and at most 10 s "
+              "coil's equilibrium range, and held there for 2 s), at least 3 s and at most 10 s "
               "(docs/stretch.md).")
 @click.option("--relax", "relax_s", type=DURATION_OR_ZERO, default="0", show_default=True,
               help="After the full stretch, field off (feedback holding x at 0) and keep "
