@@ -41,7 +41,7 @@ TARGETS = {"wall_s": 20 * 60.0, "peak_rss_mb": 1536.0, "molecules": 400}
 
 
 def parse_duration(text: str) -> float:
-    from ekstretch.commands.stretch import parse_duration as parse
+    from ekstretch.commands.experiment import parse_duration as parse
 
     return parse(text)
 
