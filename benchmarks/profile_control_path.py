@@ -84,6 +84,25 @@ def main(argv: list[str] | None = None) -> dict:
         results.append(r)
         return r
 
+    # the dataset writer's work on its thread (what a slow frame overlapped)
+    import ekstretch.data.writer as dwriter
+
+    sink_ops: list[tuple[float, float, str]] = []
+
+    def sink_timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                sink_ops.append((t0, time.perf_counter() - t0, name))
+        return wrapper
+
+    for cls, names in ((dwriter.DatasetWriter, ("_frame", "_flush_frames", "_write_line")),
+                       (dwriter.MoleculeRecording, ("add", "finish"))):
+        for nm in names:
+            setattr(cls, nm, sink_timed(f"{cls.__name__}.{nm}", getattr(cls, nm)))
+
     results: list = []
     eng.RunEngine.run = run
     gcs: list[tuple[float, float, int]] = []
@@ -148,6 +167,11 @@ def main(argv: list[str] | None = None) -> dict:
                      "cpu_max_ms": round(float(cpu.max()), 3)}
     g = np.array([x[1] for x in gcs]) * 1e3
     gens = np.array([x[2] for x in gcs])
+    by_op: dict[str, list[float]] = defaultdict(list)
+    for _, dt_s, name in sink_ops:
+        by_op[name].append(dt_s * 1e3)
+    res["sink_ops"] = {k: {"n": len(v), "median_ms": round(float(np.median(v)), 4),
+                           "max_ms": round(float(np.max(v)), 3)} for k, v in by_op.items()}
     res["gc"] = {f"gen{k}": {"n": int((gens == k).sum()),
                              "max_ms": round(float(g[gens == k].max()), 3) if (gens == k).any()
                              else 0.0} for k in range(3)}
@@ -167,6 +191,17 @@ def main(argv: list[str] | None = None) -> dict:
                                      for k, v in by_state.median().items()}
         res["by_state_p999_ms"] = {k: round(float(v) / 1e3, 3)
                                    for k, v in by_state.quantile(0.999).items()}
+        if len(stages["observe"]) == len(fr):  # the tracker's own CPU per state
+            ocpu = np.array([x[2] for x in stages["observe"]]) * 1e3
+            dcpu_all = np.array([x[2] for x in stages["decide"]]) * 1e3
+            st_arr = fr["state"].to_numpy()
+            res["by_state_cpu_ms"] = {
+                k: {"frames": int((st_arr == k).sum()),
+                    "observe_median": round(float(np.median(ocpu[st_arr == k])), 3),
+                    "observe_p999": round(float(np.percentile(ocpu[st_arr == k], 99.9)), 3),
+                    "decide_p999": round(float(np.percentile(dcpu_all[st_arr == k], 99.9)), 3),
+                    "frames_over_1ms": int((cp[st_arr == k] > 1.0).sum())}
+                for k in sorted(set(st_arr))}
         # attribute the worst frames: the observe call of that frame (same order) and gc
         obs = stages["observe"]
         worst = np.argsort(cp)[::-1][:12]
@@ -178,12 +213,14 @@ def main(argv: list[str] | None = None) -> dict:
             dec = stages["decide"][i] if i < len(stages["decide"]) else (t0, 0.0, 0.0)
             t1 = dec[0] + dec[1]
             gco = [(round(x[1] * 1e3, 2), x[2]) for x in gcs if x[0] < t1 and x[0] + x[1] > t0]
+            sinko = [(x[2], round(x[1] * 1e3, 2)) for x in sink_ops
+                     if x[0] < t1 and x[0] + x[1] > t0]
             rows.append({"state": fr["state"].iloc[i], "cp_ms": round(float(cp[i]), 3),
                          "observe_ms": round(dt * 1e3, 3),
                          "observe_cpu_ms": round(dcpu * 1e3, 3),
                          "decide_ms": round(dec[1] * 1e3, 3),
                          "decide_cpu_ms": round(dec[2] * 1e3, 3),
-                         "gc": gco})
+                         "gc": gco, "sink_ops": sinko})
         res["worst"] = rows
     (out / f"profile-{args.kind}.json").write_text(json.dumps(res, indent=1))
     if args.json:

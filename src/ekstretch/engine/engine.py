@@ -299,6 +299,7 @@ class RunEngine:
         stop_after: str | None = None
         v_max = float(self.output.v_max_V)
         ctrl = self.controller
+        sinks = self.sinks
         started = False
         closed_loop = False
         deferred = False  # a decide whose after_write has not run
@@ -339,6 +340,7 @@ class RunEngine:
                             self.camera.start_sequence()
                         continue
                     w0 = time.perf_counter()
+                    sinks.hold()  # until the voltages are written (engine.sinks: the gate)
                     t = frame.t_exposure_end_s
                     if not started:
                         machine.start(t)
@@ -391,6 +393,7 @@ class RunEngine:
                         w1 = time.perf_counter()
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()
+                    sinks.release()
                     t_written = self.clock.now()
                     path_us = (proc_s + (w2 - w1)) * 1e6
                     if n == cp.size:
@@ -432,6 +435,7 @@ class RunEngine:
             res.stop_reason, res.error = "error", f"{type(exc).__name__}: {exc}"
         finally:
             _safe_zero(self.output)
+            sinks.release()
             sys.setswitchinterval(switch)
             try:
                 self.camera.stop_sequence()

@@ -16,6 +16,14 @@ one, else the runner's) and in bytes (frame images):
 
 A sink that raises is reported (``errors``); a failing critical sink stops the run with reason
 ``writer_error``.
+
+**The control-path gate.** The sinks share the interpreter's lock (the GIL) with the loop: a
+sink thread running Python while a frame is being processed takes the lock from the loop every
+switch interval. The engine therefore :meth:`~SinkRunner.hold`\ s the sinks from the moment a
+frame is in hand until its voltages are written, and :meth:`~SinkRunner.release`\ s them
+after: a sink finishes the document it is in, then waits at the gate before starting the
+next (never longer than ``GATE_MAX_WAIT_S``, so a gate left closed cannot stall a sink). A
+put that must wait for room (the twin's throttle) opens the gate first.
 """
 
 from __future__ import annotations
@@ -27,6 +35,9 @@ from collections.abc import Callable, Iterable
 from typing import Any, Protocol, runtime_checkable
 
 from ekstretch.engine.documents import NOT_SERIALISED
+
+#: the longest a sink waits at a closed control-path gate before going on anyway, s
+GATE_MAX_WAIT_S = 0.05
 
 
 @runtime_checkable
@@ -66,8 +77,10 @@ def _cost(doc: dict[str, Any]) -> int:
 
 
 class _Worker:
-    def __init__(self, sink: Sink, max_docs: int, max_bytes: int) -> None:
+    def __init__(self, sink: Sink, max_docs: int, max_bytes: int,
+                 gate: threading.Event) -> None:
         self.sink = sink
+        self.gate = gate
         self.critical = bool(getattr(sink, "critical", True))
         self.max_docs, self.max_bytes = max_docs, max_bytes
         self.q: deque[dict[str, Any] | None] = deque()
@@ -84,6 +97,7 @@ class _Worker:
         with self.cv:
             full = len(self.q) >= self.max_docs or self.bytes + cost > self.max_bytes
             if full and self.critical and wait_s > 0:
+                self.gate.set()  # the sinks must run to make room
                 deadline = time.monotonic() + wait_s
                 while full and (left := deadline - time.monotonic()) > 0:
                     self.cv.wait(left)
@@ -109,6 +123,7 @@ class _Worker:
                 doc = self.q.popleft()
             if doc is None:
                 break
+            self.gate.wait(GATE_MAX_WAIT_S)  # not while the loop is on a frame's control path
             try:
                 self.sink(doc)
             except Exception as exc:  # noqa: BLE001 - reported, never raised into the loop
@@ -135,9 +150,20 @@ class SinkRunner:
 
     def __init__(self, sinks: Iterable[Sink], max_docs: int = 20000,
                  max_bytes: int = 512 * 2**20) -> None:
-        self._workers = [_Worker(s, int(getattr(s, "max_docs", max_docs)), max_bytes)
-                         for s in sinks]
+        self._gate = threading.Event()
+        self._gate.set()
+        self._workers = [_Worker(s, int(getattr(s, "max_docs", max_docs)), max_bytes,
+                                 self._gate) for s in sinks]
         self.behind: str | None = None
+
+    def hold(self) -> None:
+        """Close the control-path gate: each sink finishes its current document, then waits
+        (see the module docstring). Called by the engine when a frame is in hand."""
+        self._gate.clear()
+
+    def release(self) -> None:
+        """Open the gate again (the frame's voltages are written)."""
+        self._gate.set()
 
     @property
     def names(self) -> list[str]:
@@ -178,6 +204,7 @@ class SinkRunner:
 
     def close(self, timeout_s: float | None = None) -> bool:
         """Let every sink drain its queue and close; True if all finished in time."""
+        self._gate.set()
         return all([w.finish(timeout_s) for w in self._workers])
 
 
