@@ -503,3 +503,93 @@ def test_after_write_runs_once_per_frame_after_the_voltages_are_written():
     _run(eng, runner, Deferring(), max_frames=12)
     assert [f for f, _ in seen] == list(range(12))
     assert [n for _, n in seen] == list(range(1, 13))  # one write before each call
+
+
+class _Intervals:
+    """Perf-counter intervals recorded by several threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: list[tuple[float, float]] = []
+
+    def add(self, t0: float, t1: float) -> None:
+        with self.lock:
+            self.items.append((t0, t1))
+
+
+def _gated_run(clock, work_s: float, pieces: int = 1):
+    """A run whose machine spends ~0.3 ms per frame and records its observe → decide
+    interval, and a sink that busy-works ``work_s`` per document in ``pieces`` pieces with a
+    checkpoint between them, recording each piece."""
+    from ekstretch.engine.sinks import checkpoint
+
+    control, sink_work = _Intervals(), _Intervals()
+
+    def busy(dt):
+        t_end = time.perf_counter() + dt
+        while time.perf_counter() < t_end:
+            pass
+
+    def work(doc):
+        for _ in range(pieces):
+            t0 = time.perf_counter()
+            busy(work_s / pieces)
+            sink_work.add(t0, time.perf_counter())
+            checkpoint()
+
+    class Timed(Scripted):
+        def observe(self, frame):
+            self._t0 = time.perf_counter()
+            busy(3e-4)
+            return Observation(True, x_um=0.5, y_um=0.0)
+
+        def decide(self, frame, obs):
+            control.add(self._t0, time.perf_counter())
+            return Command(voltages=(20.0, 10.0))
+
+    sink = CallableSink(work, name="work")
+    runner = SinkRunner([sink])
+    eng = RunEngine(FakeCamera(clock, frame_s=0.01), FakeOutput(clock), clock,
+                    EngineSettings(frame_s=0.01, processing_s=1e-4), CountingController(),
+                    runner)
+    res = eng.run(Timed(), max_frames=150)
+    assert runner.close(10.0)
+    return res, control.items, sink_work.items
+
+
+def _overlaps(control, work):
+    return sum(1 for a0, a1 in control if any(b0 < a1 and b1 > a0 for b0, b1 in work))
+
+
+def test_on_virtual_time_no_sink_work_overlaps_a_control_path():
+    """The twin's clock: the engine waits for the sinks to reach the gate before it takes a
+    frame in hand, and they wait there until its voltages are written — a sink doing 2 ms of
+    work per document (in pieces, with checkpoints) never runs during a control path, and
+    every document is still handled."""
+    res, control, work = _gated_run(VirtualClock(), 2e-3, pieces=4)
+    assert res.stop_reason == "completed" and len(control) == 150
+    assert len(work) >= 4 * 150  # every frame document (and the others) was handled
+    assert _overlaps(control, work) == 0
+
+
+def test_on_a_wall_clock_sinks_work_between_frames():
+    """A wall clock (an instrument, 10-ms frames): a sink doing 12 ms of work per document
+    (it falls behind) in 1-ms pieces starts no piece during a control path nor within the
+    margin before the next frame, so its work lands in the idle time between frames. Without
+    the checkpoints the same work overlaps most control paths."""
+    from ekstretch.engine import sinks
+
+    res, control, work = _gated_run(WallClock(), 12e-3, pieces=12)
+    assert res.stop_reason == "completed" and len(control) == 150
+    gated = _overlaps(control, work)
+    real_cp = sinks.checkpoint
+    try:
+        sinks.checkpoint = lambda: None  # the pieces no longer wait
+        # (the test's sink imported checkpoint by name at call time: rebind before the run)
+        res2, control2, work2 = _gated_run(WallClock(), 12e-3, pieces=12)
+    finally:
+        sinks.checkpoint = real_cp
+    ungated = _overlaps(control2, work2)
+    # a piece may only overlap a frame that came early (the camera's jitter): rare
+    assert gated <= 3, gated
+    assert ungated >= 100, ungated

@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ import pyarrow.parquet as pq
 
 from ekstretch.data.zarr_video import VIDEO_NAME, ZarrVideoWriter, repair_video
 from ekstretch.engine.documents import FRAME_COLUMNS, serialisable
+from ekstretch.engine.sinks import checkpoint
 
 MOLECULE_COLUMNS: dict[str, tuple[str, str | None]] = {
     "molecule_id": ("int64", None),
@@ -83,8 +85,11 @@ def unit_of(column: str) -> str | None:
 
 def table_with_units(df: pd.DataFrame) -> pa.Table:
     """An Arrow table whose schema metadata gives each column's unit (``units`` JSON)."""
-    table = pa.Table.from_pandas(df, preserve_index=False)
-    units = {c: unit_of(c) for c in df.columns if unit_of(c)}
+    return _with_units(pa.Table.from_pandas(df, preserve_index=False))
+
+
+def _with_units(table: pa.Table) -> pa.Table:
+    units = {c: u for c in table.column_names if (u := unit_of(c))}
     meta = dict(table.schema.metadata or {})
     meta[b"units"] = json.dumps(units).encode()
     return table.replace_schema_metadata(meta)
@@ -95,10 +100,12 @@ PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "use_dictionary": True
 records, as fast), dictionary-encoded columns (the state and status strings repeat)."""
 
 
-def write_parquet_atomic(df: pd.DataFrame, path: Path) -> None:
-    """Parquet with units, written to a temporary name, fsync'd, then renamed."""
+def write_parquet_atomic(df: pd.DataFrame | pa.Table, path: Path) -> None:
+    """Parquet with units (a DataFrame's from :func:`table_with_units`), written to a
+    temporary name, fsync'd, then renamed."""
     tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table_with_units(df), tmp, **PARQUET_OPTIONS)
+    table = df if isinstance(df, pa.Table) else table_with_units(df)
+    pq.write_table(table, tmp, **PARQUET_OPTIONS)
     with open(tmp, "rb") as fh:
         os.fsync(fh.fileno())
     tmp.replace(path)
@@ -247,8 +254,10 @@ class MoleculeRecording:
             self._video.close()
             self._video = None
         if self.truth:
+            checkpoint()
             write_parquet_atomic(truth_chain_table(self.truth), self.folder / TRUTH_CHAIN)
-        write_parquet_atomic(_frame_table(self.rows, TRAJECTORY_COLUMNS),
+        checkpoint()
+        write_parquet_atomic(records_table(self.rows, _coerce_frame, TRAJECTORY_COLUMNS),
                              self.folder / "trajectory.parquet")
 
     def abandon(self) -> None:
@@ -271,33 +280,62 @@ def truth_chain_table(chains: list[tuple[int, int, float, np.ndarray]]) -> pd.Da
         "x_um": xy[:, 0], "y_um": xy[:, 1]})
 
 
-def _frame_table(rows: list[dict[str, Any]], columns: tuple[str, ...] | None = None
-                 ) -> pd.DataFrame:
-    df = pd.DataFrame.from_records(rows)
-    if columns is not None:
-        df = df.reindex(columns=[c for c in columns if c in df.columns])
-    for c in df.columns:
-        dtype = FRAME_COLUMNS.get(c, (None,))[0]
-        if dtype == "int64":
-            df[c] = df[c].astype("int64")
-        elif dtype == "bool":
-            df[c] = df[c].astype(bool)
-        elif dtype == "str":
-            df[c] = df[c].astype(str)
-    return df
+def _coerce_frame(name: str, s: pd.Series) -> pd.Series:
+    """A frame-record column as its contract dtype (:data:`FRAME_COLUMNS`)."""
+    dtype = FRAME_COLUMNS.get(name, (None,))[0]
+    if dtype == "int64":
+        return s.astype("int64")
+    if dtype == "bool":
+        return s.astype(bool)
+    if dtype == "str":
+        return s.astype(str)
+    return s
+
+
+def _coerce_molecule(name: str, s: pd.Series) -> pd.Series:
+    """A molecules.parquet column as its contract dtype (absent integers −1, strings "")."""
+    dtype = MOLECULE_COLUMNS.get(name, (None,))[0]
+    if dtype == "int64":
+        return pd.to_numeric(s, errors="coerce").fillna(-1).astype("int64")
+    if dtype == "str":
+        return s.fillna("").astype(str)
+    return s
+
+
+def records_table(rows: list[dict[str, Any]], coerce: Callable[[str, pd.Series], pd.Series],
+                  columns: Sequence[str] | None = None, first: Sequence[str] = ()
+                  ) -> pa.Table:
+    """An Arrow table (with units, :func:`table_with_units`) of record dicts, as
+    ``pandas.DataFrame.from_records`` would type them (a key missing from a record is NaN),
+    each column passed through ``coerce(name, series)``.
+
+    Columns: the keys in order of first appearance, only ``columns`` (in that order) if given,
+    and ``first`` always, at the front (absent: all NaN). It is built a column at a time, with
+    a :func:`~ekstretch.engine.sinks.checkpoint` between columns: on a sink's thread it then
+    never holds the interpreter's lock for long while a frame is on the control path."""
+    keys: dict[str, None] = dict.fromkeys(first)
+    last: Any = None
+    for i, r in enumerate(rows):
+        kv = r.keys()
+        if kv != last:
+            for k in kv:
+                if k not in keys:
+                    keys[k] = None
+            last = kv
+        if i % 256 == 255:
+            checkpoint()
+    names = list(keys) if columns is None else [c for c in columns if c in keys]
+    arrays = []
+    for name in names:
+        s = pd.Series([r.get(name) for r in rows], dtype=None if rows else float)
+        arrays.append(pa.Array.from_pandas(coerce(name, s)))
+        checkpoint()
+    return _with_units(pa.Table.from_arrays(arrays, names=names))
 
 
 def molecule_table(rows: list[dict[str, Any]]) -> pd.DataFrame:
     """molecules.parquet from rows: contract columns first, integers as integers."""
-    df = pd.DataFrame.from_records(rows)
-    cols = list(MOLECULE_COLUMNS) + [c for c in df.columns if c not in MOLECULE_COLUMNS]
-    df = df.reindex(columns=cols)
-    for c, (dtype, _) in MOLECULE_COLUMNS.items():
-        if dtype == "int64":
-            df[c] = pd.to_numeric(df[c], errors="coerce").fillna(-1).astype("int64")
-        elif dtype == "str":
-            df[c] = df[c].fillna("").astype(str)
-    return df
+    return records_table(rows, _coerce_molecule, first=tuple(MOLECULE_COLUMNS)).to_pandas()
 
 
 class DatasetWriter:
@@ -382,6 +420,7 @@ class DatasetWriter:
                 self._rec = MoleculeRecording(
                     mid, self.root / "molecules" / f"mol_{mid:05d}", img.shape, self.pixel_um,
                     self.frame_s)
+            checkpoint()
             self._rec.add(doc["image"], row, doc.get("truth"))
         if len(self._rows) >= self.chunk_frames or \
                 time.monotonic() - self._t_first >= self.chunk_wall_s:
@@ -390,10 +429,10 @@ class DatasetWriter:
     def _flush_frames(self) -> None:
         if not self._rows:
             return
-        df = _frame_table(self._rows)
+        table = records_table(self._rows, _coerce_frame)
         path = self.root / "frames" / f"part-{self._part:05d}.parquet"
         tmp = path.with_name(path.name + ".tmp")
-        pq.write_table(table_with_units(df), tmp, **PARQUET_OPTIONS)
+        pq.write_table(table, tmp, **PARQUET_OPTIONS)
         tmp.replace(path)
         self._part += 1
         self.frames_written += len(self._rows)
@@ -411,7 +450,8 @@ class DatasetWriter:
         if doc["doc"] == "molecule_end":
             # journal first (the line above, fsync'd), table second
             self._molecules.append(serialisable(doc["row"]))
-            write_parquet_atomic(molecule_table(self._molecules),
+            write_parquet_atomic(records_table(self._molecules, _coerce_molecule,
+                                               first=tuple(MOLECULE_COLUMNS)),
                                  self.root / "molecules.parquet")
 
     def _finish_molecule(self, doc: dict[str, Any]) -> None:

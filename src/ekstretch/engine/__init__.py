@@ -13,7 +13,7 @@ from ekstretch.engine.commands import Command, Feedback, Observation
 from ekstretch.engine.documents import SCHEMA_VERSION
 from ekstretch.engine.engine import EngineSettings, RunEngine, RunResult
 from ekstretch.engine.machine import ControlError, Machine, TransitionError
-from ekstretch.engine.sinks import CallableSink, Sink, SinkRunner
+from ekstretch.engine.sinks import CallableSink, Sink, SinkRunner, checkpoint
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -29,4 +29,5 @@ __all__ = [
     "Sink",
     "SinkRunner",
     "TransitionError",
+    "checkpoint",
 ]

@@ -62,6 +62,40 @@ _gc_runs = 0
 _gc_was_enabled = True
 
 
+#: glibc ``mallopt`` parameters (malloc.h) and the values :func:`keep_freed_memory` sets
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_B = 32 * 2**20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+_TRIM_THRESHOLD_B = 1 * 2**30
+_malloc_tuned: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Make the C allocator keep the memory a run frees, for the whole process (once).
+
+    A frame image (0.2–0.7 MB), its compressed chunks and the tables are allocated and freed
+    on different threads hundreds of times a second. glibc gives such blocks back to the
+    kernel (``munmap``, heap trimming), and every unmapping interrupts the other threads of
+    the process (a TLB shoot-down) — the loop among them, in the middle of a frame: with the
+    writer running, the protocol's per-frame CPU had a p99 of 0.58 ms against 0.21 ms with
+    the allocator told to keep what it frees (``benchmarks/profile_control_path.py``). So
+    blocks up to 32 MiB come from the heap (``M_MMAP_THRESHOLD``) and the heap is not trimmed
+    below 1 GiB of free memory (``M_TRIM_THRESHOLD``): the process keeps its peak working set
+    instead of returning it. Only on glibc (a no-op elsewhere); returns True if set.
+    """
+    global _malloc_tuned
+    if _malloc_tuned is None:
+        _malloc_tuned = False
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6")
+            _malloc_tuned = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_B)) and bool(
+                libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_B))
+        except (OSError, AttributeError):
+            pass
+    return _malloc_tuned
+
+
 @contextmanager
 def collections_at_safe_points() -> Iterator[None]:
     """Garbage collection off the control path for the duration of a run.
@@ -307,6 +341,7 @@ class RunEngine:
         try:
             # a sink thread holding the GIL delays the loop by at most this much
             sys.setswitchinterval(SWITCH_INTERVAL_S)
+            keep_freed_memory()
             with terminating_signals(), collections_at_safe_points():
                 machine.warmup()
                 roi = machine.initial_roi()
@@ -339,8 +374,10 @@ class RunEngine:
                             self.camera.stop_sequence()
                             self.camera.start_sequence()
                         continue
-                    w0 = time.perf_counter()
                     sinks.hold()  # until the voltages are written (engine.sinks: the gate)
+                    if self.virtual:
+                        sinks.park()  # the twin's time stands still (engine.sinks: the gate)
+                    w0 = time.perf_counter()
                     t = frame.t_exposure_end_s
                     if not started:
                         machine.start(t)
@@ -394,6 +431,8 @@ class RunEngine:
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()
                     sinks.release()
+                    if not self.virtual:
+                        sinks.expect_frame(w0 + st.frame_s)
                     t_written = self.clock.now()
                     path_us = (proc_s + (w2 - w1)) * 1e6
                     if n == cp.size:
@@ -435,6 +474,7 @@ class RunEngine:
             res.stop_reason, res.error = "error", f"{type(exc).__name__}: {exc}"
         finally:
             _safe_zero(self.output)
+            sinks.expect_frame(math.inf)
             sinks.release()
             sys.setswitchinterval(switch)
             try:

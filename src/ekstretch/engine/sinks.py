@@ -19,15 +19,27 @@ A sink that raises is reported (``errors``); a failing critical sink stops the r
 
 **The control-path gate.** The sinks share the interpreter's lock (the GIL) with the loop: a
 sink thread running Python while a frame is being processed takes the lock from the loop every
-switch interval. The engine therefore :meth:`~SinkRunner.hold`\ s the sinks from the moment a
-frame is in hand until its voltages are written, and :meth:`~SinkRunner.release`\ s them
-after: a sink finishes the document it is in, then waits at the gate before starting the
-next (never longer than ``GATE_MAX_WAIT_S``, so a gate left closed cannot stall a sink). A
-put that must wait for room (the twin's throttle) opens the gate first.
+switch interval, and doubles the frame's control path. So the sinks stay out of it:
+
+* the engine closes the gate (:meth:`~SinkRunner.hold`) from the moment a frame is in hand
+  until its voltages are written (:meth:`~SinkRunner.release`). A sink waits at the gate
+  before each document, and a sink's long work (the dataset writer's tables) calls
+  :func:`checkpoint` between short pieces (≲ 0.3 ms) to wait there too;
+* on a wall clock the engine also says when the next frame is due (:meth:`~SinkRunner.
+  expect_frame`): a sink does not start a piece within ``GATE_MARGIN_S`` of it, but waits
+  until that frame's voltages are written — the sinks work in the idle time between frames;
+* on the twin's virtual clock frames come as fast as the twin renders them, so there is no
+  idle time to use: the engine waits (:meth:`~SinkRunner.park`, at most ``PARK_WAIT_S``)
+  until every sink has reached the gate before it takes the frame in hand. The twin's time
+  stands still meanwhile, as a camera's frame interval would pass on the instrument.
+
+A sink never waits at the gate longer than ``GATE_MAX_WAIT_S`` at a time, so a gate left
+closed cannot stall it; a put that must wait for room (the twin's throttle) opens the gate.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -38,6 +50,83 @@ from ekstretch.engine.documents import NOT_SERIALISED
 
 #: the longest a sink waits at a closed control-path gate before going on anyway, s
 GATE_MAX_WAIT_S = 0.05
+#: on a wall clock, no sink starts a piece of work this close to the next frame's arrival, s
+GATE_MARGIN_S = 0.003
+#: on the twin's virtual clock, the longest the engine waits for the sinks to reach the gate, s
+PARK_WAIT_S = 0.02
+
+_tls = threading.local()
+
+
+class _Gate:
+    """The control-path gate (module docstring): open or closed, whether the engine is parking
+    (waiting for the sinks before it takes a frame in hand), the number of sink threads running
+    sink code (not parked at the gate or on an empty queue), the number of openings, and when
+    the next frame is due (``perf_counter`` s; inf: not known)."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self.is_open = True
+        self.parking = False
+        self.active = 0
+        self.openings = 0
+        self.next_due = math.inf
+        self._waiting: dict[int, int] = {}  # sink thread → the openings when it began to wait
+
+    def close(self) -> None:
+        self.is_open = False
+
+    def open(self) -> None:
+        with self._cv:
+            self.is_open = True
+            self.openings += 1
+            self._cv.notify_all()
+
+    def clear_to_run(self) -> bool:
+        return self.is_open and time.perf_counter() < self.next_due - GATE_MARGIN_S
+
+    def enter(self) -> None:
+        """A sink thread is about to run sink code: if the gate is closed or the next frame is
+        about to come, wait (bounded) for the next opening — or, if the loop closed the gate
+        again before this thread got to run, for the engine parking (it then waits for this
+        thread's piece of work before it takes the frame in hand). Checked and counted under
+        the lock, so :meth:`park` never misses a sink starting."""
+        with self._cv:
+            if not self.clear_to_run():
+                me, seen = threading.get_ident(), self.openings
+                self._waiting[me] = seen
+                self._cv.wait_for(lambda: self.openings != seen
+                                  and (self.is_open or self.parking), GATE_MAX_WAIT_S)
+                del self._waiting[me]
+            self.active += 1
+
+    def leave(self) -> None:
+        with self._cv:
+            self.active -= 1
+            if self.active == 0:
+                self._cv.notify_all()
+
+    def park(self, timeout_s: float) -> None:
+        """Wait until no sink runs sink code and none is owed its turn (waiting since before
+        the last opening: it runs its piece now, and this waits for it)."""
+        with self._cv:
+            self.parking = True
+            self._cv.notify_all()
+            self._cv.wait_for(lambda: self.active == 0 and all(
+                seen == self.openings for seen in self._waiting.values()), timeout_s)
+            self.parking = False
+
+
+def checkpoint() -> None:
+    """Wait while the run's loop is on (or about to start) a frame's control path (see the
+    module docstring).
+
+    Called between the pieces of a sink's long work; returns at once when the gate is open, or
+    when not called on a sink's thread."""
+    gate: _Gate | None = getattr(_tls, "gate", None)
+    if gate is not None and not gate.clear_to_run():
+        gate.leave()
+        gate.enter()
 
 
 @runtime_checkable
@@ -78,7 +167,7 @@ def _cost(doc: dict[str, Any]) -> int:
 
 class _Worker:
     def __init__(self, sink: Sink, max_docs: int, max_bytes: int,
-                 gate: threading.Event) -> None:
+                 gate: _Gate) -> None:
         self.sink = sink
         self.gate = gate
         self.critical = bool(getattr(sink, "critical", True))
@@ -97,7 +186,7 @@ class _Worker:
         with self.cv:
             full = len(self.q) >= self.max_docs or self.bytes + cost > self.max_bytes
             if full and self.critical and wait_s > 0:
-                self.gate.set()  # the sinks must run to make room
+                self.gate.open()  # the sinks must run to make room
                 deadline = time.monotonic() + wait_s
                 while full and (left := deadline - time.monotonic()) > 0:
                     self.cv.wait(left)
@@ -116,6 +205,7 @@ class _Worker:
         return True
 
     def _run(self) -> None:
+        _tls.gate = self.gate
         while True:
             with self.cv:
                 while not self.q:
@@ -123,12 +213,13 @@ class _Worker:
                 doc = self.q.popleft()
             if doc is None:
                 break
-            self.gate.wait(GATE_MAX_WAIT_S)  # not while the loop is on a frame's control path
+            self.gate.enter()  # not while the loop is on a frame's control path
             try:
                 self.sink(doc)
             except Exception as exc:  # noqa: BLE001 - reported, never raised into the loop
                 self.errors.append(f"{type(exc).__name__}: {exc}")
             finally:
+                self.gate.leave()
                 with self.cv:
                     self.bytes -= _cost(doc)
                     self.cv.notify_all()  # a put waiting for room
@@ -150,20 +241,30 @@ class SinkRunner:
 
     def __init__(self, sinks: Iterable[Sink], max_docs: int = 20000,
                  max_bytes: int = 512 * 2**20) -> None:
-        self._gate = threading.Event()
-        self._gate.set()
+        self._gate = _Gate()
         self._workers = [_Worker(s, int(getattr(s, "max_docs", max_docs)), max_bytes,
                                  self._gate) for s in sinks]
         self.behind: str | None = None
 
     def hold(self) -> None:
-        """Close the control-path gate: each sink finishes its current document, then waits
-        (see the module docstring). Called by the engine when a frame is in hand."""
-        self._gate.clear()
+        """Close the control-path gate: each sink finishes the piece of work it is in, then
+        waits (see the module docstring). Called by the engine when a frame is in hand."""
+        self._gate.close()
+
+    def park(self, timeout_s: float = PARK_WAIT_S) -> None:
+        """Wait (at most ``timeout_s``) until no sink is running sink code: all are waiting at
+        the gate or for documents (the engine, on the twin's virtual clock, after
+        :meth:`hold`)."""
+        self._gate.park(timeout_s)
 
     def release(self) -> None:
         """Open the gate again (the frame's voltages are written)."""
-        self._gate.set()
+        self._gate.open()
+
+    def expect_frame(self, t_perf_s: float) -> None:
+        """The next frame is due at ``time.perf_counter()`` = ``t_perf_s`` (a wall-clock run;
+        inf: not known): sinks start no work within ``GATE_MARGIN_S`` of it."""
+        self._gate.next_due = t_perf_s
 
     @property
     def names(self) -> list[str]:
@@ -204,7 +305,8 @@ class SinkRunner:
 
     def close(self, timeout_s: float | None = None) -> bool:
         """Let every sink drain its queue and close; True if all finished in time."""
-        self._gate.set()
+        self._gate.next_due = math.inf
+        self._gate.open()
         return all([w.finish(timeout_s) for w in self._workers])
 
 

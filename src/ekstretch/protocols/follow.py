@@ -70,14 +70,22 @@ class Follower:
         self.search_roi: Roi = search.centred_on(*self.stagnation_index_px)
 
     def warmup(self) -> None:
-        """Run search and tracking once on a blank frame (compiled kernels loaded before the
-        loop), then forget it."""
+        """Run search and tracking once on blank frames of the search and tracking ROI sizes
+        (compiled kernels loaded and the per-size work arrays allocated before the loop: a
+        first use on the control path costs 1 ms to seconds), then forget them."""
         import numpy as np
 
         img = np.zeros((64, 64), np.uint16)
         img[30:34, 20:44] = 500
         find_candidates(img, (32.0, 32.0), self.pixel_um, self.threshold)
         self.tracker.warmup(img.dtype)
+        for w, h in (self.search_roi.as_tuple()[2:], self.roi_policy.size_px):
+            blank = np.zeros((h, w), np.uint16)
+            find_candidates(blank, (w / 2.0, h / 2.0), self.pixel_um, self.threshold)
+        w, h = self.roi_policy.size_px
+        self.tracker.reset((0.0, 0.0))
+        self.tracker.update(np.zeros((h, w), np.uint16), (0, 0))
+        self.tracker.reset()
 
     def to_search(self) -> None:
         """Forget the object and show the search frame."""
