@@ -263,3 +263,56 @@ def test_a_damaged_chunk_is_not_compacted_away(tmp_path):
     notes: list[str] = []
     assert read_frames(root, notes)["frame"].tolist() == [*range(5), *range(10, 15)]
     assert "part-00002.parquet" in notes[0]
+
+
+def test_records_table_types_rows_as_pandas_from_records_does():
+    """The writer's tables are built a column at a time (with checkpoints for the control-path
+    gate); the result equals pandas' ``DataFrame.from_records`` → ``Table.from_pandas`` of the
+    same rows: missing keys, None, NaN, integers with gaps, strings, booleans, the contract
+    dtypes, column order of first appearance, and the units in the schema."""
+    import pyarrow as pa
+
+    from ekstretch.data.writer import (
+        MOLECULE_COLUMNS,
+        _coerce_frame,
+        _coerce_molecule,
+        records_table,
+        table_with_units,
+    )
+
+    rng = np.random.default_rng(7)
+    rows = []
+    for i in range(300):
+        r = {"t_s": 0.05 * i, "frame": i, "state": ["search", "stretch"][i % 2],
+             "found": bool(i % 3), "x_um": float(rng.normal()) if i % 5 else None,
+             "V1_V": np.float64(rng.normal())}
+        if i % 7 == 0:
+            r["perturbed_checks"] = i // 7  # a protocol column, only on some frames
+        if i % 11 == 0:
+            r["note"] = "x" * (i % 4)
+        if i == 13:
+            r["x_um"] = float("nan")
+        rows.append(r)
+
+    def reference(rows, coerce, first=()):
+        df = pd.DataFrame.from_records(rows)
+        cols = list(first) + [c for c in df.columns if c not in first]
+        df = df.reindex(columns=cols)
+        for c in df.columns:  # (an all-missing column as objects: pandas 4 won't fill a float)
+            df[c] = coerce(c, df[c].astype(object) if df[c].isna().all() else df[c])
+        return table_with_units(df)
+
+    got = records_table(rows, _coerce_frame)
+    want = reference(rows, _coerce_frame)
+    assert got.column_names == want.column_names
+    assert got.equals(want)  # values and types (schema metadata aside)
+    assert got.schema.metadata[b"units"] == want.schema.metadata[b"units"]
+    assert got.schema.field("frame").type == pa.int64()
+    assert got.column("x_um").null_count == want.column("x_um").null_count == 61
+    mols = [{"molecule_id": 3, "outcome": "stretched", "max_extension_um": 50.5},
+            {"molecule_id": 4, "flags": None, "extra_s": 1.5}]
+    got = records_table(mols, _coerce_molecule, first=tuple(MOLECULE_COLUMNS))
+    want = reference(mols, _coerce_molecule, first=tuple(MOLECULE_COLUMNS))
+    assert got.equals(want) and got.column_names[:len(MOLECULE_COLUMNS)] == list(MOLECULE_COLUMNS)
+    assert got.column("n_frames").to_pylist() == [-1, -1]
+    assert got.column("flags").to_pylist() == ["", ""]

@@ -7,6 +7,9 @@ import enum
 import json
 import os
 import signal
+import subprocess
+import sys
+import textwrap
 import threading
 import time
 
@@ -593,3 +596,31 @@ def test_on_a_wall_clock_sinks_work_between_frames():
     # a piece may only overlap a frame that came early (the camera's jitter): rare
     assert gated <= 3, gated
     assert ungated >= 100, ungated
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_kept_so_big_buffers_stop_faulting_pages():
+    """The kernel's own page-fault count: 20 cycles of allocating and touching sixteen 1-MiB
+    buffers (frame images, chunks) and freeing them fault their pages in again each cycle with
+    glibc's defaults (the freed heap is trimmed, returned to the kernel), and not at all once
+    the run's allocator setting is on."""
+    code = textwrap.dedent("""
+        import resource, numpy as np
+        from ekstretch.engine.engine import keep_freed_memory
+        def faults():
+            r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            for _ in range(20):
+                bufs = [np.ones(2**17) for _ in range(16)]  # 16 × 1 MiB, every page touched
+                del bufs
+            return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0
+        before = faults()
+        assert keep_freed_memory() and keep_freed_memory()  # set once, idempotent
+        faults()  # the heap grows once
+        print(before, faults())
+    """)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env)
+    before, after = map(int, out.stdout.split())
+    assert before > 19 * 16 * 200  # ≈ 256 pages per buffer, every cycle after the first
+    assert after < 100, (before, after)
