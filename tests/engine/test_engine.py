@@ -520,7 +520,7 @@ class _Intervals:
             self.items.append((t0, t1))
 
 
-def _gated_run(clock, work_s: float, pieces: int = 1):
+def _gated_run(clock, work_s: float, pieces: int = 1, timing: str = "asap"):
     """A run whose machine spends ~0.3 ms per frame and records its observe → decide
     interval, and a sink that busy-works ``work_s`` per document in ``pieces`` pieces with a
     checkpoint between them, recording each piece."""
@@ -553,11 +553,12 @@ def _gated_run(clock, work_s: float, pieces: int = 1):
     sink = CallableSink(work, name="work")
     runner = SinkRunner([sink])
     eng = RunEngine(FakeCamera(clock, frame_s=0.01), FakeOutput(clock), clock,
-                    EngineSettings(frame_s=0.01, processing_s=1e-4), CountingController(),
-                    runner)
+                    EngineSettings(frame_s=0.01, processing_s=1e-4, timing=timing),
+                    CountingController(), runner)
     res = eng.run(Timed(), max_frames=150)
+    t_end = time.perf_counter()
     assert runner.close(10.0)
-    return res, control.items, sink_work.items
+    return res, control.items, sink_work.items, t_end
 
 
 def _overlaps(control, work):
@@ -569,7 +570,7 @@ def test_on_virtual_time_no_sink_work_overlaps_a_control_path():
     frame in hand, and they wait there until its voltages are written — a sink doing 2 ms of
     work per document (in pieces, with checkpoints) never runs during a control path, and
     every document is still handled."""
-    res, control, work = _gated_run(VirtualClock(), 2e-3, pieces=4)
+    res, control, work, _ = _gated_run(VirtualClock(), 2e-3, pieces=4)
     assert res.stop_reason == "completed" and len(control) == 150
     assert len(work) >= 4 * 150  # every frame document (and the others) was handled
     assert _overlaps(control, work) == 0
@@ -582,20 +583,31 @@ def test_on_a_wall_clock_sinks_work_between_frames():
     the checkpoints the same work overlaps most control paths."""
     from ekstretch.engine import sinks
 
-    res, control, work = _gated_run(WallClock(), 12e-3, pieces=12)
+    res, control, work, t_end = _gated_run(WallClock(), 12e-3, pieces=12)
     assert res.stop_reason == "completed" and len(control) == 150
     gated = _overlaps(control, work)
     real_cp = sinks.checkpoint
     try:
         sinks.checkpoint = lambda: None  # the pieces no longer wait
         # (the test's sink imported checkpoint by name at call time: rebind before the run)
-        res2, control2, work2 = _gated_run(WallClock(), 12e-3, pieces=12)
+        res2, control2, work2, _ = _gated_run(WallClock(), 12e-3, pieces=12)
     finally:
         sinks.checkpoint = real_cp
     ungated = _overlaps(control2, work2)
-    # a piece may only overlap a frame that came early (the camera's jitter): rare
-    assert gated <= 3, gated
+    # a piece may only overlap a frame when it was preempted or the frame came early: rare
+    assert gated <= 15, gated
     assert ungated >= 100, ungated
+    assert sum(w[0] < t_end for w in work) > 300  # ≈ 6 of the 10 ms between frames were used
+
+
+def test_on_a_wall_clock_with_frame_timing_sinks_work_while_the_loop_sleeps():
+    """Frame timing (the voltages written one frame period after the exposure): the loop sleeps
+    ≈ 9 ms of each 10-ms frame before its write, with the gate open — the sinks work then, and
+    stop before the write and the next frame."""
+    res, control, work, t_end = _gated_run(WallClock(), 12e-3, pieces=12, timing="frame")
+    assert res.stop_reason == "completed" and len(control) == 150
+    assert _overlaps(control, work) <= 15
+    assert sum(w[0] < t_end for w in work) > 300
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")

@@ -426,7 +426,13 @@ class RunEngine:
                         self.clock.sleep_until(max(self.clock.now(), frame.t_available_s))
                         self.clock.advance(st.processing_s)  # type: ignore[attr-defined]
                     if st.timing == "frame":
-                        self.clock.sleep_until(frame.t_exposure_end_s + st.frame_s)
+                        t_due = frame.t_exposure_end_s + st.frame_s
+                        if not self.virtual:  # the sinks may work while the loop sleeps
+                            sinks.expect_frame(time.perf_counter() + t_due - self.clock.now())
+                            sinks.release()
+                        self.clock.sleep_until(t_due)
+                        if not self.virtual:
+                            sinks.hold()
                         w1 = time.perf_counter()
                     self.output.write(v1, v2)
                     w2 = time.perf_counter()

@@ -96,7 +96,7 @@ class _Gate:
                 me, seen = threading.get_ident(), self.openings
                 self._waiting[me] = seen
                 self._cv.wait_for(lambda: self.openings != seen
-                                  and (self.is_open or self.parking), GATE_MAX_WAIT_S)
+                                  and (self.parking or self.clear_to_run()), GATE_MAX_WAIT_S)
                 del self._waiting[me]
             self.active += 1
 
