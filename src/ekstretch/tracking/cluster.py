@@ -168,18 +168,23 @@ class ClusterWorkspace:
         # [3n, ...) bright neighbours of the pixel under test
         self.ibuf = np.empty(3 * n + neighborhood * neighborhood, dtype=np.int64)
         self.fbuf = np.empty(n, dtype=np.float64)  # squared distances of the start candidates
-        # generation stamps of the detection-image pixels computed in this call (the default
-        # tracker computes its smoothed image lazily, only where the clustering reads it)
-        self.det_stamp = np.zeros(n, dtype=np.int32)
+        # the default tracker's detection image, computed lazily where the clustering reads
+        # it (ekstretch.tracking.detect): bright / not-yet-queued bits, 32 columns a word,
+        # valid in one span of words per row; spans[r] = (generation, first, end word) of
+        # row r, then the same of the words valid in all the rows of a window centred on r
+        self.spans = np.zeros((ny, 6), dtype=np.int64)
         self.gen = 0
-        self._det: np.ndarray | None = None
+        self._bits: np.ndarray | None = None
         self._resid: np.ndarray | None = None
 
-    def det_image(self) -> np.ndarray:
-        """float32 ``shape`` array for the detection image (allocated on first use)."""
-        if self._det is None:
-            self._det = np.empty(self.shape, dtype=np.float32)
-        return self._det
+    def det_bits(self) -> np.ndarray:
+        """int64 ``(rows, 2, words)`` array for the detection image's bits (first use)."""
+        if self._bits is None:
+            if self.shape[1] >= 2**20:
+                raise ValueError(f"frames wider than 2**20 px are not supported: {self.shape}")
+            self._bits = np.zeros((self.shape[0], 2, (self.shape[1] + 31) // 32 + 1),
+                                  dtype=np.int64)
+        return self._bits
 
     def resid_image(self) -> np.ndarray:
         """float32 ``shape`` array for the background-subtracted frame (first use)."""
@@ -192,7 +197,7 @@ class ClusterWorkspace:
         self.gen += 1
         if self.gen >= self._GEN_LIMIT:
             self.stamp.fill(0)
-            self.det_stamp.fill(0)
+            self.spans.fill(0)
             self.gen = 1
         return self.gen
 

@@ -543,17 +543,18 @@ _EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), r
 
 @njit(cache=True)
 def _track_local(
-    frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
-    border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,
-    max_tries, max_r2, stamp, gen, ibuf, fbuf, dst, res, extra,
+    frame, resid, bits, spans, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1,
+    c0, c1, gap, width, border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x,
+    half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
 ):  # pragma: no cover - numba
     """Local background + detection image + threshold + cluster + moments, one dispatch.
 
     With a sloped background plane the clustering reads the 3×3 binomial smoothing of the
     residual ``float32(frame − plane)``, NaN where the residual is ``<= 0`` (prefilter), each
-    value computed where it is first read (:mod:`ekstretch.tracking.detect`; ``det``, float32,
-    receives them and ``dst`` their stamps), and ``resid`` (float32) receives the residuals of
-    the cluster's pixels, on which the moments are taken with background 0; without the
+    value computed where it is first read (:mod:`ekstretch.tracking.detect`: ``bits``
+    receives whether each is bright, in the row spans ``spans`` of generation ``gen``), and
+    ``resid`` (float32) receives the residuals of the cluster's pixels, on which the moments
+    are taken with background 0; without the
     prefilter ``resid`` receives the whole residual image and the clustering reads it. With a
     constant background ``b0`` (no slope, a given threshold or background) the same is done on
     the frame itself against ``threshold + b0``.
@@ -590,18 +591,18 @@ def _track_local(
         # a constant background: work on the frame itself (no residual image)
         thr_abs = thr + b0
         if prefilter:  # the detection image, computed where the clustering reads it
-            n, _, _ = _grow_det(frame, det, dst, False, b0, 0.0, 0.0, 0.0, 0.0, b0, thr_abs,
-                                start_y, start_x, half, min_density, max_tries, max_r2, stamp,
-                                gen, ibuf, fbuf)
+            n, _, _ = _grow_det(frame, bits, spans, False, b0, 0.0, 0.0, 0.0, 0.0,
+                                b0, thr_abs, start_y, start_x, half, min_density, max_tries,
+                                max_r2, gen, ibuf, fbuf)
         else:
             n, _, _ = _grow(frame, thr_abs, start_y, start_x, half, min_density, max_tries,
                             max_r2, stamp, gen, ibuf, fbuf)
         _measure(frame, idx, n, b0, res)
     else:
         if prefilter:  # the residuals' detection image, where the clustering reads it
-            n, _, _ = _grow_det(frame, det, dst, True, b0, sx, sy, rc, cc, 0.0, thr, start_y,
-                                start_x, half, min_density, max_tries, max_r2, stamp, gen,
-                                ibuf, fbuf)
+            n, _, _ = _grow_det(frame, bits, spans, True, b0, sx, sy, rc, cc, 0.0,
+                                thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                                gen, ibuf, fbuf)
             _fill_residuals(frame, resid, idx, n, b0, sx, sy, rc, cc)
         else:
             for r in range(ny):
@@ -738,10 +739,10 @@ def run_local(
     ws.reserve(2 * half + 1)
     buf = _local_buffers_for_thread()
     _track_local(
-        frame, ws.resid_image(), ws.det_image(), prefilter, thr_in, k_sigma, bg_in,
-        has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
+        frame, ws.resid_image(), ws.det_bits(), ws.spans, prefilter, thr_in,
+        k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
         buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, min_density,
-        max_tries, max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, ws.det_stamp,
+        max_tries, max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf,
         buf.res, buf.extra,
     )  # fmt: skip
     thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()
