@@ -102,7 +102,8 @@ def find_candidates(
         raise ValueError(f"background must be finite (ADU), got {background!r}")
 
     count, total, sw, swx, swy, sx, sy, box = _label_regions(
-        frame, float(thr), float(bg), connectivity == 2, int(min_pixels), *_workspace(frame.size)
+        frame, float(thr), float(bg), connectivity == 2, int(min_pixels),
+        frame.dtype.kind in "iu", *_workspace(frame.size)
     )
     out: list[Candidate] = []
     for k in range(count.shape[0]):
@@ -132,9 +133,34 @@ def find_candidates(
     return out
 
 
+#: columns of the blocks a bright row is scanned in (a block without a bright pixel is skipped)
+_BLOCK_PX = 16
+
+
+@njit(cache=True, inline="always")
+def _any_above(frame, r, c0, c1, thr, integer):  # pragma: no cover - numba
+    """Whether a pixel of ``frame[r, c0:c1]`` may be bright (``> thr``): the maximum in the
+    frame's own dtype for an integer frame, else the count of pixels ``> thr``."""
+    if integer:
+        top = frame[r, c0]
+        if c1 - c0 == _BLOCK_PX:  # a constant trip count: one vector operation
+            for c in range(c0 + 1, c0 + _BLOCK_PX):
+                v = frame[r, c]
+                top = v if v > top else top
+        else:
+            for c in range(c0 + 1, c1):
+                v = frame[r, c]
+                top = v if v > top else top
+        return np.float64(top) > thr
+    hits = 0
+    for c in range(c0, c1):
+        hits += frame[r, c] > thr
+    return hits > 0
+
+
 @njit(cache=True)
 def _label_regions(  # pragma: no cover - numba
-    frame, thr, bg, diagonal, min_pixels, seen, stack, pix, region
+    frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region
 ):
     """Bright regions (value > thr, finite) of ``frame`` with at least ``min_pixels`` pixels,
     in raster order of their first pixel: pixel count, Σ(v − bg), and with w = max(v − bg, 0)
@@ -142,7 +168,8 @@ def _label_regions(  # pragma: no cover - numba
     half-open ranges. Sums run over each region's pixels in raster order (as
     ``np.bincount`` over ``ndimage.label`` output does), so they are bit-identical.
 
-    Workspace (at least frame.size entries each, see :func:`_workspace`): ``seen`` (uint8,
+    ``integer``: the frame has an integer dtype (then each row's maximum is taken in that
+    dtype). Workspace (at least frame.size entries each, see :func:`_workspace`): ``seen`` (uint8,
     all zero on entry and on return), ``stack``, ``pix`` (flat index of every bright pixel)
     and ``region`` (its region), int64."""
     ny, nx = frame.shape
@@ -150,47 +177,47 @@ def _label_regions(  # pragma: no cover - numba
     m = 0
     n = 0
     for r in range(ny):
-        # most rows hold no bright pixel: their maximum (a loop the compiler vectorises)
-        # rules them out before the per-pixel test (a NaN pixel never raises it)
-        top_v = -np.inf
-        for c in range(nx):
-            v = np.float64(frame[r, c])
-            top_v = v if v > top_v else top_v
-        if not top_v > thr:
+        # most rows hold no bright pixel, and most 16-px blocks of the others none: a pass
+        # the compiler vectorises (_any_above) rules them out before the per-pixel test
+        if not _any_above(frame, r, 0, nx, thr, integer):
             continue
-        for c in range(nx):
-            v = np.float64(frame[r, c])
-            if not (math.isfinite(v) and v > thr) or seen[r, c]:
+        for c0 in range(0, nx, _BLOCK_PX):
+            c1 = min(c0 + _BLOCK_PX, nx)
+            if not _any_above(frame, r, c0, c1, thr, integer):
                 continue
-            # a new region: flood-fill it (all its pixels come later in raster order)
-            n += 1
-            seen[r, c] = 1
-            stack[0] = r * nx + c
-            top = 1
-            while top > 0:
-                top -= 1
-                q = stack[top]
-                pix[m] = q
-                region[m] = n - 1
-                m += 1
-                qr = q // nx
-                qc = q - qr * nx
-                for dr in range(-1, 2):
-                    rr = qr + dr
-                    if rr < 0 or rr >= ny:
-                        continue
-                    for dc in range(-1, 2):
-                        if (dr == 0 and dc == 0) or (not diagonal and dr != 0 and dc != 0):
+            for c in range(c0, c1):
+                v = np.float64(frame[r, c])
+                if not (math.isfinite(v) and v > thr) or seen[r, c]:
+                    continue
+                # a new region: flood-fill it (all its pixels come later in raster order)
+                n += 1
+                seen[r, c] = 1
+                stack[0] = r * nx + c
+                top = 1
+                while top > 0:
+                    top -= 1
+                    q = stack[top]
+                    pix[m] = q
+                    region[m] = n - 1
+                    m += 1
+                    qr = q // nx
+                    qc = q - qr * nx
+                    for dr in range(-1, 2):
+                        rr = qr + dr
+                        if rr < 0 or rr >= ny:
                             continue
-                        cc = qc + dc
-                        if cc < 0 or cc >= nx or seen[rr, cc]:
-                            continue
-                        w = np.float64(frame[rr, cc])
-                        if not (math.isfinite(w) and w > thr):
-                            continue
-                        seen[rr, cc] = 1
-                        stack[top] = rr * nx + cc
-                        top += 1
+                        for dc in range(-1, 2):
+                            if (dr == 0 and dc == 0) or (not diagonal and dr != 0 and dc != 0):
+                                continue
+                            cc = qc + dc
+                            if cc < 0 or cc >= nx or seen[rr, cc]:
+                                continue
+                            w = np.float64(frame[rr, cc])
+                            if not (math.isfinite(w) and w > thr):
+                                continue
+                            seen[rr, cc] = 1
+                            stack[top] = rr * nx + cc
+                            top += 1
     for i in range(m):  # leave the workspace clean
         q = pix[i]
         seen[q // nx, q % nx] = 0
