@@ -35,9 +35,11 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 __all__ = [
     "DEFAULT_MAX_START_TRIES",
@@ -238,6 +240,26 @@ def workspace_for(shape: tuple[int, int]) -> ClusterWorkspace:
 # --------------------------------------------------------------------------------------------
 # numba kernels
 # --------------------------------------------------------------------------------------------
+
+
+def _ctpop(typingctx, x):  # pragma: no cover - numba
+    def codegen(context, builder, sig, args):
+        return builder.ctpop(args[0])
+
+    return x(x), codegen
+
+
+def _cttz(typingctx, x):  # pragma: no cover - numba
+    def codegen(context, builder, sig, args):
+        return builder.cttz(args[0], context.get_constant(types.boolean, True))
+
+    return x(x), codegen
+
+
+#: number of set bits of an integer (LLVM ``ctpop``)
+_popcount: Callable[[int], int] = intrinsic(_ctpop)  # type: ignore[assignment]
+#: index of the lowest set bit of a non-zero integer (LLVM ``cttz``)
+_lowest_bit: Callable[[int], int] = intrinsic(_cttz)  # type: ignore[assignment]
 
 
 @njit(cache=True, inline="always")

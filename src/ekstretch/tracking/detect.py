@@ -24,38 +24,15 @@ float32 at the same points.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
-from ekstretch.tracking.cluster import _bright
+from ekstretch.tracking.cluster import _bright, _lowest_bit, _popcount
 
 __all__: list[str] = []
 
 #: columns per word of the bit rows (int64 words holding 32 bits: shifts stay non-negative)
 WORD_BITS = 32
-
-
-def _ctpop(typingctx, x):  # pragma: no cover - numba
-    def codegen(context, builder, sig, args):
-        return builder.ctpop(args[0])
-
-    return x(x), codegen
-
-
-def _cttz(typingctx, x):  # pragma: no cover - numba
-    def codegen(context, builder, sig, args):
-        return builder.cttz(args[0], context.get_constant(types.boolean, True))
-
-    return x(x), codegen
-
-
-#: number of set bits of an integer (LLVM ``ctpop``)
-_popcount: Callable[[int], int] = intrinsic(_ctpop)  # type: ignore[assignment]
-#: index of the lowest set bit of a non-zero integer (LLVM ``cttz``)
-_lowest_bit: Callable[[int], int] = intrinsic(_cttz)  # type: ignore[assignment]
 
 
 @njit(cache=True, inline="always")

@@ -25,8 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ekstretch.tracking.cluster import check_frame, check_start
-from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, estimate_background, resolve_threshold
+from ekstretch.tracking.cluster import _lowest_bit, check_frame, check_start
+from ekstretch.tracking.threshold import (
+    DEFAULT_K_SIGMA,
+    resolve_threshold,
+    threshold_and_background,
+)
 
 __all__ = ["Candidate", "best_candidate", "find_candidates"]
 
@@ -96,8 +100,10 @@ def find_candidates(
         raise ValueError(f"exclude_band_um must be >= 0 (µm) or None, got {exclude_band_um!r}")
     if connectivity not in (1, 2):
         raise ValueError(f"connectivity must be 1 or 2, got {connectivity!r}")
-    thr = resolve_threshold(frame, threshold, k_sigma)
-    bg = estimate_background(frame, thr) if background is None else float(background)
+    if background is None:
+        thr, bg = threshold_and_background(frame, threshold, k_sigma)
+    else:
+        thr, bg = resolve_threshold(frame, threshold, k_sigma), float(background)
     if not math.isfinite(bg):
         raise ValueError(f"background must be finite (ADU), got {background!r}")
 
@@ -133,34 +139,26 @@ def find_candidates(
     return out
 
 
-#: columns of the blocks a bright row is scanned in (a block without a bright pixel is skipped)
-_BLOCK_PX = 16
-
-
 @njit(cache=True, inline="always")
-def _any_above(frame, r, c0, c1, thr, integer):  # pragma: no cover - numba
-    """Whether a pixel of ``frame[r, c0:c1]`` may be bright (``> thr``): the maximum in the
-    frame's own dtype for an integer frame, else the count of pixels ``> thr``."""
+def _any_above(frame, r, thr, integer):  # pragma: no cover - numba
+    """Whether a pixel of row ``r`` may be bright (``> thr``): its maximum in the frame's
+    own dtype for an integer frame, else its count of pixels ``> thr`` (NaN never counts;
+    ±inf may, the per-pixel test then rejects it). Both are loops the compiler vectorises."""
     if integer:
-        top = frame[r, c0]
-        if c1 - c0 == _BLOCK_PX:  # a constant trip count: one vector operation
-            for c in range(c0 + 1, c0 + _BLOCK_PX):
-                v = frame[r, c]
-                top = v if v > top else top
-        else:
-            for c in range(c0 + 1, c1):
-                v = frame[r, c]
-                top = v if v > top else top
+        top = frame[r, 0]
+        for c in range(1, frame.shape[1]):
+            v = frame[r, c]
+            top = v if v > top else top
         return np.float64(top) > thr
     hits = 0
-    for c in range(c0, c1):
+    for c in range(frame.shape[1]):
         hits += frame[r, c] > thr
     return hits > 0
 
 
 @njit(cache=True)
 def _label_regions(  # pragma: no cover - numba
-    frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region
+    frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region, flag_words, flags
 ):
     """Bright regions (value > thr, finite) of ``frame`` with at least ``min_pixels`` pixels,
     in raster order of their first pixel: pixel count, Σ(v − bg), and with w = max(v − bg, 0)
@@ -169,25 +167,32 @@ def _label_regions(  # pragma: no cover - numba
     ``np.bincount`` over ``ndimage.label`` output does), so they are bit-identical.
 
     ``integer``: the frame has an integer dtype (then each row's maximum is taken in that
-    dtype). Workspace (at least frame.size entries each, see :func:`_workspace`): ``seen`` (uint8,
-    all zero on entry and on return), ``stack``, ``pix`` (flat index of every bright pixel)
-    and ``region`` (its region), int64."""
+    dtype). Workspace (see :func:`_workspace`): ``seen`` (uint8, all zero on entry and on
+    return), ``stack``, ``pix`` (flat index of every bright pixel) and ``region`` (its
+    region), int64, at least frame.size entries each; ``flag_words`` (int64, at least
+    ``ncols / 8 + 1``) and ``flags``, its uint8 view."""
     ny, nx = frame.shape
     seen = seen[: ny * nx].reshape((ny, nx))
+    nwords = (nx + 7) // 8
     m = 0
     n = 0
     for r in range(ny):
-        # most rows hold no bright pixel, and most 16-px blocks of the others none: a pass
-        # the compiler vectorises (_any_above) rules them out before the per-pixel test
-        if not _any_above(frame, r, 0, nx, thr, integer):
+        # most rows hold no bright pixel: one pass rules them out
+        if not _any_above(frame, r, thr, integer):
             continue
-        for c0 in range(0, nx, _BLOCK_PX):
-            c1 = min(c0 + _BLOCK_PX, nx)
-            if not _any_above(frame, r, c0, c1, thr, integer):
-                continue
-            for c in range(c0, c1):
+        # the row's pixels > thr as bytes (vectorised), found eight at a time through the
+        # int64 view of the same buffer
+        for c in range(nx):
+            flags[c] = frame[r, c] > thr
+        for c in range(nx, nwords * 8):
+            flags[c] = 0
+        for i in range(nwords):
+            word = flag_words[i]
+            while word != 0:
+                c = 8 * i + (_lowest_bit(word) >> 3)
+                word &= word - 1
                 v = np.float64(frame[r, c])
-                if not (math.isfinite(v) and v > thr) or seen[r, c]:
+                if not math.isfinite(v) or seen[r, c]:
                     continue
                 # a new region: flood-fill it (all its pixels come later in raster order)
                 n += 1
@@ -261,13 +266,15 @@ def _label_regions(  # pragma: no cover - numba
 _local = threading.local()
 
 
-def _workspace(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _workspace(size: int) -> tuple[np.ndarray, ...]:
     """Per-thread scratch arrays of :func:`_label_regions` for frames of up to ``size`` px
     (kept between calls: allocating and zeroing them cost more than the labelling)."""
     ws = getattr(_local, "ws", None)
     if ws is None or ws[0].shape[0] < size:
+        words = np.zeros(size // 8 + 2, dtype=np.int64)
         ws = (np.zeros(size, dtype=np.uint8), np.empty(size, dtype=np.int64),
-              np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64))
+              np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64), words,
+              words.view(np.uint8))
         _local.ws = ws
     return ws
 

@@ -19,6 +19,7 @@ equals the median, so a constant frame has no bright pixel (brightness is ``valu
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ __all__ = [
     "background_stats",
     "estimate_background",
     "resolve_threshold",
+    "threshold_and_background",
 ]
 
 DEFAULT_K_SIGMA = 5.0
@@ -100,7 +102,12 @@ def _background_below(frame, threshold, max_samples, buf):  # pragma: no cover -
     Falls back to the median of all samples when every sample is bright, and to 0.0 when no
     sample is finite.
     """
-    n = _sample_grid(frame, max_samples, buf)
+    return _median_below(buf, _sample_grid(frame, max_samples, buf), threshold)
+
+
+@njit(cache=True)
+def _median_below(buf, n, threshold):  # pragma: no cover - numba
+    """:func:`_background_below` of the samples ``buf[:n]`` (reorders them)."""
     if n == 0:
         return 0.0
     m = 0
@@ -111,6 +118,16 @@ def _background_below(frame, threshold, max_samples, buf):  # pragma: no cover -
     if m == 0:
         return np.median(buf[:n])
     return np.median(buf[:m])
+
+
+@njit(cache=True)
+def _levels(frame, threshold, auto, k_sigma, max_samples, buf):  # pragma: no cover - numba
+    """(threshold, background) from one sample of the frame: :func:`auto_threshold` (when
+    ``auto``, else ``threshold``) and :func:`estimate_background` at it, the same values."""
+    med, sigma, n = _median_sigma(frame, max_samples, buf)  # leaves the samples in buf
+    if auto:
+        threshold = np.inf if n == 0 else med + k_sigma * sigma
+    return threshold, _median_below(buf, n, threshold)
 
 
 def _buffer(max_samples: int) -> np.ndarray:
@@ -166,6 +183,41 @@ def resolve_threshold(
     if math.isnan(threshold):
         raise ValueError("threshold must be a number (ADU), got NaN")
     return threshold
+
+
+def threshold_and_background(
+    frame: np.ndarray,
+    threshold: float | None,
+    k_sigma: float = DEFAULT_K_SIGMA,
+    max_samples: int = DEFAULT_MAX_SAMPLES,
+) -> tuple[float, float]:
+    """:func:`resolve_threshold` and :func:`estimate_background` at it, in one pass over one
+    sample of the frame (the same values; ``frame`` must have passed ``check_frame``).
+
+    Raises:
+        ValueError: as :func:`resolve_threshold`.
+    """
+    if threshold is None:
+        if not math.isfinite(k_sigma) or k_sigma < 0:
+            raise ValueError(f"k_sigma must be a finite number >= 0, got {k_sigma!r}")
+        thr, auto = 0.0, True
+    else:
+        thr, auto = float(threshold), False
+        if math.isnan(thr):
+            raise ValueError("threshold must be a number (ADU), got NaN")
+    thr, bg = _levels(frame, thr, auto, float(k_sigma), max_samples, _sample_buffer(max_samples))
+    return float(thr), float(bg)
+
+
+_tls = threading.local()
+
+
+def _sample_buffer(max_samples: int) -> np.ndarray:
+    """:func:`_buffer`, kept per thread between calls (the search's hot path)."""
+    buf: np.ndarray | None = getattr(_tls, "samples", None)
+    if buf is None or buf.shape[0] != max_samples:
+        buf = _tls.samples = _buffer(max_samples)
+    return buf
 
 
 def estimate_background(
