@@ -33,6 +33,8 @@ __all__: list[str] = []
 
 #: columns per word of the bit rows (int64 words holding 32 bits: shifts stay non-negative)
 WORD_BITS = 32
+#: words computed beyond a flood window that reaches past its rows' computed spans
+SPAN_PAD_WORDS = 1
 
 
 @njit(cache=True, inline="always")
@@ -51,36 +53,61 @@ def _fill_words(frame, bits, r, j0, j1, sloped, b0, sx, sy, rc, cc, bg, thr,
     """Words ``j0 … j1 - 1`` of row ``r``: the bright bits of the detection image (the 3×3
     binomial smoothing, edges replicated, rounded to float32; bright if ``> thr`` and finite
     and the (residual) pixel is above ``bg``; 0 past the last column), all unqueued.
-    ``scratch``: float64, at least 4·(ncols + 2)."""
+    ``scratch``: float64, at least 3·(WORD_BITS + 2)."""
     ny, nx = frame.shape
-    a = j0 * WORD_BITS
-    m = min(j1 * WORD_BITS, nx) - a
     ru = r - 1 if r > 0 else 0
     rd = r + 1 if r < ny - 1 else ny - 1
-    # scratch = [the three rows' source values over columns a - 1 … a + m (edges
-    # replicated) | the bright flags]
+    for j in range(j0, j1):
+        a = j * WORD_BITS
+        if a >= 1 and a + WORD_BITS < nx:
+            # a word away from the left and right edges: no clamping, a constant trip count
+            # (the compiler vectorises it)
+            w = np.int64(0)
+            for k in range(WORD_BITS):
+                c = a + k
+                t = ((_src(frame, ru, c - 1, sloped, b0, sx, sy, rc, cc)
+                      + 2.0 * _src(frame, ru, c, sloped, b0, sx, sy, rc, cc)
+                      + _src(frame, ru, c + 1, sloped, b0, sx, sy, rc, cc)) * 0.25
+                     + 2.0 * ((_src(frame, r, c - 1, sloped, b0, sx, sy, rc, cc)
+                               + 2.0 * _src(frame, r, c, sloped, b0, sx, sy, rc, cc)
+                               + _src(frame, r, c + 1, sloped, b0, sx, sy, rc, cc)) * 0.25)
+                     + (_src(frame, rd, c - 1, sloped, b0, sx, sy, rc, cc)
+                        + 2.0 * _src(frame, rd, c, sloped, b0, sx, sy, rc, cc)
+                        + _src(frame, rd, c + 1, sloped, b0, sx, sy, rc, cc)) * 0.25)
+                v = np.float32(t * 0.25)
+                hit = (_src(frame, r, c, sloped, b0, sx, sy, rc, cc) > bg) & _bright(v, thr)
+                w |= np.int64(hit) << k
+            bits[r, 0, j] = w
+            bits[r, 1, j] = w
+            continue
+        _fill_edge_word(frame, bits, r, ru, rd, a, min(WORD_BITS, nx - a), sloped, b0, sx, sy,
+                        rc, cc, bg, thr, scratch)
+
+
+@njit(cache=True)
+def _fill_edge_word(frame, bits, r, ru, rd, a, m, sloped, b0, sx, sy, rc, cc, bg, thr,
+                    scratch):  # pragma: no cover - numba
+    """:func:`_fill_words` of the word of columns ``a … a + m - 1`` at a frame edge."""
+    nx = frame.shape[1]
+    # scratch = the three rows' source values over columns a - 1 … a + m (edges replicated)
     o_m = m + 2
     o_d = 2 * (m + 2)
-    o_h = 3 * (m + 2)
     for i in range(m + 2):
         c = min(max(a - 1 + i, 0), nx - 1)
         scratch[i] = _src(frame, ru, c, sloped, b0, sx, sy, rc, cc)
         scratch[o_m + i] = _src(frame, r, c, sloped, b0, sx, sy, rc, cc)
         scratch[o_d + i] = _src(frame, rd, c, sloped, b0, sx, sy, rc, cc)
+    w = np.int64(0)
     for i in range(m):
         t = ((scratch[i] + 2.0 * scratch[i + 1] + scratch[i + 2]) * 0.25
              + 2.0 * ((scratch[o_m + i] + 2.0 * scratch[o_m + i + 1] + scratch[o_m + i + 2])
                       * 0.25)
              + (scratch[o_d + i] + 2.0 * scratch[o_d + i + 1] + scratch[o_d + i + 2]) * 0.25)
         v = np.float32(t * 0.25)
-        scratch[o_h + i] = 1.0 if (scratch[o_m + i + 1] > bg) & _bright(v, thr) else 0.0
-    for j in range(j0, j1):
-        w = np.int64(0)
-        base = o_h + j * WORD_BITS - a
-        for k in range(min(WORD_BITS, a + m - j * WORD_BITS)):
-            w |= np.int64(scratch[base + k]) << k
-        bits[r, 0, j] = w
-        bits[r, 1, j] = w
+        hit = (scratch[o_m + i + 1] > bg) & _bright(v, thr)
+        w |= np.int64(hit) << i
+    bits[r, 0, a // WORD_BITS] = w
+    bits[r, 1, a // WORD_BITS] = w
 
 
 @njit(cache=True)
@@ -126,8 +153,9 @@ def _prepare_window(frame, bits, spans, gen, r, rlo, rhi, clo, chi, sloped, b0, 
     """Make the words of columns ``clo … chi`` of rows ``rlo … rhi`` valid, and record in
     ``spans[r, 3:6]`` the words valid in all those rows (the flood's test for a pixel of row
     ``r``: one comparison instead of one per row of its window)."""
-    jlo = clo // WORD_BITS
-    jhi = chi // WORD_BITS + 1
+    # one word more on either side than the window needs: fewer misses for a few more words
+    jlo = max(clo // WORD_BITS - SPAN_PAD_WORDS, 0)
+    jhi = min(chi // WORD_BITS + 1 + SPAN_PAD_WORDS, (frame.shape[1] - 1) // WORD_BITS + 1)
     lo = 0
     hi = bits.shape[2]
     for rr in range(rlo, rhi + 1):
@@ -258,7 +286,7 @@ def _grow_det(frame, bits, spans, sloped, b0, sx, sy, rc, cc, bg, thr, start_y, 
     out = ibuf[n : 2 * n]
     pend = ibuf[2 * n : 3 * n]
     pend_d2 = fbuf
-    scratch = np.empty(4 * (nx + WORD_BITS + 2))
+    scratch = np.empty(3 * (WORD_BITS + 2))
     r0 = min(max(int(round(start_y)), 0), ny - 1)
     c0 = min(max(int(round(start_x)), 0), nx - 1)
     rmax = max(max(r0, ny - 1 - r0), max(c0, nx - 1 - c0))

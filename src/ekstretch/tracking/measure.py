@@ -147,16 +147,30 @@ class Measurement:
         )
 
 
+@njit(cache=True, inline="always")
+def _row_of(p, nx, inv_nx):  # pragma: no cover - numba
+    """``p // nx`` for a flat index ``p >= 0`` by a multiplication (exact: corrected by one
+    where the rounded product falls on the wrong side of a row boundary)."""
+    r = int(p * inv_nx)
+    if r * nx > p:
+        r -= 1
+    elif (r + 1) * nx <= p:
+        r += 1
+    return r
+
+
 @njit(cache=True)
 def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     """Moments of the cluster pixels ``idx[:n]`` (flat indices) into ``res``."""
     nx = frame.shape[1]
+    inv_nx = 1.0 / nx
     res[:] = np.nan
     res[_N] = n
     res[_BG] = bg
     res[_INT] = 0.0
     if n == 0:
         return
+    prof = np.zeros(nx)  # the x profile (see _half_level_ends), by frame column
     # shift coordinates to the first pixel to keep the moment sums well conditioned
     p0 = idx[0]
     ry = p0 // nx
@@ -176,11 +190,12 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     cmax = rx
     for i in range(n):
         p = idx[i]
-        r = p // nx
+        r = _row_of(p, nx, inv_nx)
         c = p - r * nx
         v = float(frame[r, c]) - bg
         total += v
         w = v if v > 0.0 else 0.0
+        prof[c] += w
         x = float(c - rx)
         y = float(r - ry)
         sw += w
@@ -230,7 +245,7 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     qmax = -np.inf
     for i in range(n):
         p = idx[i]
-        r = p // nx
+        r = _row_of(p, nx, inv_nx)
         c = p - r * nx
         dx = (c - rx) - mx
         dy = (r - ry) - my
@@ -254,28 +269,20 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     res[_LMIN] = qmax - qmin + 1.0
     res[_SMAJ] = math.sqrt(max(tr + disc, 0.0))
     res[_SMIN] = math.sqrt(max(tr - disc, 0.0))
-    _half_level_ends(frame, idx, n, bg, cmin, cmax, res)
+    _half_level_ends(prof[cmin : cmax + 1], res)
 
 
 @njit(cache=True)
-def _half_level_ends(frame, idx, n, bg, cmin, cmax, res):  # pragma: no cover - numba
+def _half_level_ends(prof, res):  # pragma: no cover - numba
     """Sub-pixel x of the cluster's two ends: where its x profile (background-subtracted
     intensity summed over the cluster's rows) falls to half of the level at that end.
 
     For a uniformly dyed line blurred by the PSF the half level sits exactly at the end, so
     the extension is not inflated by the PSF tails above threshold; a crossing outside the
-    cluster falls back to the cluster's pixel edge.
+    cluster falls back to the cluster's pixel edge. ``prof``: the profile over the cluster's
+    columns (summed by :func:`_measure`, in the cluster's pixel order).
     """
-    nx = frame.shape[1]
-    m = int(cmax - cmin) + 1
-    prof = np.zeros(m)
-    for k in range(n):
-        p = idx[k]
-        r = p // nx
-        c = p - r * nx
-        v = frame[r, c] - bg
-        if v > 0.0:
-            prof[c - int(cmin)] += v
+    m = prof.shape[0]
     w = min(END_WINDOW_PX, m)
     lev = 0.0
     for i in range(w):
