@@ -434,11 +434,11 @@ def _clipped_std(x, n, clip):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
+def _fit_plane(raw, aux, n, sigma, med, plane):  # pragma: no cover - numba
     """Robust plane ``b0 + sx·(c − cc) + sy·(r − rc)`` through the raw samples into
     ``plane = [b0, sx, sy, rc, cc]``: least squares over the samples within 4 sigma of the
-    current model, twice, starting from their median; a constant (the median) when the
-    samples do not span two dimensions."""
+    current model, twice, starting from their median ``med``; a constant (the median) when
+    the samples do not span two dimensions."""
     rc = 0.0
     cc = 0.0
     for i in range(n):
@@ -446,7 +446,7 @@ def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
         cc += aux[i, 1]
     rc /= n
     cc /= n
-    plane[0] = np.median(raw[:n].copy())
+    plane[0] = med
     plane[1] = 0.0
     plane[2] = 0.0
     plane[3] = rc
@@ -535,10 +535,11 @@ def _local_stats(
     sigma_raw = _clipped_std(aux[:, 2], n, 5.0) / math.sqrt(2.0)
     if not math.isfinite(sigma_raw):  # a single pixel
         sigma_raw = 0.0
-    _fit_plane(raw_buf, aux, n, sigma_raw, plane)
+    med_raw = np.median(raw_buf[:n])  # (np.median works on a copy)
+    _fit_plane(raw_buf, aux, n, sigma_raw, med_raw, plane)
     # keep the slopes only if they explain the region clearly better than a constant (a ramp,
     # not a neighbour's glow on one side), and take the level robustly (median residual)
-    flat = raw_buf[:n] - np.median(raw_buf[:n].copy())
+    flat = raw_buf[:n] - med_raw
     tilt = np.empty(n)
     for i in range(n):
         tilt[i] = raw_buf[i] - (plane[0] + plane[1] * (aux[i, 1] - plane[4])
@@ -548,7 +549,7 @@ def _local_stats(
     if s_tilt < PLANE_GAIN * s_flat:
         plane[0] += med_tilt
     else:
-        plane[0] = np.median(raw_buf[:n].copy())
+        plane[0] = med_raw
         plane[1] = 0.0
         plane[2] = 0.0
     resid = np.empty(n)
