@@ -147,16 +147,30 @@ class Measurement:
         )
 
 
+@njit(cache=True, inline="always")
+def _row_of(p, nx, inv_nx):  # pragma: no cover - numba
+    """``p // nx`` for a flat index ``p >= 0`` by a multiplication (exact: corrected by one
+    where the rounded product falls on the wrong side of a row boundary)."""
+    r = int(p * inv_nx)
+    if r * nx > p:
+        r -= 1
+    elif (r + 1) * nx <= p:
+        r += 1
+    return r
+
+
 @njit(cache=True)
 def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     """Moments of the cluster pixels ``idx[:n]`` (flat indices) into ``res``."""
     nx = frame.shape[1]
+    inv_nx = 1.0 / nx
     res[:] = np.nan
     res[_N] = n
     res[_BG] = bg
     res[_INT] = 0.0
     if n == 0:
         return
+    prof = np.zeros(nx)  # the x profile (see _half_level_ends), by frame column
     # shift coordinates to the first pixel to keep the moment sums well conditioned
     p0 = idx[0]
     ry = p0 // nx
@@ -176,11 +190,12 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     cmax = rx
     for i in range(n):
         p = idx[i]
-        r = p // nx
+        r = _row_of(p, nx, inv_nx)
         c = p - r * nx
         v = float(frame[r, c]) - bg
         total += v
         w = v if v > 0.0 else 0.0
+        prof[c] += w
         x = float(c - rx)
         y = float(r - ry)
         sw += w
@@ -230,7 +245,7 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     qmax = -np.inf
     for i in range(n):
         p = idx[i]
-        r = p // nx
+        r = _row_of(p, nx, inv_nx)
         c = p - r * nx
         dx = (c - rx) - mx
         dy = (r - ry) - my
@@ -254,28 +269,20 @@ def _measure(frame, idx, n, bg, res):  # pragma: no cover - numba
     res[_LMIN] = qmax - qmin + 1.0
     res[_SMAJ] = math.sqrt(max(tr + disc, 0.0))
     res[_SMIN] = math.sqrt(max(tr - disc, 0.0))
-    _half_level_ends(frame, idx, n, bg, cmin, cmax, res)
+    _half_level_ends(prof[cmin : cmax + 1], res)
 
 
 @njit(cache=True)
-def _half_level_ends(frame, idx, n, bg, cmin, cmax, res):  # pragma: no cover - numba
+def _half_level_ends(prof, res):  # pragma: no cover - numba
     """Sub-pixel x of the cluster's two ends: where its x profile (background-subtracted
     intensity summed over the cluster's rows) falls to half of the level at that end.
 
     For a uniformly dyed line blurred by the PSF the half level sits exactly at the end, so
     the extension is not inflated by the PSF tails above threshold; a crossing outside the
-    cluster falls back to the cluster's pixel edge.
+    cluster falls back to the cluster's pixel edge. ``prof``: the profile over the cluster's
+    columns (summed by :func:`_measure`, in the cluster's pixel order).
     """
-    nx = frame.shape[1]
-    m = int(cmax - cmin) + 1
-    prof = np.zeros(m)
-    for k in range(n):
-        p = idx[k]
-        r = p // nx
-        c = p - r * nx
-        v = frame[r, c] - bg
-        if v > 0.0:
-            prof[c - int(cmin)] += v
+    m = prof.shape[0]
     w = min(END_WINDOW_PX, m)
     lev = 0.0
     for i in range(w):
@@ -543,17 +550,18 @@ _EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), r
 
 @njit(cache=True)
 def _track_local(
-    frame, resid, det, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width,
-    border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x, half, min_density,
-    max_tries, max_r2, stamp, gen, ibuf, fbuf, dst, res, extra,
+    frame, resid, bits, spans, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1,
+    c0, c1, gap, width, border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x,
+    half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
 ):  # pragma: no cover - numba
     """Local background + detection image + threshold + cluster + moments, one dispatch.
 
     With a sloped background plane the clustering reads the 3×3 binomial smoothing of the
     residual ``float32(frame − plane)``, NaN where the residual is ``<= 0`` (prefilter), each
-    value computed where it is first read (:mod:`ekstretch.tracking.detect`; ``det``, float32,
-    receives them and ``dst`` their stamps), and ``resid`` (float32) receives the residuals of
-    the cluster's pixels, on which the moments are taken with background 0; without the
+    value computed where it is first read (:mod:`ekstretch.tracking.detect`: ``bits``
+    receives whether each is bright, in the row spans ``spans`` of generation ``gen``), and
+    ``resid`` (float32) receives the residuals of the cluster's pixels, on which the moments
+    are taken with background 0; without the
     prefilter ``resid`` receives the whole residual image and the clustering reads it. With a
     constant background ``b0`` (no slope, a given threshold or background) the same is done on
     the frame itself against ``threshold + b0``.
@@ -590,18 +598,18 @@ def _track_local(
         # a constant background: work on the frame itself (no residual image)
         thr_abs = thr + b0
         if prefilter:  # the detection image, computed where the clustering reads it
-            n, _, _ = _grow_det(frame, det, dst, False, b0, 0.0, 0.0, 0.0, 0.0, b0, thr_abs,
-                                start_y, start_x, half, min_density, max_tries, max_r2, stamp,
-                                gen, ibuf, fbuf)
+            n, _, _ = _grow_det(frame, bits, spans, False, b0, 0.0, 0.0, 0.0, 0.0,
+                                b0, thr_abs, start_y, start_x, half, min_density, max_tries,
+                                max_r2, gen, ibuf, fbuf)
         else:
             n, _, _ = _grow(frame, thr_abs, start_y, start_x, half, min_density, max_tries,
                             max_r2, stamp, gen, ibuf, fbuf)
         _measure(frame, idx, n, b0, res)
     else:
         if prefilter:  # the residuals' detection image, where the clustering reads it
-            n, _, _ = _grow_det(frame, det, dst, True, b0, sx, sy, rc, cc, 0.0, thr, start_y,
-                                start_x, half, min_density, max_tries, max_r2, stamp, gen,
-                                ibuf, fbuf)
+            n, _, _ = _grow_det(frame, bits, spans, True, b0, sx, sy, rc, cc, 0.0,
+                                thr, start_y, start_x, half, min_density, max_tries, max_r2,
+                                gen, ibuf, fbuf)
             _fill_residuals(frame, resid, idx, n, b0, sx, sy, rc, cc)
         else:
             for r in range(ny):
@@ -738,10 +746,10 @@ def run_local(
     ws.reserve(2 * half + 1)
     buf = _local_buffers_for_thread()
     _track_local(
-        frame, ws.resid_image(), ws.det_image(), prefilter, thr_in, k_sigma, bg_in,
-        has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
+        frame, ws.resid_image(), ws.det_bits(), ws.spans, prefilter, thr_in,
+        k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
         buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, min_density,
-        max_tries, max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf, ws.det_stamp,
+        max_tries, max_r2, ws.stamp, ws.next_gen(), ws.ibuf, ws.fbuf,
         buf.res, buf.extra,
     )  # fmt: skip
     thr, _, sigma, _, _, b0, slope_x, slope_y, rc, cc, _ = buf.extra.tolist()

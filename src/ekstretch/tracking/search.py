@@ -25,8 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ekstretch.tracking.cluster import check_frame, check_start
-from ekstretch.tracking.threshold import DEFAULT_K_SIGMA, estimate_background, resolve_threshold
+from ekstretch.tracking.cluster import _lowest_bit, check_frame, check_start
+from ekstretch.tracking.threshold import (
+    DEFAULT_K_SIGMA,
+    resolve_threshold,
+    threshold_and_background,
+)
 
 __all__ = ["Candidate", "best_candidate", "find_candidates"]
 
@@ -96,13 +100,16 @@ def find_candidates(
         raise ValueError(f"exclude_band_um must be >= 0 (µm) or None, got {exclude_band_um!r}")
     if connectivity not in (1, 2):
         raise ValueError(f"connectivity must be 1 or 2, got {connectivity!r}")
-    thr = resolve_threshold(frame, threshold, k_sigma)
-    bg = estimate_background(frame, thr) if background is None else float(background)
+    if background is None:
+        thr, bg = threshold_and_background(frame, threshold, k_sigma)
+    else:
+        thr, bg = resolve_threshold(frame, threshold, k_sigma), float(background)
     if not math.isfinite(bg):
         raise ValueError(f"background must be finite (ADU), got {background!r}")
 
     count, total, sw, swx, swy, sx, sy, box = _label_regions(
-        frame, float(thr), float(bg), connectivity == 2, int(min_pixels), *_workspace(frame.size)
+        frame, float(thr), float(bg), connectivity == 2, int(min_pixels),
+        frame.dtype.kind in "iu", *_workspace(frame.size)
     )
     out: list[Candidate] = []
     for k in range(count.shape[0]):
@@ -132,9 +139,26 @@ def find_candidates(
     return out
 
 
+@njit(cache=True, inline="always")
+def _any_above(frame, r, thr, integer):  # pragma: no cover - numba
+    """Whether a pixel of row ``r`` may be bright (``> thr``): its maximum in the frame's
+    own dtype for an integer frame, else its count of pixels ``> thr`` (NaN never counts;
+    ±inf may, the per-pixel test then rejects it). Both are loops the compiler vectorises."""
+    if integer:
+        top = frame[r, 0]
+        for c in range(1, frame.shape[1]):
+            v = frame[r, c]
+            top = v if v > top else top
+        return np.float64(top) > thr
+    hits = 0
+    for c in range(frame.shape[1]):
+        hits += frame[r, c] > thr
+    return hits > 0
+
+
 @njit(cache=True)
 def _label_regions(  # pragma: no cover - numba
-    frame, thr, bg, diagonal, min_pixels, seen, stack, pix, region
+    frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region, flag_words, flags
 ):
     """Bright regions (value > thr, finite) of ``frame`` with at least ``min_pixels`` pixels,
     in raster order of their first pixel: pixel count, Σ(v − bg), and with w = max(v − bg, 0)
@@ -142,55 +166,63 @@ def _label_regions(  # pragma: no cover - numba
     half-open ranges. Sums run over each region's pixels in raster order (as
     ``np.bincount`` over ``ndimage.label`` output does), so they are bit-identical.
 
-    Workspace (at least frame.size entries each, see :func:`_workspace`): ``seen`` (uint8,
-    all zero on entry and on return), ``stack``, ``pix`` (flat index of every bright pixel)
-    and ``region`` (its region), int64."""
+    ``integer``: the frame has an integer dtype (then each row's maximum is taken in that
+    dtype). Workspace (see :func:`_workspace`): ``seen`` (uint8, all zero on entry and on
+    return), ``stack``, ``pix`` (flat index of every bright pixel) and ``region`` (its
+    region), int64, at least frame.size entries each; ``flag_words`` (int64, at least
+    ``ncols / 8 + 1``) and ``flags``, its uint8 view."""
     ny, nx = frame.shape
     seen = seen[: ny * nx].reshape((ny, nx))
+    nwords = (nx + 7) // 8
     m = 0
     n = 0
     for r in range(ny):
-        # most rows hold no bright pixel: their maximum (a loop the compiler vectorises)
-        # rules them out before the per-pixel test (a NaN pixel never raises it)
-        top_v = -np.inf
-        for c in range(nx):
-            v = np.float64(frame[r, c])
-            top_v = v if v > top_v else top_v
-        if not top_v > thr:
+        # most rows hold no bright pixel: one pass rules them out
+        if not _any_above(frame, r, thr, integer):
             continue
+        # the row's pixels > thr as bytes (vectorised), found eight at a time through the
+        # int64 view of the same buffer
         for c in range(nx):
-            v = np.float64(frame[r, c])
-            if not (math.isfinite(v) and v > thr) or seen[r, c]:
-                continue
-            # a new region: flood-fill it (all its pixels come later in raster order)
-            n += 1
-            seen[r, c] = 1
-            stack[0] = r * nx + c
-            top = 1
-            while top > 0:
-                top -= 1
-                q = stack[top]
-                pix[m] = q
-                region[m] = n - 1
-                m += 1
-                qr = q // nx
-                qc = q - qr * nx
-                for dr in range(-1, 2):
-                    rr = qr + dr
-                    if rr < 0 or rr >= ny:
-                        continue
-                    for dc in range(-1, 2):
-                        if (dr == 0 and dc == 0) or (not diagonal and dr != 0 and dc != 0):
+            flags[c] = frame[r, c] > thr
+        for c in range(nx, nwords * 8):
+            flags[c] = 0
+        for i in range(nwords):
+            word = flag_words[i]
+            while word != 0:
+                c = 8 * i + (_lowest_bit(word) >> 3)
+                word &= word - 1
+                v = np.float64(frame[r, c])
+                if not math.isfinite(v) or seen[r, c]:
+                    continue
+                # a new region: flood-fill it (all its pixels come later in raster order)
+                n += 1
+                seen[r, c] = 1
+                stack[0] = r * nx + c
+                top = 1
+                while top > 0:
+                    top -= 1
+                    q = stack[top]
+                    pix[m] = q
+                    region[m] = n - 1
+                    m += 1
+                    qr = q // nx
+                    qc = q - qr * nx
+                    for dr in range(-1, 2):
+                        rr = qr + dr
+                        if rr < 0 or rr >= ny:
                             continue
-                        cc = qc + dc
-                        if cc < 0 or cc >= nx or seen[rr, cc]:
-                            continue
-                        w = np.float64(frame[rr, cc])
-                        if not (math.isfinite(w) and w > thr):
-                            continue
-                        seen[rr, cc] = 1
-                        stack[top] = rr * nx + cc
-                        top += 1
+                        for dc in range(-1, 2):
+                            if (dr == 0 and dc == 0) or (not diagonal and dr != 0 and dc != 0):
+                                continue
+                            cc = qc + dc
+                            if cc < 0 or cc >= nx or seen[rr, cc]:
+                                continue
+                            w = np.float64(frame[rr, cc])
+                            if not (math.isfinite(w) and w > thr):
+                                continue
+                            seen[rr, cc] = 1
+                            stack[top] = rr * nx + cc
+                            top += 1
     for i in range(m):  # leave the workspace clean
         q = pix[i]
         seen[q // nx, q % nx] = 0
@@ -234,13 +266,15 @@ def _label_regions(  # pragma: no cover - numba
 _local = threading.local()
 
 
-def _workspace(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _workspace(size: int) -> tuple[np.ndarray, ...]:
     """Per-thread scratch arrays of :func:`_label_regions` for frames of up to ``size`` px
     (kept between calls: allocating and zeroing them cost more than the labelling)."""
     ws = getattr(_local, "ws", None)
     if ws is None or ws[0].shape[0] < size:
+        words = np.zeros(size // 8 + 2, dtype=np.int64)
         ws = (np.zeros(size, dtype=np.uint8), np.empty(size, dtype=np.int64),
-              np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64))
+              np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64), words,
+              words.view(np.uint8))
         _local.ws = ws
     return ws
 

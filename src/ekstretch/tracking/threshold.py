@@ -19,6 +19,7 @@ equals the median, so a constant frame has no bright pixel (brightness is ``valu
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ __all__ = [
     "background_stats",
     "estimate_background",
     "resolve_threshold",
+    "threshold_and_background",
 ]
 
 DEFAULT_K_SIGMA = 5.0
@@ -100,7 +102,12 @@ def _background_below(frame, threshold, max_samples, buf):  # pragma: no cover -
     Falls back to the median of all samples when every sample is bright, and to 0.0 when no
     sample is finite.
     """
-    n = _sample_grid(frame, max_samples, buf)
+    return _median_below(buf, _sample_grid(frame, max_samples, buf), threshold)
+
+
+@njit(cache=True)
+def _median_below(buf, n, threshold):  # pragma: no cover - numba
+    """:func:`_background_below` of the samples ``buf[:n]`` (reorders them)."""
     if n == 0:
         return 0.0
     m = 0
@@ -111,6 +118,16 @@ def _background_below(frame, threshold, max_samples, buf):  # pragma: no cover -
     if m == 0:
         return np.median(buf[:n])
     return np.median(buf[:m])
+
+
+@njit(cache=True)
+def _levels(frame, threshold, auto, k_sigma, max_samples, buf):  # pragma: no cover - numba
+    """(threshold, background) from one sample of the frame: :func:`auto_threshold` (when
+    ``auto``, else ``threshold``) and :func:`estimate_background` at it, the same values."""
+    med, sigma, n = _median_sigma(frame, max_samples, buf)  # leaves the samples in buf
+    if auto:
+        threshold = np.inf if n == 0 else med + k_sigma * sigma
+    return threshold, _median_below(buf, n, threshold)
 
 
 def _buffer(max_samples: int) -> np.ndarray:
@@ -166,6 +183,41 @@ def resolve_threshold(
     if math.isnan(threshold):
         raise ValueError("threshold must be a number (ADU), got NaN")
     return threshold
+
+
+def threshold_and_background(
+    frame: np.ndarray,
+    threshold: float | None,
+    k_sigma: float = DEFAULT_K_SIGMA,
+    max_samples: int = DEFAULT_MAX_SAMPLES,
+) -> tuple[float, float]:
+    """:func:`resolve_threshold` and :func:`estimate_background` at it, in one pass over one
+    sample of the frame (the same values; ``frame`` must have passed ``check_frame``).
+
+    Raises:
+        ValueError: as :func:`resolve_threshold`.
+    """
+    if threshold is None:
+        if not math.isfinite(k_sigma) or k_sigma < 0:
+            raise ValueError(f"k_sigma must be a finite number >= 0, got {k_sigma!r}")
+        thr, auto = 0.0, True
+    else:
+        thr, auto = float(threshold), False
+        if math.isnan(thr):
+            raise ValueError("threshold must be a number (ADU), got NaN")
+    thr, bg = _levels(frame, thr, auto, float(k_sigma), max_samples, _sample_buffer(max_samples))
+    return float(thr), float(bg)
+
+
+_tls = threading.local()
+
+
+def _sample_buffer(max_samples: int) -> np.ndarray:
+    """:func:`_buffer`, kept per thread between calls (the search's hot path)."""
+    buf: np.ndarray | None = getattr(_tls, "samples", None)
+    if buf is None or buf.shape[0] != max_samples:
+        buf = _tls.samples = _buffer(max_samples)
+    return buf
 
 
 def estimate_background(
@@ -382,11 +434,11 @@ def _clipped_std(x, n, clip):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
+def _fit_plane(raw, aux, n, sigma, med, plane):  # pragma: no cover - numba
     """Robust plane ``b0 + sx·(c − cc) + sy·(r − rc)`` through the raw samples into
     ``plane = [b0, sx, sy, rc, cc]``: least squares over the samples within 4 sigma of the
-    current model, twice, starting from their median; a constant (the median) when the
-    samples do not span two dimensions."""
+    current model, twice, starting from their median ``med``; a constant (the median) when
+    the samples do not span two dimensions."""
     rc = 0.0
     cc = 0.0
     for i in range(n):
@@ -394,7 +446,7 @@ def _fit_plane(raw, aux, n, sigma, plane):  # pragma: no cover - numba
         cc += aux[i, 1]
     rc /= n
     cc /= n
-    plane[0] = np.median(raw[:n].copy())
+    plane[0] = med
     plane[1] = 0.0
     plane[2] = 0.0
     plane[3] = rc
@@ -483,10 +535,11 @@ def _local_stats(
     sigma_raw = _clipped_std(aux[:, 2], n, 5.0) / math.sqrt(2.0)
     if not math.isfinite(sigma_raw):  # a single pixel
         sigma_raw = 0.0
-    _fit_plane(raw_buf, aux, n, sigma_raw, plane)
+    med_raw = np.median(raw_buf[:n])  # (np.median works on a copy)
+    _fit_plane(raw_buf, aux, n, sigma_raw, med_raw, plane)
     # keep the slopes only if they explain the region clearly better than a constant (a ramp,
     # not a neighbour's glow on one side), and take the level robustly (median residual)
-    flat = raw_buf[:n] - np.median(raw_buf[:n].copy())
+    flat = raw_buf[:n] - med_raw
     tilt = np.empty(n)
     for i in range(n):
         tilt[i] = raw_buf[i] - (plane[0] + plane[1] * (aux[i, 1] - plane[4])
@@ -496,7 +549,7 @@ def _local_stats(
     if s_tilt < PLANE_GAIN * s_flat:
         plane[0] += med_tilt
     else:
-        plane[0] = np.median(raw_buf[:n].copy())
+        plane[0] = med_raw
         plane[1] = 0.0
         plane[2] = 0.0
     resid = np.empty(n)
