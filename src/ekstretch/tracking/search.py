@@ -157,6 +157,33 @@ def _any_above(frame, r, thr, integer):  # pragma: no cover - numba
 
 
 @njit(cache=True)
+def _raster_order(pix, m, ny, nx):  # pragma: no cover - numba
+    """The permutation that sorts the flat indices ``pix[:m]`` (unique) ascending."""
+    count = np.zeros(max(nx, ny) + 1, dtype=np.int64)
+    for i in range(m):
+        count[pix[i] % nx + 1] += 1
+    for c in range(nx):
+        count[c + 1] += count[c]
+    by_col = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        c = pix[i] % nx
+        by_col[count[c]] = i
+        count[c] += 1
+    count[: ny + 1] = 0
+    for i in range(m):
+        count[pix[i] // nx + 1] += 1
+    for r in range(ny):
+        count[r + 1] += count[r]
+    order = np.empty(m, dtype=np.int64)
+    for j in range(m):
+        i = by_col[j]
+        r = pix[i] // nx
+        order[count[r]] = i
+        count[r] += 1
+    return order
+
+
+@njit(cache=True)
 def _label_regions(  # pragma: no cover - numba
     frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region, flag_words, flags
 ):
@@ -226,8 +253,10 @@ def _label_regions(  # pragma: no cover - numba
     for i in range(m):  # leave the workspace clean
         q = pix[i]
         seen[q // nx, q % nx] = 0
-    # per-region sums over the bright pixels in raster order
-    order = np.argsort(pix[:m])
+    # per-region sums over the bright pixels in raster order: pix[:m] sorted (its flat indices
+    # are unique, so the order is argsort's) by two stable counting passes, column then row —
+    # linear in m, where a comparison sort of a stretched molecule's pixels cost ≈ 0.1 ms
+    order = _raster_order(pix, m, ny, nx)
     count = np.zeros(n, dtype=np.int64)
     acc = np.zeros((n, 6))  # total, sw, swx, swy, sx, sy
     box = np.empty((n, 4), dtype=np.int64)
