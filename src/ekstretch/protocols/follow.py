@@ -171,3 +171,9 @@ class FollowingMachine(Machine):
     def initial_roi(self) -> tuple[int, int, int, int] | None:
         """The search frame."""
         return self.follower.take_roi()
+
+    def after_write(self) -> None:
+        """After each frame's write: what the tracker's next identity check reads is computed
+        now (:meth:`~ekstretch.tracking.roi.RoiTracker.prepare`), not on the next frame's
+        control path."""
+        self.follower.tracker.prepare()

@@ -233,6 +233,7 @@ class MoleculeContext:
         self.recording = False
         self.recorded_now = False
         self.pending_check: tuple[Frame, Observation, MoleculeState] | None = None
+        self.pending_truth: tuple[Frame, Observation, MoleculeState] | None = None
         self.pending_end: tuple[MoleculeState, str, float, int] | None = None
         self.misses = 0
         self.frame_in_state = 0
@@ -348,14 +349,19 @@ class MoleculeContext:
             # a full search of the ROI (≈ 1 ms on the DNA ROI) that doesn't change this
             # frame's command: run after the voltage write (:meth:`run_deferred`)
             self.pending_check = (frame, obs, m)
-        if frame.truth is not None:
-            self._truth(frame, obs, m)
+        if frame.truth is not None:  # the twin's ground truth, for the row only: after the write
+            self.pending_truth = (frame, obs, m)
 
     def run_deferred(self) -> None:
         """The work of the frame that waits until its voltages are written (it never changes
-        the frame's command): the check for another molecule near the recorded one (from
-        :meth:`record`), then the finished molecule's row and ``molecule_end`` (from
-        :meth:`end_recording`; the check counts in the row)."""
+        the frame's command): on the twin, the true chain's bookkeeping (from :meth:`record`),
+        the check for another molecule near the recorded one (from :meth:`record`), then the
+        finished molecule's row and ``molecule_end`` (from :meth:`end_recording`; the truth
+        and the check count in the row)."""
+        if self.pending_truth is not None:
+            frame, obs, m = self.pending_truth
+            self.pending_truth = None
+            self._truth(frame, obs, m)
         if self.pending_check is not None:
             frame, obs, m = self.pending_check
             self.pending_check = None
@@ -851,8 +857,10 @@ class PhaseMachine(FollowingMachine):
 
     def after_write(self) -> None:
         """This frame's deferred recording work (:meth:`MoleculeContext.run_deferred`): the
-        perturbation check, a finished molecule's row."""
+        twin's truth, the perturbation check, a finished molecule's row; then the tracker's
+        next reference (:meth:`FollowingMachine.after_write`)."""
         self.ctx.run_deferred()
+        super().after_write()
 
     def hold(self, frame: Frame, obs: Observation) -> Command:
         """Paused: the phase keeps holding the molecule (no recording, no transitions)."""

@@ -220,6 +220,8 @@ class TrackFlags(IntFlag):
     @property
     def names(self) -> str:
         """``"merged|recovered"`` style text ("" for none), for tables and JSON."""
+        if not self:
+            return ""
         return "|".join(f.name.lower() for f in TrackFlags if f and f in self)  # type: ignore[union-attr]
 
 
@@ -368,6 +370,7 @@ class RoiTracker:
         # last clean cluster: its flat pixel indices, that frame's origin and width
         self._footprint: tuple[np.ndarray, tuple[int, int], int] | None = None
         self._ref: tuple[float, float, float, float, float] | None = None
+        self._rms: float | None = None
 
     @property
     def last_position_um(self) -> tuple[float, float] | None:
@@ -388,6 +391,7 @@ class RoiTracker:
         self._last_box = None
         self._footprint = None
         self._ref = None
+        self._rms = None
         self._history.clear()
         self._steps.clear()
         if position_um is None:
@@ -427,8 +431,18 @@ class RoiTracker:
         return self._ref
 
     def _rms_step_px(self) -> float:
-        steps = self._steps
-        return math.sqrt(sum(v * v for v in steps) / len(steps)) if steps else 0.0
+        if self._rms is None:  # cached until a step is added
+            steps = self._steps
+            self._rms = math.sqrt(sum(v * v for v in steps) / len(steps)) if steps else 0.0
+        return self._rms
+
+    def prepare(self) -> None:
+        """Compute now what the next :meth:`update`'s identity check reads (the history's
+        medians, the rms step; cached until the history changes), so that it is not computed
+        on the next frame's control path (the protocols call this after a frame's write)."""
+        if self.identity_check and len(self._history) >= MIN_HISTORY:
+            self._reference()
+            self._rms_step_px()
 
     def _margin_px(self) -> float:
         return max(self.jump_margin_px, 4.0 * self._rms_step_px())
@@ -587,6 +601,7 @@ class RoiTracker:
                 status = TrackStatus.OK
                 if self._last_px is not None and math.isfinite(jump_um):
                     self._steps.append(jump_um / self.pixel_um)
+                    self._rms = None
                 self._last_px = (m.x_px, m.y_px)
                 if not flags:
                     self._last_box = m.bbox
