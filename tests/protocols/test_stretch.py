@@ -464,3 +464,73 @@ def test_fixed_equilibration_ignores_the_relaxed_state():
     m = _protocol(equilibrate_s=3.0)
     t, reason = _equilibrate_until_stretch(m, lambda t: 1.0)
     assert t == pytest.approx(3.0, abs=0.051) and reason.startswith("equilibrated 3 s")
+
+
+def test_may_end_is_true_on_every_frame_that_ends_the_stretch():
+    """The frames on which the look-ahead's search is started beside the tracking: ``may_end``
+    (known before the frame's extension) holds on every frame whose extension completes the
+    full-extension test, on seeded random extension sequences that settle at full extension."""
+    m = _protocol(history_s=0.5, stretched_range_um=1.0, min_extension_um=20.0)
+    _in_stretch(m)
+    phase = m.phases[STRETCH]
+    h = m.ctx.ext_hist
+    rng = np.random.default_rng(11)
+    ends = 0
+    for trial in range(200):
+        h.clear()
+        noise = rng.uniform(0.05, 0.6)
+        ext = 30.0 + 20.0 * (1 - np.exp(-np.arange(120) / rng.uniform(5, 40)))
+        ext += rng.normal(0, noise, ext.size)
+        if trial % 7 == 0:
+            ext[rng.integers(0, ext.size, 5)] = np.nan  # frames without a measurement
+        for i, e in enumerate(ext):
+            t = 0.05 * i
+            possible = phase.may_end(t, t)
+            if np.isfinite(e):
+                h.append(float(e))
+            done = (len(h) == h.maxlen and max(h) - min(h) < 1.0 and h[-1] > 20.0)
+            if done:
+                ends += 1
+                assert possible, (trial, i)
+                break
+    assert ends > 150
+    # the timeout: possible whatever the window holds
+    h.clear()
+    assert phase.may_end(100.0, m.ctx.params.stretch_timeout_s + 0.01)
+
+
+def test_the_lookahead_search_beside_the_tracking_changes_nothing(twin, tmp_path, run_machine,
+                                                                 monkeypatch):
+    """A twin run with the look-ahead's search started on the worker thread (frames that may
+    end the molecule) and one without it give identical records and molecules, and every
+    molecule's end took the search started beside its tracking."""
+    import ekstretch.protocols.phases as phases
+
+    def run(root, speculate):
+        s, ins, cal = twin("t4", seed=5)
+        p = StretchParams(min_intensity=0.5 * expected_intensity_adu(s), equilibrate_s=2.0,
+                          min_extension_um=0.4 * s.object.contour_length_um)
+        m = StretchProtocol(ins.camera.sensor_shape, tuple(cal.stagnation_px),
+                            ins.camera.pixel_um, p, s.timing.frame_s, 200.0)
+        if not speculate:
+            m._may_finish = lambda frame: False
+        run_machine(root, "stretch", s, ins, cal, ProportionalController(2.2, 20.0, 200.0), m,
+                    until_s=90.0, plan={"duration_s": 90.0})
+        return m
+
+    used = []
+    real = phases.MoleculeContext.lookahead
+
+    def lookahead(self, frame, *a):
+        used.append(self._search is not None and self._search[0] == frame.frame_number)
+        return real(self, frame, *a)
+
+    monkeypatch.setattr(phases.MoleculeContext, "lookahead", lookahead)
+    run(tmp_path / "on", True)
+    on = list(used)
+    used.clear()
+    run(tmp_path / "off", False)
+    assert len(on) >= 2 and all(on) and not any(used) and len(used) == len(on)
+    from test_determinism import dataset_differences
+
+    assert dataset_differences(tmp_path / "on", tmp_path / "off") == []

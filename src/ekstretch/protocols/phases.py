@@ -32,8 +32,10 @@ its recording as ``lost`` and go to search (release: ``release_lost_frames`` mea
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -47,7 +49,20 @@ from ekstretch.engine.machine import ControlError
 from ekstretch.hardware.base import Frame
 from ekstretch.protocols.follow import Follower, FollowingMachine, TrappedTest
 from ekstretch.tracking.roi import TrackStatus
-from ekstretch.tracking.search import find_candidates
+from ekstretch.tracking.search import Candidate, find_candidates
+
+_pool_lock = threading.Lock()
+_pool: ThreadPoolExecutor | None = None
+
+
+def _search_pool() -> ThreadPoolExecutor:
+    """The one worker thread (per process) on which the look-ahead's search of a frame runs
+    beside that frame's tracking (:meth:`MoleculeContext.speculate`)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lookahead")
+        return _pool
 
 SEARCH, SCREEN, CAPTURE, EQUILIBRATE = "search", "screen", "capture", "equilibrate"
 STRETCH, RELAX, RELEASE = "stretch", "relax", "release"
@@ -235,6 +250,8 @@ class MoleculeContext:
         self.pending_check: tuple[Frame, Observation, MoleculeState] | None = None
         self.pending_truth: tuple[Frame, Observation, MoleculeState] | None = None
         self.pending_end: tuple[MoleculeState, str, float, int] | None = None
+        #: the look-ahead's search of a frame, started on the worker thread (frame number)
+        self._search: tuple[int, Future[list[Candidate]]] | None = None
         self.misses = 0
         self.frame_in_state = 0
         self.push_sign = 1.0
@@ -358,6 +375,7 @@ class MoleculeContext:
         the check for another molecule near the recorded one (from :meth:`record`), then the
         finished molecule's row and ``molecule_end`` (from :meth:`end_recording`; the truth
         and the check count in the row)."""
+        self.end_speculation()
         if self.pending_truth is not None:
             frame, obs, m = self.pending_truth
             self.pending_truth = None
@@ -436,6 +454,42 @@ class MoleculeContext:
             m.true_presets[int(tr.object_id[k])] = str(preset[k])
 
     # ------------------------------------------------------------------ look-ahead
+    def _lookahead_search(self, frame: Frame, release_gil: bool = False) -> list[Candidate]:
+        x0, y0 = frame.roi[:2]
+        f = self.follower
+        sx, sy = f.stagnation_index_px
+        return find_candidates(frame.image, (sx - x0, sy - y0), self.pixel_um, self.threshold,
+                               min_intensity=f.min_intensity,
+                               exclude_band_um=self.params.exclude_band_um,
+                               release_gil=release_gil)
+
+    def speculate(self, frame: Frame) -> None:
+        """This frame may end the molecule: start the look-ahead's search of it now, on the
+        worker thread, while the loop tracks it (both kernels without the GIL, on the two
+        cores: the sinks wait at the control-path gate). :meth:`lookahead` takes the result
+        if the frame does end the molecule; otherwise it is dropped after the write. The
+        search is the same call, so the candidates are the same."""
+        if not self.params.lookahead:
+            return
+        self.follower.tracker.release_gil = True
+        self._search = (frame.frame_number,
+                        _search_pool().submit(self._lookahead_search, frame, True))
+
+    def end_speculation(self) -> None:
+        """After the write: wait for an unused look-ahead search (off the control path)."""
+        self.follower.tracker.release_gil = False
+        search, self._search = self._search, None
+        if search is not None:
+            search[1].result()
+
+    def warm_speculation(self) -> None:
+        """Load the worker's kernels and work arrays (before the loop)."""
+        w, h = self.follower.roi_policy.size_px
+        blank = np.zeros((h, w), np.uint16)
+        blank[h // 2, 10:30] = 1000
+        img = Frame(blank, 0, 0.0, 0.0, (0, 0, w, h), 0.0)
+        _search_pool().submit(self._lookahead_search, img, True).result()
+
     def lookahead(self, frame: Frame, obs: Observation, t_s: float, why: str
                   ) -> Command | None:
         """The next candidate in this (tracking-ROI) frame, screened at once: SCREEN on it with
@@ -445,10 +499,13 @@ class MoleculeContext:
             return None
         x0, y0 = frame.roi[:2]
         f = self.follower
-        sx, sy = f.stagnation_index_px
-        cands = find_candidates(frame.image, (sx - x0, sy - y0), self.pixel_um, self.threshold,
-                                min_intensity=f.min_intensity,
-                                exclude_band_um=p.exclude_band_um)
+        search, self._search = self._search, None
+        if search is not None and search[0] == frame.frame_number:
+            cands = search[1].result()  # started beside this frame's tracking
+        else:
+            if search is not None:
+                search[1].result()
+            cands = self._lookahead_search(frame)
         x_old = obs.x_um if np.isfinite(obs.x_um) else 0.0
         ok = [c for c in cands if c.passed_intensity
               and abs(c.x_um - x_old) >= p.lookahead_min_dx_um]
@@ -735,6 +792,19 @@ class Stretch(Phase):
         self.c.record(frame, obs)
         m.n_stretch = len(m.t)
 
+    def may_end(self, t_s: float, dt_state_s: float) -> bool:
+        """Whether the frame at ``t_s`` can end the stretch (before its extension is known):
+        the timeout, or a full window whose values that stay in it already span less than
+        ``stretched_range_um`` (adding one can only widen it)."""
+        c, p = self.c, self.c.params
+        if dt_state_s > p.stretch_timeout_s:
+            return True
+        h = c.ext_hist
+        if len(h) < h.maxlen - 1 or t_s - c.current().t_stretch_s < self.min_stretch_s:
+            return False
+        kept = list(h)[len(h) - (h.maxlen - 1):]
+        return max(kept) - min(kept) < p.stretched_range_um
+
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
         c, p, t = self.c, self.c.params, frame.t_exposure_end_s
         self._record(frame, obs)
@@ -783,6 +853,10 @@ class Relax(Phase):
 
     def hold(self, frame: Frame, obs: Observation) -> Command:
         return self._fb()
+
+    def may_end(self, dt_state_s: float) -> bool:
+        """Whether the frame ``dt_state_s`` into the relaxation ends it."""
+        return dt_state_s >= self.relax_s()
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:
         if dt_state_s >= self.relax_s():

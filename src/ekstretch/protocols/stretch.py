@@ -140,6 +140,28 @@ class StretchProtocol(PhaseMachine):
         self.follower.to_search()
 
     # ------------------------------------------------------------------ composition
+    def warmup(self) -> None:
+        """The follower's kernels, and the look-ahead's worker (:meth:`MoleculeContext.
+        speculate`)."""
+        super().warmup()
+        self.ctx.warm_speculation()
+
+    def observe(self, frame: Frame) -> Observation:
+        """Track (or search) this frame; when it may finish the molecule, the look-ahead's
+        search of it runs beside the tracking (:meth:`MoleculeContext.speculate`)."""
+        if self._may_finish(frame):
+            self.ctx.speculate(frame)
+        return super().observe(frame)
+
+    def _may_finish(self, frame: Frame) -> bool:
+        t = frame.t_exposure_end_s
+        state = str(self.state)
+        if state == STRETCH and self.ctx.params.relax_s <= 0:
+            return bool(self.phases[STRETCH].may_end(t, t - self.t_state_s))  # type: ignore[attr-defined]
+        if state == RELAX:
+            return bool(self.phases[RELAX].may_end(t - self.t_state_s))  # type: ignore[attr-defined]
+        return False
+
     def _stretched(self, frame: Frame, obs: Observation, t: float, outcome: str,
                    reason: str) -> Command:
         """Fully stretched (or timeout): record the relaxation, or finish the molecule."""
