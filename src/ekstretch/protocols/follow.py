@@ -79,7 +79,6 @@ class Follower:
         img[30:34, 20:44] = 500
         find_candidates(img, (32.0, 32.0), self.pixel_um, self.threshold)
         self.tracker.warmup(img.dtype)
-        find_candidates(img, (32.0, 32.0), self.pixel_um, self.threshold, release_gil=True)
         for w, h in (self.search_roi.as_tuple()[2:], self.roi_policy.size_px):
             blank = np.zeros((h, w), np.uint16)
             find_candidates(blank, (w / 2.0, h / 2.0), self.pixel_um, self.threshold)

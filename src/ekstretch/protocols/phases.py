@@ -454,30 +454,26 @@ class MoleculeContext:
             m.true_presets[int(tr.object_id[k])] = str(preset[k])
 
     # ------------------------------------------------------------------ look-ahead
-    def _lookahead_search(self, frame: Frame, release_gil: bool = False) -> list[Candidate]:
+    def _lookahead_search(self, frame: Frame) -> list[Candidate]:
         x0, y0 = frame.roi[:2]
         f = self.follower
         sx, sy = f.stagnation_index_px
         return find_candidates(frame.image, (sx - x0, sy - y0), self.pixel_um, self.threshold,
                                min_intensity=f.min_intensity,
-                               exclude_band_um=self.params.exclude_band_um,
-                               release_gil=release_gil)
+                               exclude_band_um=self.params.exclude_band_um)
 
     def speculate(self, frame: Frame) -> None:
         """This frame may end the molecule: start the look-ahead's search of it now, on the
-        worker thread, while the loop tracks it (both kernels without the GIL, on the two
+        worker thread, while the loop tracks it (both kernels run without the GIL, on the two
         cores: the sinks wait at the control-path gate). :meth:`lookahead` takes the result
         if the frame does end the molecule; otherwise it is dropped after the write. The
         search is the same call, so the candidates are the same."""
         if not self.params.lookahead:
             return
-        self.follower.tracker.release_gil = True
-        self._search = (frame.frame_number,
-                        _search_pool().submit(self._lookahead_search, frame, True))
+        self._search = (frame.frame_number, _search_pool().submit(self._lookahead_search, frame))
 
     def end_speculation(self) -> None:
         """After the write: wait for an unused look-ahead search (off the control path)."""
-        self.follower.tracker.release_gil = False
         search, self._search = self._search, None
         if search is not None:
             search[1].result()
@@ -488,7 +484,7 @@ class MoleculeContext:
         blank = np.zeros((h, w), np.uint16)
         blank[h // 2, 10:30] = 1000
         img = Frame(blank, 0, 0.0, 0.0, (0, 0, w, h), 0.0)
-        _search_pool().submit(self._lookahead_search, img, True).result()
+        _search_pool().submit(self._lookahead_search, img).result()
 
     def lookahead(self, frame: Frame, obs: Observation, t_s: float, why: str
                   ) -> Command | None:
@@ -800,9 +796,10 @@ class Stretch(Phase):
         if dt_state_s > p.stretch_timeout_s:
             return True
         h = c.ext_hist
-        if len(h) < h.maxlen - 1 or t_s - c.current().t_stretch_s < self.min_stretch_s:
+        n = h.maxlen or 0  # (always set: the window's length)
+        if len(h) < n - 1 or t_s - c.current().t_stretch_s < self.min_stretch_s:
             return False
-        kept = list(h)[len(h) - (h.maxlen - 1):]
+        kept = list(h)[len(h) - (n - 1):]
         return max(kept) - min(kept) < p.stretched_range_um
 
     def decide(self, frame: Frame, obs: Observation, dt_state_s: float) -> Command:

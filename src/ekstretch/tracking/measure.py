@@ -548,7 +548,7 @@ def track_frame(
 _EXTRA = 11  # threshold, det median, det sigma, n samples, region, plane (5), raw sigma
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _track_local(
     frame, resid, bits, spans, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1,
     c0, c1, gap, width, border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x,
@@ -731,38 +731,21 @@ def track_frame_local(
                      int(border_px), half, int(min_density), int(max_start_tries), max_r2, ws)
 
 
-@njit(cache=True, nogil=True)
-def _track_local_nogil(
-    frame, resid, bits, spans, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1,
-    c0, c1, gap, width, border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x,
-    half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
-):  # pragma: no cover - numba
-    """:func:`_track_local` with the GIL released (another thread's kernel can run meanwhile:
-    the stretch protocol's look-ahead search on a frame that may end a molecule)."""
-    _track_local(
-        frame, resid, bits, spans, prefilter, thr_in, k_sigma, bg_in, has_box, r0, r1,
-        c0, c1, gap, width, border, max_samples, raw_buf, det_buf, aux, plane, start_y, start_x,
-        half, min_density, max_tries, max_r2, stamp, gen, ibuf, fbuf, res, extra,
-    )  # fmt: skip
-
-
 def run_local(
     frame: np.ndarray, xs: float, ys: float, sx: float, sy: float, pixel_um: float,
     thr_in: float, k_sigma: float, bg_in: float, prefilter: bool, has_box: bool, r0: int,
     r1: int, c0: int, c1: int, gap: int, width: int, border: int, half: int, min_density: int,
     max_tries: int, max_r2: float, ws: ClusterWorkspace, x0: int = 0, y0: int = 0,
-    release_gil: bool = False,
 ) -> Measurement:
     """:func:`track_frame_local` on validated input (the live tracker validates its settings
     once): stagnation ``(xs, ys)`` and start ``(sx, sy)`` in frame px, ``thr_in``/``bg_in``
     NaN for automatic/estimated, the box as inclusive rows/cols, ``half``/``max_r2`` from
     :func:`~ekstretch.tracking.cluster.check_cluster_params`, ``ws`` for the frame's shape.
     ``x_px``, ``y_px`` and ``bbox`` of the result are shifted by the origin ``(x0, y0)`` (the
-    frame's position on the sensor); everything else is in the frame's coordinates.
-    ``release_gil``: run the kernel without the GIL (:func:`_track_local_nogil`)."""
+    frame's position on the sensor); everything else is in the frame's coordinates."""
     ws.reserve(2 * half + 1)
     buf = _local_buffers_for_thread()
-    (_track_local_nogil if release_gil else _track_local)(
+    _track_local(
         frame, ws.resid_image(), ws.det_bits(), ws.spans, prefilter, thr_in,
         k_sigma, bg_in, has_box, r0, r1, c0, c1, gap, width, border, LOCAL_MAX_SAMPLES,
         buf.raw, buf.det, buf.aux, buf.plane, sy, sx, half, min_density,

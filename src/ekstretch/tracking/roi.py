@@ -371,9 +371,6 @@ class RoiTracker:
         self._footprint: tuple[np.ndarray, tuple[int, int], int] | None = None
         self._ref: tuple[float, float, float, float, float] | None = None
         self._rms: float | None = None
-        #: run the tracking kernel without the GIL (set by a protocol for the frames on which
-        #: another thread searches at the same time)
-        self.release_gil = False
 
     @property
     def last_position_um(self) -> tuple[float, float] | None:
@@ -419,10 +416,6 @@ class RoiTracker:
                     box=(20, 30, 24, 4), start_px=(32.0, 32.0), background=background)
         self.reset((0.0, 0.0))
         self.update(img, (0, 0))
-        release, self.release_gil = self.release_gil, True  # the kernel's GIL-free variant
-        self.reset((0.0, 0.0))
-        self.update(img, (0, 0))
-        self.release_gil = release
         self.reset()
 
     # -- helpers ---------------------------------------------------------------------------
@@ -492,7 +485,7 @@ class RoiTracker:
             math.nan if background is None else float(background), self.prefilter, has_box,
             r0, r1, c0, c1, DEFAULT_ANNULUS_GAP_PX, DEFAULT_ANNULUS_WIDTH_PX, DEFAULT_BORDER_PX,
             self._half, int(self.min_density), int(self.max_start_tries), self._max_r2, ws, x0,
-            y0, self.release_gil,
+            y0,
         )
         return m, ws.out[: m.n_pixels]
 

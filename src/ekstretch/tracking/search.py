@@ -72,7 +72,6 @@ def find_candidates(
     min_intensity: float = 0.0,
     exclude_band_um: float | None = None,
     connectivity: int = 2,
-    release_gil: bool = False,
 ) -> list[Candidate]:
     """Candidate objects of ``frame``, nearest to the stagnation point first.
 
@@ -87,8 +86,6 @@ def find_candidates(
         min_intensity: intensity screen, ADU; sets ``passed_intensity`` per candidate.
         exclude_band_um: drop candidates with ``|y_um| <`` this half height, µm (None: off).
         connectivity: 1 for 4-connected, 2 for 8-connected regions.
-        release_gil: label without holding the GIL (another thread runs meanwhile: the
-            stretch protocol's look-ahead on a worker thread, beside the frame's tracking).
 
     Raises:
         TypeError, ValueError: for a bad frame or parameters.
@@ -110,8 +107,7 @@ def find_candidates(
     if not math.isfinite(bg):
         raise ValueError(f"background must be finite (ADU), got {background!r}")
 
-    label = _label_regions_nogil if release_gil else _label_regions
-    count, total, sw, swx, swy, sx, sy, box = label(
+    count, total, sw, swx, swy, sx, sy, box = _label_regions(
         frame, float(thr), float(bg), connectivity == 2, int(min_pixels),
         frame.dtype.kind in "iu", *_workspace(frame.size)
     )
@@ -187,7 +183,7 @@ def _raster_order(pix, m, ny, nx):  # pragma: no cover - numba
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label_regions(  # pragma: no cover - numba
     frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region, flag_words, flags
 ):
@@ -294,15 +290,6 @@ def _label_regions(  # pragma: no cover - numba
     a = acc[idx]
     return (count[idx], a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy(), a[:, 3].copy(),
             a[:, 4].copy(), a[:, 5].copy(), box[idx])
-
-
-@njit(cache=True, nogil=True)
-def _label_regions_nogil(  # pragma: no cover - numba
-    frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix, region, flag_words, flags
-):
-    """:func:`_label_regions` with the GIL released."""
-    return _label_regions(frame, thr, bg, diagonal, min_pixels, integer, seen, stack, pix,
-                          region, flag_words, flags)
 
 
 _local = threading.local()
