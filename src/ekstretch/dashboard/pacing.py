@@ -24,8 +24,6 @@ class RealtimeCamera:
     """
 
     max_lag_s = 0.1
-    #: the last part of the wait is spent polling the clock rather than asleep, s
-    spin_s = 0.0
 
     def __init__(self, camera: Any, clock: Any, speed: float = 1.0) -> None:
         if not speed > 0:
@@ -53,10 +51,7 @@ class RealtimeCamera:
         now = time.perf_counter()
         left = due - now
         if left > 0:
-            if left > self.spin_s:
-                time.sleep(left - self.spin_s)
-            while time.perf_counter() < due:
-                pass
+            time.sleep(left)
         elif left < -self.max_lag_s:  # fell behind (a slow step): re-anchor, never burst
             self._origin = (frame.t_available_s, now)
         return frame
